@@ -1,0 +1,37 @@
+# safecbf: every target creates .venv from environment.txt when it is missing or stale.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+export MPLBACKEND := Agg
+
+.PHONY: venv test lint report bench freeze clean
+
+venv: $(VENV)/.installed
+
+$(VENV)/.installed: environment.txt pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -r environment.txt
+	$(PY) -m ipykernel install --sys-prefix --name python3 >/dev/null
+	touch $@
+
+lint: venv
+	$(VENV)/bin/ruff check safecbf tests
+
+test: lint
+	$(PY) -m pytest
+
+report: venv
+	$(PY) -m safecbf report
+
+bench: venv
+	$(PY) -m safecbf.bench
+
+# Re-pin environment.txt from what the venv holds now (after deliberate upgrades).
+freeze: venv
+	$(PY) -m pip freeze --exclude-editable | grep -v '^pip==' > .freeze.tmp
+	{ sed -n '/^#/p' environment.txt; cat .freeze.tmp; echo "-e ."; } > environment.txt
+	rm -f .freeze.tmp
+
+clean:
+	rm -rf reports/build .pytest_cache

@@ -1,0 +1,463 @@
+r"""The paper's conditions, each written once (spec §2–§4).
+
+Every constraint family is a plain function ``family(w, s)`` of the transformed input ``w``
+and the agent's local information ``s`` (a :class:`LocalInfo`). It returns the left-hand
+side of the paper's inequality, so it can be read next to the equation:
+
+===============================  =========================  ======================
+function                         paper                      condition
+===============================  =========================  ======================
+:func:`clf_condition`            (7), relaxed in (13)/(17)  ``value <= delta``
+:func:`velocity_cbf`             (8), (15)/(20)             ``value >= 0``
+:func:`input_bound`              (9), (16)/(21)             both values ``>= 0``
+:func:`exponential_position_cbf` (10), (14)                 ``value >= 0``
+:func:`braking_cbf_plus`         (11), (18)                 ``value >= 0``
+:func:`braking_cbf_minus`        (12), (19)                 ``value >= 0``
+===============================  =========================  ======================
+
+Each family is affine in ``w``. The same function therefore serves every solver:
+
+* with ``w`` a :class:`cvxpy.Variable` and ``s`` one agent's numbers it returns the cvxpy
+  expression of the condition (used for teaching and inspection);
+* with ``w = [[0], [1]]`` (shape (2, 1)) and ``s`` holding arrays of shape (N,) it returns
+  the values at ``w = 0`` and ``w = 1`` for all agents at once, i.e. the affine coefficients
+  ``b = value(0)`` and ``a = value(1) - value(0)`` that :mod:`safecbf.qp` hands to both the
+  exact solver and the cvxpy/Clarabel reference.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "LocalInfo",
+    "braking_barriers",
+    "braking_cbf_minus",
+    "braking_cbf_plus",
+    "clf_condition",
+    "consensus_errors",
+    "desired_velocity",
+    "exponential_position_cbf",
+    "h_r_minus",
+    "h_r_plus",
+    "input_bound",
+    "position_barrier",
+    "theorem1_bound",
+    "velocity_barrier",
+    "velocity_cbf",
+]
+
+KAPPA = 0.2785  # the constant of Theorem 1 (|x| - x tanh(x/eps) <= kappa*eps)
+
+
+# --------------------------------------------------------------------------- barrier values
+def velocity_barrier(x2, v):
+    r"""Velocity barrier :math:`h_{si} = v_i^2 - x_{i2}^2` (§4).
+
+    Parameters
+    ----------
+    x2, v : ndarray, shape (N,) or broadcastable
+        Velocities and velocity bounds.
+
+    Returns
+    -------
+    ndarray
+        :math:`h_s`, positive strictly inside the velocity constraint.
+    """
+    return v**2 - x2**2
+
+
+def position_barrier(x1, p):
+    r"""Position barrier :math:`h_{ri} = p_i^2 - x_{i1}^2` of the exponential CBF (10).
+
+    Parameters
+    ----------
+    x1, p : ndarray, shape (N,) or broadcastable
+        Positions and position bounds.
+
+    Returns
+    -------
+    ndarray
+        :math:`h_r`.
+    """
+    return p**2 - x1**2
+
+
+def h_r_plus(x1, x2, p, gamma):
+    r"""Braking-distance barrier towards :math:`+p` (§4).
+
+    .. math::
+
+        h^+_{ri} = p_i - x_{i1} - \frac{\max(x_{i2}, 0)^2}{2\gamma_i}
+
+    which is the paper's piecewise definition: the braking distance
+    :math:`x_{i2}^2/(2\gamma_i)` counts only while the agent moves towards :math:`+p`.
+
+    Parameters
+    ----------
+    x1, x2 : ndarray, shape (N,) or broadcastable
+        Positions and velocities.
+    p, gamma : ndarray, shape (N,)
+        Position bounds and guaranteed decelerations :math:`\gamma = q g - \alpha - \beta`.
+
+    Returns
+    -------
+    ndarray
+        Positive when the agent can stop before :math:`+p`.
+    """
+    towards = np.maximum(x2, 0.0)
+    return p - x1 - towards * towards / (2 * gamma)
+
+
+def h_r_minus(x1, x2, p, gamma):
+    r"""Braking-distance barrier towards :math:`-p` (§4).
+
+    .. math::
+
+        h^-_{ri} = p_i + x_{i1} - \frac{\min(x_{i2}, 0)^2}{2\gamma_i}
+
+    Parameters
+    ----------
+    x1, x2 : ndarray, shape (N,) or broadcastable
+        Positions and velocities.
+    p, gamma : ndarray, shape (N,)
+        Position bounds and guaranteed decelerations.
+
+    Returns
+    -------
+    ndarray
+        Positive when the agent can stop before :math:`-p`.
+    """
+    towards = np.minimum(x2, 0.0)
+    return p + x1 - towards * towards / (2 * gamma)
+
+
+def braking_barriers(x1, x2, p, gamma):
+    """Both braking-distance barriers, :func:`h_r_plus` and :func:`h_r_minus`.
+
+    Parameters
+    ----------
+    x1, x2 : ndarray, shape (N,) or broadcastable
+        Positions and velocities.
+    p, gamma : ndarray, shape (N,)
+        Position bounds and guaranteed decelerations.
+
+    Returns
+    -------
+    h_plus, h_minus : ndarray
+    """
+    return h_r_plus(x1, x2, p, gamma), h_r_minus(x1, x2, p, gamma)
+
+
+# --------------------------------------------------------------------------- desired dynamics
+def consensus_errors(laplacian, leader_weights, x1, x2, x01, x02):
+    r"""Local consensus errors :math:`\xi_i` and :math:`\dot\xi_i` (§2, §3).
+
+    .. math::
+
+        \xi_i = \sum_{j=0}^N a_{ij}(x_{i1} - x_{j1}), \qquad
+        \dot\xi_i = \sum_{j=0}^N a_{ij}(x_{i2} - x_{j2})
+
+    Parameters
+    ----------
+    laplacian : sparse array, shape (N, N)
+        L = D - A of the follower graph.
+    leader_weights : ndarray, shape (N,)
+        :math:`a_{i0}`.
+    x1, x2 : ndarray, shape (N,)
+        Follower positions and velocities.
+    x01, x02 : float
+        Leader position, and the leader velocity the followers use (0 when unknown).
+
+    Returns
+    -------
+    xi, xi_dot : ndarray, shape (N,)
+    """
+    xi = laplacian @ x1 + leader_weights * (x1 - x01)
+    xi_dot = laplacian @ x2 + leader_weights * (x2 - x02)
+    return xi, xi_dot
+
+
+def desired_velocity(xi, xi_dot, k1, k2, eps):
+    r"""Desired velocity (3) and its time derivative.
+
+    .. math::
+
+        x^d_{i2} = -k_1\tanh(\xi_i) - k_2\tanh(\xi_i/\varepsilon), \qquad
+        \dot x^d_{i2} = -\big[k_1\,\mathrm{sech}^2(\xi_i)
+            + \tfrac{k_2}{\varepsilon}\,\mathrm{sech}^2(\xi_i/\varepsilon)\big]\,\dot\xi_i
+
+    Parameters
+    ----------
+    xi, xi_dot : ndarray, shape (N,)
+        Consensus errors and their rates.
+    k1, k2, eps : float
+        Gains of (3).
+
+    Returns
+    -------
+    x_d2, xdot_d2 : ndarray, shape (N,)
+    """
+    t1 = np.tanh(xi)
+    t2 = np.tanh(xi / eps)
+    x_d2 = -k1 * t1 - k2 * t2
+    xdot_d2 = -(k1 * (1.0 - t1 * t1) + (k2 / eps) * (1.0 - t2 * t2)) * xi_dot
+    return x_d2, xdot_d2
+
+
+@dataclass(slots=True)
+class LocalInfo:
+    """What agent i knows when it solves its QP: its state, its consensus terms, its bounds.
+
+    All array attributes have shape (N,) (one entry per agent) or are scalars; the families
+    below broadcast over them.
+
+    Attributes
+    ----------
+    x1, x2 : ndarray
+        Position and velocity.
+    x_d2, xdot_d2 : ndarray
+        Desired velocity (3) and its derivative.
+    p, v, w_max : ndarray
+        Position bound, velocity bound, and the bound :math:`q_i g_i` on ``w``.
+    alpha, f_hat, gamma : ndarray
+        Uncertainty bound, nominal drift, guaranteed deceleration.
+    lam, rho1, rho2, rho3, rho4 : float
+        CLF rate and CBF rates.
+    """
+
+    x1: np.ndarray
+    x2: np.ndarray
+    x_d2: np.ndarray
+    xdot_d2: np.ndarray
+    p: np.ndarray
+    v: np.ndarray
+    w_max: np.ndarray
+    alpha: np.ndarray
+    f_hat: np.ndarray
+    gamma: np.ndarray
+    lam: float
+    rho1: float
+    rho2: float
+    rho3: float
+    rho4: float
+
+    def agent(self, i: int) -> LocalInfo:
+        """Return agent ``i``'s information alone, as Python floats.
+
+        Parameters
+        ----------
+        i : int
+            Zero-based agent index.
+
+        Returns
+        -------
+        LocalInfo
+            Scalar fields, convenient for building one agent's cvxpy expressions.
+        """
+        vals = {}
+        for name in self.__slots__:
+            val = getattr(self, name)
+            vals[name] = float(np.broadcast_to(val, np.shape(self.x1))[i]) if np.ndim(val) else \
+                float(val)
+        return LocalInfo(**vals)
+
+
+# --------------------------------------------------------------------------- constraint families
+def clf_condition(w, s: LocalInfo):
+    r"""Robust CLF consensus condition (7); the QPs require ``value <= delta``, (13)/(17).
+
+    .. math::
+
+        2(x_{i2} - x^d_{i2})w_i + 2\alpha_i|x_{i2} - x^d_{i2}|
+        + 2(x_{i2} - x^d_{i2})(\hat f_i - \dot x^d_{i2}) + \lambda(x_{i2} - x^d_{i2})^2
+
+    Parameters
+    ----------
+    w : ndarray or cvxpy.Expression
+        Transformed input (see module docstring).
+    s : LocalInfo
+        Local information.
+
+    Returns
+    -------
+    ndarray or cvxpy.Expression
+        Left-hand side of (7).
+    """
+    e = s.x2 - s.x_d2
+    return 2 * e * w + 2 * s.alpha * np.abs(e) + 2 * e * (s.f_hat - s.xdot_d2) + s.lam * e**2
+
+
+def velocity_cbf(w, s: LocalInfo):
+    r"""Robust velocity CBF condition (8): ``value >= 0``.
+
+    .. math::
+
+        -2x_{i2}w_i - 2x_{i2}\hat f_i - 2\alpha_i|x_{i2}| + \rho_1(v_i^2 - x_{i2}^2)
+
+    Parameters
+    ----------
+    w : ndarray or cvxpy.Expression
+        Transformed input.
+    s : LocalInfo
+        Local information.
+
+    Returns
+    -------
+    ndarray or cvxpy.Expression
+        Left-hand side of (8).
+    """
+    return (
+        -2 * s.x2 * w - 2 * s.x2 * s.f_hat - 2 * s.alpha * np.abs(s.x2)
+        + s.rho1 * velocity_barrier(s.x2, s.v)
+    )
+
+
+def input_bound(w, s: LocalInfo):
+    r"""Input bound (9), :math:`|w_i| \le q_i \underline g_i`, as two rows ``>= 0``.
+
+    Parameters
+    ----------
+    w : ndarray or cvxpy.Expression
+        Transformed input.
+    s : LocalInfo
+        Local information.
+
+    Returns
+    -------
+    upper, lower : ndarray or cvxpy.Expression
+        :math:`q_i g_i - w_i` and :math:`q_i g_i + w_i`.
+    """
+    return s.w_max - w, s.w_max + w
+
+
+def exponential_position_cbf(w, s: LocalInfo):
+    r"""Robust exponential (high-order) position CBF condition (10): ``value >= 0``.
+
+    .. math::
+
+        -2x_{i1}w_i - 2x_{i1}\hat f_i - 2\alpha_i|x_{i1}| - 2x_{i2}^2
+        - 2x_{i1}x_{i2}(\rho_2+\rho_3) + \rho_2\rho_3(p_i^2 - x_{i1}^2)
+
+    Parameters
+    ----------
+    w : ndarray or cvxpy.Expression
+        Transformed input.
+    s : LocalInfo
+        Local information.
+
+    Returns
+    -------
+    ndarray or cvxpy.Expression
+        Left-hand side of (10).
+    """
+    return (
+        -2 * s.x1 * w - 2 * s.x1 * s.f_hat - 2 * s.alpha * np.abs(s.x1) - 2 * s.x2**2
+        - 2 * s.x1 * s.x2 * (s.rho2 + s.rho3) + s.rho2 * s.rho3 * position_barrier(s.x1, s.p)
+    )
+
+
+def braking_cbf_plus(w, s: LocalInfo):
+    r"""Robust braking-distance CBF condition for :math:`h^+` (11): ``value >= 0``.
+
+    For :math:`x_{i2} \ge 0`:
+
+    .. math::
+
+        -\frac{x_{i2}}{\gamma_i}w_i - \frac{x_{i2}}{\gamma_i}\hat f_i
+        - \frac{\alpha_i|x_{i2}|}{\gamma_i} - x_{i2} + \rho_4 h^+_{ri}
+
+    and for :math:`x_{i2} < 0` the case without ``w``, :math:`-x_{i2} + \rho_4(p_i - x_{i1})`.
+    Writing :math:`x_{i2}^+ = \max(x_{i2}, 0)` in place of :math:`x_{i2}` in the first three
+    terms gives both cases in one expression.
+
+    Parameters
+    ----------
+    w : ndarray or cvxpy.Expression
+        Transformed input.
+    s : LocalInfo
+        Local information.
+
+    Returns
+    -------
+    ndarray or cvxpy.Expression
+        Left-hand side of (11).
+    """
+    towards = np.maximum(s.x2, 0.0)  # x2 when moving towards +p, else 0
+    return (
+        -(towards / s.gamma) * w - (towards / s.gamma) * s.f_hat - s.alpha * towards / s.gamma
+        - s.x2 + s.rho4 * h_r_plus(s.x1, s.x2, s.p, s.gamma)
+    )
+
+
+def braking_cbf_minus(w, s: LocalInfo):
+    r"""Robust braking-distance CBF condition for :math:`h^-` (12): ``value >= 0``.
+
+    For :math:`x_{i2} \le 0`:
+
+    .. math::
+
+        -\frac{x_{i2}}{\gamma_i}w_i - \frac{x_{i2}}{\gamma_i}\hat f_i
+        - \frac{\alpha_i|x_{i2}|}{\gamma_i} + x_{i2} + \rho_4 h^-_{ri}
+
+    and for :math:`x_{i2} > 0` the case without ``w``, :math:`x_{i2} + \rho_4(p_i + x_{i1})`.
+
+    Parameters
+    ----------
+    w : ndarray or cvxpy.Expression
+        Transformed input.
+    s : LocalInfo
+        Local information.
+
+    Returns
+    -------
+    ndarray or cvxpy.Expression
+        Left-hand side of (12).
+    """
+    towards = np.minimum(s.x2, 0.0)  # x2 when moving towards -p, else 0
+    return (
+        -(towards / s.gamma) * w - (towards / s.gamma) * s.f_hat + s.alpha * towards / s.gamma
+        + s.x2 + s.rho4 * h_r_minus(s.x1, s.x2, s.p, s.gamma)
+    )
+
+
+# --------------------------------------------------------------------------- Theorem 1
+def theorem1_bound(scenario, eps: float | None = None) -> float:
+    r"""Theorem 1's ultimate bound on :math:`\|\tilde x\|_2` under the desired dynamics.
+
+    .. math::
+
+        \|\tilde x\|_2 \le c\sqrt{N\bar\lambda/\underline\lambda^3}, \qquad
+        c\tanh(c) = k_2 N \kappa \varepsilon / k_1
+
+    (the infimum over the admissible ``c``), with :math:`\bar\lambda,\underline\lambda`
+    the extreme eigenvalues of :math:`H = L + A_0`.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Supplies the graph, ``k1``, ``k2`` and (unless given) ``eps``.
+    eps : float, optional
+        Overrides ``scenario.eps``.
+
+    Returns
+    -------
+    float
+        The bound.
+    """
+    eps = scenario.eps if eps is None else float(eps)
+    n = scenario.n_agents
+    lam = np.linalg.eigvalsh(scenario.H)
+    target = scenario.k2 * n * KAPPA * eps / scenario.k1
+    # c*tanh(c) is increasing on c >= 0; bisection on [0, target + 1].
+    lo, hi = 0.0, target + 1.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mid * math.tanh(mid) < target:
+            lo = mid
+        else:
+            hi = mid
+    return hi * math.sqrt(n * lam[-1] / lam[0] ** 3)

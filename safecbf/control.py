@@ -1,0 +1,229 @@
+"""One control step: local information -> QP -> input, with the infeasibility policy."""
+
+from __future__ import annotations
+
+import time
+from functools import lru_cache
+
+import numpy as np
+
+from . import constraints as C
+from .errors import InfeasibleStepError, ScenarioError, SolverFailureError
+from .qp import (
+    INFEASIBLE,
+    OPTIMAL,
+    SOLVER_FAILURE,
+    STATUS_NAMES,
+    ClarabelQP,
+    QPSolution,
+    build_qp,
+    check_controller,
+    solve_exact,
+)
+from .scenario import Scenario
+
+__all__ = ["SOLVERS", "POLICIES", "StepController", "solve_step"]
+
+SOLVERS = ("exact", "clarabel")
+#: What to apply when an agent's QP has no solution (spec §6 uses ``"midpoint"``).
+POLICIES = ("midpoint", "brake", "raise")
+
+#: Clarabel tolerances used by default: tighter than its defaults, so that the reference
+#: agrees with the exact solver to 1e-6 and better.
+CLARABEL_TOLERANCES = {
+    "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10,
+    "tol_infeas_abs": 1e-10, "tol_infeas_rel": 1e-10, "tol_ktratio": 1e-8,
+}
+
+
+DENSE_LIMIT = 256
+
+
+class StepController:
+    r"""A controller bound to a scenario, ready to be evaluated at any state.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The scenario (graph, bounds, gains).
+    controller : {"clf", "qp1", "qp2"}
+        Which QP.
+    solver : {"exact", "clarabel"}
+        Closed-form solver or the cvxpy + Clarabel reference.
+    on_infeasible : {"midpoint", "brake", "raise"}
+        Policy where a QP has no solution (or, for Clarabel, fails): ``"midpoint"`` applies
+        the midpoint of the empty interval saturated to the input bound (spec §6);
+        ``"brake"`` applies full braking :math:`-q_i g_i\,\mathrm{sgn}(x_{i2})`;
+        ``"raise"`` raises :class:`~safecbf.errors.InfeasibleStepError` (or
+        :class:`~safecbf.errors.SolverFailureError`).
+    clarabel_tolerances : dict, optional
+        Overrides :data:`CLARABEL_TOLERANCES`.
+    """
+
+    def __init__(
+        self, scenario: Scenario, controller: str, solver: str = "exact",
+        on_infeasible: str = "midpoint", clarabel_tolerances: dict | None = None,
+    ):
+        if not isinstance(scenario, Scenario):
+            raise ScenarioError(f"scenario is {type(scenario).__name__}, expected a Scenario",
+                                parameter="scenario")
+        self.scenario = scenario
+        self.controller = check_controller(controller)
+        if solver not in SOLVERS:
+            raise ScenarioError(f"solver = {solver!r}, expected one of {SOLVERS}",
+                                parameter="solver")
+        if on_infeasible not in POLICIES:
+            raise ScenarioError(f"on_infeasible = {on_infeasible!r}, expected one of {POLICIES}",
+                                parameter="on_infeasible")
+        self.solver, self.on_infeasible = solver, on_infeasible
+        sc = scenario
+        # A dense Laplacian multiplies faster than a sparse one for small teams.
+        self._L = sc.laplacian.toarray() if sc.n_agents <= DENSE_LIMIT else sc.laplacian
+        self._a0 = sc.leader_weights
+        rho1, rho2, rho3, rho4 = sc.rho
+        self._const = dict(
+            p=sc.p, v=sc.v, w_max=sc.w_max, alpha=sc.alpha, f_hat=sc.f_hat, gamma=sc.gamma,
+            lam=sc.lam, rho1=rho1, rho2=rho2, rho3=rho3, rho4=rho4,
+        )
+        self._clarabel = None
+        if solver == "clarabel":
+            tol = dict(CLARABEL_TOLERANCES)
+            tol.update(clarabel_tolerances or {})
+            self._clarabel = ClarabelQP(self.controller, sc.slack_weight, tol)
+
+    def local_info(self, x1, x2, x01, x02) -> C.LocalInfo:
+        """Local information of every agent at state ``(x1, x2)``.
+
+        Parameters
+        ----------
+        x1, x2 : ndarray, shape (N,)
+            Follower positions and velocities.
+        x01, x02 : float
+            Leader position and the leader velocity used by the followers.
+
+        Returns
+        -------
+        LocalInfo
+        """
+        sc = self.scenario
+        xi, xi_dot = C.consensus_errors(self._L, self._a0, x1, x2, x01, x02)
+        x_d2, xdot_d2 = C.desired_velocity(xi, xi_dot, sc.k1, sc.k2, sc.eps)
+        return C.LocalInfo(x1=x1, x2=x2, x_d2=x_d2, xdot_d2=xdot_d2, **self._const)
+
+    def solve(self, t: float, x1, x2, x01: float, x02: float) -> QPSolution:
+        """Solve every agent's QP and apply the infeasibility policy.
+
+        Parameters
+        ----------
+        t : float
+            Time (used in error messages).
+        x1, x2 : ndarray, shape (N,)
+            Follower state.
+        x01, x02 : float
+            Leader position and the leader velocity the followers use.
+
+        Returns
+        -------
+        QPSolution
+        """
+        start = time.perf_counter()
+        qp = build_qp(self.controller, self.local_info(x1, x2, x01, x02),
+                      self.scenario.slack_weight)
+        if self._clarabel is None:
+            w, delta, status, lower, upper = solve_exact(qp)
+            qp_time = np.full(w.shape, (time.perf_counter() - start) / w.shape[0])
+        else:
+            w, delta, status, texts, qp_time = self._clarabel.solve(qp)
+            lower, upper, _ = qp.interval()
+        if status.any():
+            w, delta = self._fallback(t, qp, w, delta, status, lower, upper, x2,
+                                      texts if self._clarabel is not None else None)
+        return QPSolution(w=w, delta=delta, status=status, lower=lower, upper=upper, qp=qp,
+                          qp_time=qp_time)
+
+    def _fallback(self, t, qp, w, delta, status, lower, upper, x2, texts):
+        bad = status != OPTIMAL
+        agents = np.flatnonzero(bad).tolist()
+        if self.on_infeasible == "raise":
+            failed = np.flatnonzero(status == SOLVER_FAILURE).tolist()
+            if failed:
+                raise SolverFailureError(
+                    f"t = {t:g} s: Clarabel failed for agent(s) {[i + 1 for i in failed]} "
+                    f"(indices {failed}), status {[texts[i] for i in failed]}",
+                    agents=failed, statuses=[texts[i] for i in failed], time=t,
+                )
+            raise InfeasibleStepError(
+                f"t = {t:g} s: {self.controller} is infeasible for agent(s) "
+                f"{[i + 1 for i in agents]} (indices {agents}): the rows allow "
+                f"w in [{lower[agents[0]]:.6g}, {upper[agents[0]]:.6g}] for the first",
+                agents=agents, time=t,
+            )
+        w_max = self.scenario.w_max
+        if self.on_infeasible == "midpoint":
+            fallback = np.clip(0.5 * (lower + upper), -w_max, w_max)
+        else:  # brake
+            fallback = -w_max * np.sign(x2)
+        w = np.where(bad, fallback, w)
+        delta = np.where(bad, np.maximum(0.0, qp.clf_a * w + qp.clf_b), delta)
+        return w, delta
+
+
+@lru_cache(maxsize=16)
+def _cached_controller(scenario, controller, solver, on_infeasible):
+    return StepController(scenario, controller, solver, on_infeasible)
+
+
+def _state(name: str, value, n: int) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (n,):
+        raise ScenarioError(f"{name} has shape {arr.shape}, expected ({n},)", parameter=name)
+    bad = np.flatnonzero(~np.isfinite(arr))
+    if bad.size:
+        i = int(bad[0])
+        raise ScenarioError(f"{name}[{i}] (agent {i + 1}) is {arr[i]}, expected a finite number",
+                            parameter=name, agent=i)
+    return arr
+
+
+def solve_step(
+    scenario: Scenario, controller: str, t: float, x1, x2, solver: str = "exact",
+    on_infeasible: str = "midpoint",
+) -> QPSolution:
+    r"""Solve every agent's QP at time ``t`` and state ``(x1, x2)``.
+
+    .. math::
+
+        \min_{w_i,\delta_i}\; w_i^2 + c\,\delta_i^2 \quad\text{s.t. the rows of the
+        controller (spec §5)}
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The scenario; its leader gives :math:`x_{01}(t)` and, if known, :math:`x_{02}(t)`.
+    controller : {"clf", "qp1", "qp2"}
+        Which QP.
+    t : float
+        Time in seconds.
+    x1, x2 : array_like, shape (N,)
+        Follower positions and velocities.
+    solver : {"exact", "clarabel"}
+        Closed form or cvxpy + Clarabel.
+    on_infeasible : {"midpoint", "brake", "raise"}
+        Policy where a QP has no solution (see :class:`StepController`).
+
+    Returns
+    -------
+    QPSolution
+        ``w``, ``delta``, ``status`` (and ``feasible``), active rows, interval, times.
+    """
+    ctrl = _cached_controller(scenario, controller, solver, on_infeasible)
+    n = scenario.n_agents
+    x1, x2 = _state("x1", x1, n), _state("x2", x2, n)
+    if not np.isfinite(t):
+        raise ScenarioError(f"t = {t}, expected a finite time", parameter="t")
+    x01, v01 = scenario.leader(float(t))
+    x02 = float(v01) if scenario.leader_velocity_known else 0.0
+    return ctrl.solve(float(t), x1, x2, float(x01), x02)
+
+
+__all__ += ["INFEASIBLE", "OPTIMAL", "SOLVER_FAILURE", "STATUS_NAMES", "CLARABEL_TOLERANCES"]

@@ -1,0 +1,174 @@
+"""The paper's six simulation scenarios (spec §6) and scaled-up variants.
+
+Every number carries its provenance: :data:`PROVENANCE` says, for each parameter, whether it
+is printed in the paper or reconstructed by this project (the page of the paper with the
+simulation setup is missing from our source, see spec §6), and :data:`REASONS` says why.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import ScenarioError
+from .scenario import CosineLeader, Scenario
+
+__all__ = [
+    "FIGURES", "PAPER_CONTROLLER", "PROVENANCE", "REASONS", "paper", "ring", "ring_adjacency",
+]
+
+#: Estimated masses m_hat (paper).
+M_HAT = np.array([4.0, 6.5, 6.0, 5.5, 9.0])
+#: Uncertainty bounds alpha (paper).
+ALPHA = np.array([1.0, 0.39, 0.72, 0.46, 0.49])
+#: Acceleration authority q_i / m_hat_i (reconstructed).
+AUTHORITY = 1.5
+Q = AUTHORITY * M_HAT
+#: True masses such that alpha_i = q_i |1/m_i - 1/m_hat_i| (reconstructed).
+M_TRUE = 1.0 / (1.0 / M_HAT - ALPHA / Q)
+
+FIGURES = ("fig1", "fig2", "fig3", "fig4", "fig5", "fig6")
+#: Which controller each figure of the paper shows.
+PAPER_CONTROLLER = {"fig1": "clf", "fig2": "qp1", "fig3": "qp2", "fig4": "qp2",
+                    "fig5": "qp2", "fig6": "qp2"}
+CAPTIONS = {
+    "fig1": "CLF-only controller: practical tracking, but the position constraint p = 3 "
+            "is violated.",
+    "fig2": "QP1 (exponential CBF): the QP becomes infeasible.",
+    "fig3": "QP2 (braking-distance CBF), p = 3: every constraint holds; agents track only "
+            "where the leader is inside [-3, 3].",
+    "fig4": "QP2 with the leader's velocity and the dynamics known: continuous inputs.",
+    "fig5": "QP2, p = 5: full tracking within the constraints.",
+    "fig6": "QP2, p = [2, 3, 2, 4, 2]: not every agent can follow the leader, yet all stay "
+            "safe.",
+}
+
+PAPER, RECON = "paper", "reconstructed"
+#: Parameter -> provenance, common to the six scenarios (fig-specific entries below).
+PROVENANCE = {
+    "N": PAPER, "m_hat (g = 1/m_hat)": PAPER, "alpha": PAPER, "beta": PAPER, "f_hat": PAPER,
+    "k1": PAPER, "k2": PAPER, "eps": PAPER, "lam": PAPER, "rho": PAPER, "p": PAPER,
+    "slack_weight": PAPER,
+    "q": RECON, "v": RECON, "true_mass": RECON, "adjacency": RECON, "leader_weights": RECON,
+    "leader": RECON, "x1_0": RECON, "x2_0": RECON, "T": RECON, "dt": RECON,
+    "leader_velocity_known": RECON, "infeasibility policy": RECON,
+}
+REASONS = {
+    "q": "input bounds q_i = 1.5 m_hat_i (acceleration authority 1.5): not in the surviving "
+         "text; chosen so that alpha_i + beta_i < q_i g_i for every agent (Theorem 2).",
+    "v": "velocity bound 2.5 for every agent: not in the surviving text.",
+    "true_mass": "m_i = 1/(1/m_hat_i - alpha_i/q_i), so that alpha_i is exactly the bound of "
+                 "the mass-mismatch drift (the paper's Remark 1); heavier than estimated.",
+    "adjacency": "undirected ring 1-2-3-4-5-1 with unit weights: the graph figure is on the "
+                 "missing page.",
+    "leader_weights": "only agent 1 sees the leader (a_10 = 1).",
+    "leader": "x_01(t) = 4 cos(0.2 t), peak speed 0.8 <= k2 = 1.5; leaves [-3, 3] so that "
+              "the position constraint conflicts with tracking.",
+    "x1_0": "[-1.8, -1.4, -1.0, -0.6, -0.2]: inside every position bound.",
+    "x2_0": "all agents start at rest.",
+    "T": "50 s (about 1.6 leader periods).",
+    "dt": "control sampled every 1 ms and held (zero-order hold); plant integrated exactly.",
+    "leader_velocity_known": "Figs. 1-3, 5, 6: the followers use x_02 = 0 in xi_dot "
+                             "(our reading of 'unknown leader's information'); Fig. 4: known.",
+    "infeasibility policy": "when QP1 has no solution the midpoint of the empty interval, "
+                            "saturated to the input bound, is applied.",
+    "slack_weight": "the paper's objective weighs w^2 and delta^2 equally.",
+}
+P_BOUNDS = {"fig5": 5.0, "fig6": np.array([2.0, 3.0, 2.0, 4.0, 2.0])}
+
+
+def ring_adjacency(n: int) -> sp.csr_array:
+    """Unit-weight undirected ring 1-2-...-n-1 (a path for n = 2, a single node for n = 1).
+
+    Parameters
+    ----------
+    n : int
+        Number of agents.
+
+    Returns
+    -------
+    scipy.sparse.csr_array, shape (n, n)
+    """
+    if n < 1:
+        raise ScenarioError(f"n = {n}, expected at least 1 agent", parameter="n")
+    if n == 1:
+        return sp.csr_array((1, 1))
+    i = np.arange(n)
+    j = (i + 1) % n
+    rows, cols = np.concatenate([i, j]), np.concatenate([j, i])
+    adj = sp.coo_array((np.ones(2 * n), (rows, cols)), shape=(n, n)).tocsr()
+    adj.data[:] = 1.0  # n = 2: the two directed copies of the single edge are summed
+    return adj
+
+
+def paper(name: str) -> Scenario:
+    """Return one of the paper's scenarios, ``"fig1"`` ... ``"fig6"`` (spec §6).
+
+    Parameters
+    ----------
+    name : str
+        Figure name.
+
+    Returns
+    -------
+    Scenario
+        With ``name`` and ``provenance`` set. The controller each figure uses is
+        :data:`PAPER_CONTROLLER` ``[name]``.
+    """
+    if name not in FIGURES:
+        raise ScenarioError(f"paper scenario {name!r} does not exist, expected one of {FIGURES}",
+                            parameter="name")
+    known = name == "fig4"
+    provenance = dict(PROVENANCE)
+    return Scenario(
+        adjacency=ring_adjacency(5),
+        leader_weights=np.array([1.0, 0, 0, 0, 0]),
+        p=P_BOUNDS.get(name, 3.0),
+        v=2.5,
+        q=Q,
+        # Fig. 4: "dynamics known": the controller uses the true masses and alpha = 0.
+        g=1.0 / (M_TRUE if known else M_HAT),
+        alpha=0.0 if known else ALPHA,
+        beta=0.0,
+        leader=CosineLeader(4.0, 0.2),
+        x1_0=np.array([-1.8, -1.4, -1.0, -0.6, -0.2]),
+        x2_0=0.0,
+        true_mass=M_TRUE,
+        leader_velocity_known=known,
+        k1=2.0, k2=1.5, eps=0.01, lam=0.1, rho=(1.0, 1.0, 1.0, 1.0), slack_weight=1.0,
+        T=50.0, dt=1e-3,
+        name=name,
+        provenance=provenance,
+    )
+
+
+def ring(n: int, base: str = "fig3", T: float | None = None) -> Scenario:
+    """Return a paper scenario scaled to ``n`` agents on a ring (benchmarks, experiments).
+
+    The five agents' masses, uncertainty bounds and initial positions repeat cyclically;
+    agent 1 alone sees the leader.
+
+    Parameters
+    ----------
+    n : int
+        Number of agents.
+    base : str
+        Paper scenario whose parameters are tiled.
+    T : float, optional
+        Horizon (default: the base scenario's).
+
+    Returns
+    -------
+    Scenario
+    """
+    sc = paper(base)
+    idx = np.arange(n) % 5
+    lw = np.zeros(n)
+    lw[0] = 1.0
+    return sc.replace(
+        adjacency=ring_adjacency(n), leader_weights=lw,
+        p=sc.p[idx], v=sc.v[idx], q=sc.q[idx], g=sc.g[idx], alpha=sc.alpha[idx],
+        beta=sc.beta[idx], f_hat=sc.f_hat[idx], x1_0=sc.x1_0[idx], x2_0=sc.x2_0[idx],
+        true_mass=sc.true_mass[idx], T=sc.T if T is None else T,
+        name=f"{base}-ring{n}",
+    )
