@@ -1,0 +1,109 @@
+"""The simulator, its result object, and the paper's checkable claims C2, C3, C5, C8."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from safecbf import InfeasibleStepError, SimulationResult, SolverFailureError, simulate
+from safecbf.scenarios import PAPER_CONTROLLER, paper
+
+
+@pytest.fixture(scope="module")
+def runs():
+    return {name: simulate(paper(name), PAPER_CONTROLLER[name]) for name in
+            ("fig1", "fig2", "fig3", "fig6")}
+
+
+def test_c2_clf_only_violates_the_position_bound(runs):
+    r = runs["fig1"]
+    assert np.abs(r.x1).max() > 3.0 + 1.0
+    assert r.violations()["position"].max() > 1.0
+    assert r.infeasible_steps()["count"] == 0
+    # ... but it tracks: the error in the second half is far smaller than the leader's swing
+    assert r.tracking_rms() < 1.0
+
+
+def test_c3_qp1_becomes_infeasible(runs):
+    inf = runs["fig2"].infeasible_steps()
+    assert inf["count"] > 0 and inf["solver_failures"] == 0
+    assert 5.0 < inf["first_time"] < 20.0
+
+
+@pytest.mark.parametrize("name", ["fig3", "fig6"])
+def test_c5_c8_qp2_keeps_every_constraint_and_stays_feasible(runs, name):
+    r = runs[name]
+    assert all(v.max() == 0.0 for v in r.violations().values()), r.violations()
+    assert r.infeasible_steps()["count"] == 0
+    assert np.all(r.h_r_plus >= 0) and np.all(r.h_r_minus >= 0) and np.all(r.h_s >= 0)
+
+
+def test_sampled_data_plant_is_integrated_exactly(runs):
+    r = runs["fig3"]
+    sc = paper("fig3")
+    acc = r.w / (sc.g * sc.true_mass)
+    k = 1234
+    assert np.allclose(r.x2[k + 1], r.x2[k] + acc[k] * sc.dt)
+    assert np.allclose(r.x1[k + 1], r.x1[k] + r.x2[k] * sc.dt + 0.5 * acc[k] * sc.dt**2)
+    assert np.allclose(r.u, r.w / sc.g)
+
+
+def test_save_load_roundtrip(tmp_path, runs):
+    r = runs["fig2"]
+    path = r.save(tmp_path / "fig2")
+    back = SimulationResult.load(path)
+    assert np.array_equal(back.x1, r.x1) and np.array_equal(back.status, r.status)
+    assert back.summary()["infeasible"] == r.summary()["infeasible"]
+    meta = json.loads(path.with_suffix(".json").read_text())
+    assert meta["metadata"]["provenance"]["alpha"] == "paper"
+    assert meta["metadata"]["versions"]["cvxpy"]
+    assert np.array_equal(back.active, r.active)
+
+
+def test_raise_policy_keeps_what_was_computed():
+    with pytest.raises(InfeasibleStepError, match=r"qp1 is infeasible for agent\(s\) \[1\]") as e:
+        simulate(paper("fig2"), "qp1", on_infeasible="raise")
+    part = e.value.partial_result
+    assert part is not None and part.w.shape[0] == round(e.value.time / 1e-3)
+    assert part.infeasible_steps()["count"] == 0 and 11.0 < e.value.time < 12.5
+
+
+def test_brake_policy_applies_full_braking():
+    r = simulate(paper("fig2"), "qp1", on_infeasible="brake", steps=13_000)
+    bad = r.status != 0
+    assert bad.any()
+    assert np.allclose(r.w[bad], (-paper("fig2").w_max * np.sign(r.x2[:-1]))[bad])
+
+
+def test_clarabel_simulation_matches_exact_over_a_second():
+    sc = paper("fig3").replace(T=1.0)
+    a = simulate(sc, "qp2", solver="exact")
+    b = simulate(sc, "qp2", solver="clarabel")
+    assert np.abs(a.x1 - b.x1).max() < 1e-6
+    assert b.qp_time.shape == (1000, 5) and np.all(b.qp_time > 0)
+
+
+def test_clarabel_failure_is_raised_with_partial_result():
+    sc = paper("fig3").replace(T=0.01)
+    with pytest.raises(SolverFailureError, match="user_limit") as e:
+        simulate(sc, "qp2", solver="clarabel", on_infeasible="raise",
+                 clarabel_tolerances={"max_iter": 1})
+    assert e.value.partial_result.w.shape[0] == 0
+
+
+def test_steps_argument_is_checked():
+    with pytest.raises(ValueError, match="steps = -1"):
+        simulate(paper("fig3"), "qp2", steps=-1)
+
+
+def test_cli_prints_summary(tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "safecbf", "simulate", "fig2", "--T", "13", "--out",
+         str(tmp_path / "r.npz")], capture_output=True, text=True, check=True).stdout
+    assert "infeasible agent-steps" in out and "first at t = 11.6" in out
+    assert (tmp_path / "r.json").exists()
+    bad = subprocess.run([sys.executable, "-m", "safecbf", "simulate", "fig3", "--dt", "-1"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "dt = -1" in bad.stderr
