@@ -187,7 +187,7 @@ class QPSolution:
         return active_rows(self.qp.a, self.qp.b, self.w, self.status)
 
 
-def build_qp(controller: str, s: C.LocalInfo, slack_weight: float) -> QPData:
+def build_qp(controller: str, s: C.LocalInfo, slack_weight: float, w01=_W01) -> QPData:
     """Evaluate the controller's families on every agent and return the affine QP data.
 
     Parameters
@@ -195,19 +195,22 @@ def build_qp(controller: str, s: C.LocalInfo, slack_weight: float) -> QPData:
     controller : str
         ``"clf"``, ``"qp1"`` or ``"qp2"``.
     s : LocalInfo
-        Local information, arrays of shape (N,).
+        Local information, arrays of shape (N,) (or any common shape, with ``w01``).
     slack_weight : float
         Weight of ``delta**2``.
+    w01 : ndarray
+        The inputs 0 and 1 stacked on a leading axis, shaped to broadcast against ``s``
+        (default shape (2, 1), for arrays of shape (N,)).
 
     Returns
     -------
     QPData
         Rows of every agent.
     """
-    clf = C.clf_condition(_W01, s)  # shape (2, N): values at w = 0 and w = 1
+    clf = C.clf_condition(w01, s)  # shape (2, N): values at w = 0 and w = 1
     values = []
     for _, family in CONTROLLERS[controller]:
-        out = family(_W01, s)
+        out = family(w01, s)
         if isinstance(out, tuple):
             values.extend(out)
         else:
