@@ -12,7 +12,7 @@ from . import constraints as C
 from .qp import build_qp, check_controller
 from .scenario import Scenario
 
-__all__ = ["RECORD_DIR_ENV", "feasible_region", "record_claim", "record_figure"]
+__all__ = ["RECORD_DIR_ENV", "feasible_region", "record_claim", "record_figure", "record_finding"]
 
 #: Environment variable naming the directory where notebooks write their measurements.
 RECORD_DIR_ENV = "SAFECBF_RECORD_DIR"
@@ -134,3 +134,31 @@ def record_figure(name: str, fig, caption: str) -> Path | None:
     fig.savefig(path, dpi=90)
     (d / f"figure-{name}.json").write_text(json.dumps({"name": name, "caption": caption}))
     return path
+
+
+def record_finding(key: str, title: str, text: str, values: dict, notebook: str) -> dict:
+    """Record a finding beyond the paper for the report (written only when the report runs).
+
+    Parameters
+    ----------
+    key : str
+        File stem.
+    title : str
+        One-line title.
+    text : str
+        What was found, with numbers.
+    values : dict
+        The raw numbers.
+    notebook : str
+        Notebook file stem.
+
+    Returns
+    -------
+    dict
+        The record.
+    """
+    rec = {"key": key, "title": title, "text": text, "values": values, "notebook": notebook}
+    d = _record_dir()
+    if d is not None:
+        (d / f"finding-{key}.json").write_text(json.dumps(rec, indent=1, default=float))
+    return rec

@@ -163,8 +163,14 @@ class SimulationResult:
         r"""Tracking errors :math:`x_{i1} - x_{01}`, shape (n + 1, N)."""
         return self.x1 - self.leader[:, None]
 
-    def violations(self) -> dict:
+    def violations(self, rtol: float = 1e-12) -> dict:
         """Largest excess over each bound, per agent (0 where the bound always held).
+
+        Parameters
+        ----------
+        rtol : float
+            Round-off allowance relative to the bound: ``u = w / g`` with ``w = q g``
+            gives ``q`` only to within a few ulps, which is not a violation.
 
         Returns
         -------
@@ -174,7 +180,8 @@ class SimulationResult:
         def excess(x, bound):
             if x.shape[0] == 0:
                 return np.zeros(bound.shape)
-            return np.maximum(np.max(np.abs(x) - bound, axis=0), 0.0)
+            over = np.max(np.abs(x) - bound, axis=0)
+            return np.where(over > rtol * bound, over, 0.0)
 
         return {"position": excess(self.x1, self.p), "velocity": excess(self.x2, self.v),
                 "input": excess(self.u, self.q)}
