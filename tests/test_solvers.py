@@ -5,10 +5,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from safecbf import StepController, constraints as C, solve_step
+from safecbf import StepController, solve_step
+from safecbf import constraints as C
 from safecbf.control import CLARABEL_TOLERANCES
 from safecbf.qp import (
-    INFEASIBLE, OPTIMAL, SOLVER_FAILURE, ClarabelQP, QPData, build_qp, row_names, solve_exact,
+    INFEASIBLE,
+    OPTIMAL,
+    SOLVER_FAILURE,
+    ClarabelQP,
+    QPData,
+    build_qp,
+    row_names,
+    solve_exact,
 )
 
 
@@ -118,7 +126,7 @@ def test_theorem2_qp2_always_feasible_inside_safe_set(q, g, frac, split, p, v, u
     assert solve_exact(qp)[2][0] == OPTIMAL
     brake = -w_max * np.sign(x2)
     margin = qp.a[:, 0] * brake + qp.b[:, 0]
-    assert np.all(margin >= -1e-9 * (1 + np.abs(qp.b[:, 0]))), dict(zip(qp.row_names, margin))
+    assert np.all(margin >= -1e-9 * (1 + np.abs(qp.b[:, 0]))), dict(zip(qp.row_names, margin, strict=False))
 
 
 def test_row_names_follow_the_paper():
