@@ -126,7 +126,8 @@ def test_theorem2_qp2_always_feasible_inside_safe_set(q, g, frac, split, p, v, u
     assert solve_exact(qp)[2][0] == OPTIMAL
     brake = -w_max * np.sign(x2)
     margin = qp.a[:, 0] * brake + qp.b[:, 0]
-    assert np.all(margin >= -1e-9 * (1 + np.abs(qp.b[:, 0]))), dict(zip(qp.row_names, margin, strict=False))
+    assert np.all(margin >= -1e-9 * (1 + np.abs(qp.b[:, 0]))), \
+        dict(zip(qp.row_names, margin, strict=True))
 
 
 def test_row_names_follow_the_paper():
