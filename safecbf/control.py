@@ -22,7 +22,10 @@ from .qp import (
 )
 from .scenario import Scenario
 
-__all__ = ["SOLVERS", "POLICIES", "StepController", "solve_step"]
+__all__ = [
+    "CLARABEL_TOLERANCES", "INFEASIBLE", "OPTIMAL", "POLICIES", "SOLVERS", "SOLVER_FAILURE",
+    "STATUS_NAMES", "StepController", "solve_step",
+]
 
 SOLVERS = ("exact", "clarabel")
 #: What to apply when an agent's QP has no solution (spec §6 uses ``"midpoint"``).
@@ -225,5 +228,3 @@ def solve_step(
     x02 = float(v01) if scenario.leader_velocity_known else 0.0
     return ctrl.solve(float(t), x1, x2, float(x01), x02)
 
-
-__all__ += ["INFEASIBLE", "OPTIMAL", "SOLVER_FAILURE", "STATUS_NAMES", "CLARABEL_TOLERANCES"]

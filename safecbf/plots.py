@@ -36,14 +36,13 @@ def figure_panels(result: SimulationResult, title: str = "", every: int = 10):
               (axes[1], result.x2[::every], t, result.v, r"velocity $x_{i2}$"),
               (axes[2], result.u[::every], tu, result.q, r"input $u_i$")]
     for ax, data, tt, bound, label in panels:
+        per_agent = np.unique(bound).size > 1  # one dashed pair per agent, or one in black
         for i in range(result.n_agents):
             c = COLORS[i % 10]
             ax.plot(tt, data[:, i], color=c, lw=1, label=f"agent {i + 1}")
-            if np.unique(bound).size > 1 or i == 0:
-                ax.axhline(bound[i], color=c if np.unique(bound).size > 1 else "k", ls="--",
-                           lw=0.8)
-                ax.axhline(-bound[i], color=c if np.unique(bound).size > 1 else "k", ls="--",
-                           lw=0.8)
+            if per_agent or i == 0:
+                for sign in (1, -1):
+                    ax.axhline(sign * bound[i], color=c if per_agent else "k", ls="--", lw=0.8)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0].plot(t, result.leader[::every], "k", lw=1.5, label="leader")
