@@ -2,7 +2,8 @@
 
 Times the two solvers side by side in one run, on the paper's QP2 scenario scaled to
 N = 5, 100, 1000 and 10 000 agents (a ring; see :func:`safecbf.scenarios.ring`), and the
-full 5-agent, 50 000-step paper scenario with the exact solver. Prints a table; nothing is
+full 5-agent, 50 000-step paper scenario with the exact solver. The per-step columns time one
+control step (every agent's QP); the paper run times whole simulations. Prints a table; nothing is
 asserted here (speed goals are read off this output, not enforced by flaky tests).
 """
 
@@ -66,16 +67,23 @@ def run(sizes=SIZES, controller: str = "qp2", clarabel_budget_s: float = 30.0) -
 def paper_run() -> dict:
     """Wall time of the full 5-agent, 50 000-step fig3 scenario with the exact solver.
 
+    Run twice: the first run in this process includes compiling the step kernel (about a
+    second), the second is the steady state.
+
     Returns
     -------
     dict
-        ``steps``, ``wall_s``, ``per_step_us``.
+        ``steps``, ``first_s`` (with compilation), ``wall_s`` (second run), ``per_step_us``.
     """
     sc = paper("fig3")
-    start = time.perf_counter()
-    res = simulate(sc, "qp2", progress=False)
-    wall = time.perf_counter() - start
-    return {"steps": res.w.shape[0], "wall_s": wall, "per_step_us": wall / res.w.shape[0] * 1e6}
+    walls = []
+    for _ in range(2):
+        start = time.perf_counter()
+        res = simulate(sc, "qp2", progress=False)
+        walls.append(time.perf_counter() - start)
+    steps = res.w.shape[0]
+    return {"steps": steps, "first_s": walls[0], "wall_s": walls[1],
+            "per_step_us": walls[1] / steps * 1e6}
 
 
 def _fmt(x, scale, unit):
@@ -100,11 +108,13 @@ def main(argv=None) -> int:
     parser.add_argument("--controller", default="qp2", choices=("clf", "qp1", "qp2"))
     args = parser.parse_args(argv)
     v = versions()
-    print(f"safecbf benchmark  python {v['python']}  numpy {v['numpy']}  cvxpy {v['cvxpy']}  "
-          f"clarabel {v['clarabel']}  {platform.machine()}  {os.cpu_count()} cores")
+    print(f"safecbf benchmark  python {v['python']}  numpy {v['numpy']}  numba {v['numba']}  "
+          f"cvxpy {v['cvxpy']}  clarabel {v['clarabel']}  {platform.machine()}  "
+          f"{os.cpu_count()} cores")
     pr = paper_run()
     print(f"\npaper scenario fig3 (QP2, N = 5, {pr['steps']} steps), exact solver: "
-          f"{pr['wall_s']:.2f} s  ({pr['per_step_us']:.1f} us per step)\n")
+          f"{pr['wall_s']:.2f} s  ({pr['per_step_us']:.1f} us per simulated step, recording "
+          f"included); first run with compilation {pr['first_s']:.2f} s\n")
     print(f"controller {args.controller}; median over the steps of each run")
     head = (f"{'N':>6} | {'exact / step':>14} | {'exact / QP':>13} | {'clarabel / step':>16} | "
             f"{'clarabel / QP':>14} | {'ratio':>8}")

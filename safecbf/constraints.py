@@ -21,16 +21,26 @@ Each family is affine in ``w``. The same function therefore serves every solver:
   expression of the condition (used for teaching and inspection);
 * with ``w = [[0], [1]]`` (shape (2, 1)) and ``s`` holding arrays of shape (N,) it returns
   the values at ``w = 0`` and ``w = 1`` for all agents at once, i.e. the affine coefficients
-  ``b = value(0)`` and ``a = value(1) - value(0)`` that :mod:`safecbf.qp` hands to both the
-  exact solver and the cvxpy/Clarabel reference.
+  ``b = value(0)`` and ``a = value(1) - value(0)`` that :func:`safecbf.qp.build_qp` hands to
+  both solvers;
+* with ``w = 0.0`` or ``1.0`` and ``s`` one agent's floats, inside the compiled step of
+  :mod:`safecbf.kernels`, it gives the same two values for one agent. The families are marked
+  :func:`jittable` for that: Numba compiles the very same source when a compiled function
+  calls it, while calls from Python (numpy arrays, cvxpy expressions) run it unchanged.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
+from numba.extending import register_jitable
+
+#: Marks a function that compiled code may call. It returns the function itself, so Python
+#: callers (numpy arrays, cvxpy expressions) are unaffected; Numba compiles the same source
+#: for scalars when :mod:`safecbf.kernels` calls it.
+jittable = register_jitable
 
 __all__ = [
     "LocalInfo",
@@ -44,6 +54,7 @@ __all__ = [
     "h_r_minus",
     "h_r_plus",
     "input_bound",
+    "jittable",
     "position_barrier",
     "theorem1_bound",
     "velocity_barrier",
@@ -54,6 +65,7 @@ KAPPA = 0.2785  # the constant of Theorem 1 (|x| - x tanh(x/eps) <= kappa*eps)
 
 
 # --------------------------------------------------------------------------- barrier values
+@jittable
 def velocity_barrier(x2, v):
     r"""Velocity barrier :math:`h_{si} = v_i^2 - x_{i2}^2` (§4).
 
@@ -70,6 +82,7 @@ def velocity_barrier(x2, v):
     return v**2 - x2**2
 
 
+@jittable
 def position_barrier(x1, p):
     r"""Position barrier :math:`h_{ri} = p_i^2 - x_{i1}^2` of the exponential CBF (10).
 
@@ -86,6 +99,7 @@ def position_barrier(x1, p):
     return p**2 - x1**2
 
 
+@jittable
 def h_r_plus(x1, x2, p, gamma):
     r"""Braking-distance barrier towards :math:`+p` (§4).
 
@@ -112,6 +126,7 @@ def h_r_plus(x1, x2, p, gamma):
     return p - x1 - towards * towards / (2 * gamma)
 
 
+@jittable
 def h_r_minus(x1, x2, p, gamma):
     r"""Braking-distance barrier towards :math:`-p` (§4).
 
@@ -135,6 +150,7 @@ def h_r_minus(x1, x2, p, gamma):
     return p + x1 - towards * towards / (2 * gamma)
 
 
+@jittable
 def braking_barriers(x1, x2, p, gamma):
     """Both braking-distance barriers, :func:`h_r_plus` and :func:`h_r_minus`.
 
@@ -181,6 +197,7 @@ def consensus_errors(laplacian, leader_weights, x1, x2, x01, x02):
     return xi, xi_dot
 
 
+@jittable
 def desired_velocity(xi, xi_dot, k1, k2, eps):
     r"""Desired velocity (3) and its time derivative.
 
@@ -208,12 +225,12 @@ def desired_velocity(xi, xi_dot, k1, k2, eps):
     return x_d2, xdot_d2
 
 
-@dataclass(slots=True)
-class LocalInfo:
+class LocalInfo(NamedTuple):
     """What agent i knows when it solves its QP: its state, its consensus terms, its bounds.
 
     All array attributes have shape (N,) (one entry per agent) or are scalars; the families
-    below broadcast over them.
+    below broadcast over them. Inside compiled code every attribute is one agent's float
+    (a named tuple, so that Numba can build and read it).
 
     Attributes
     ----------
@@ -259,7 +276,7 @@ class LocalInfo:
             Scalar fields, convenient for building one agent's cvxpy expressions.
         """
         vals = {}
-        for name in self.__slots__:
+        for name in self._fields:
             val = getattr(self, name)
             vals[name] = float(np.broadcast_to(val, np.shape(self.x1))[i]) if np.ndim(val) else \
                 float(val)
@@ -267,6 +284,7 @@ class LocalInfo:
 
 
 # --------------------------------------------------------------------------- constraint families
+@jittable
 def clf_condition(w, s: LocalInfo):
     r"""Robust CLF consensus condition (7); the QPs require ``value <= delta``, (13)/(17).
 
@@ -291,6 +309,7 @@ def clf_condition(w, s: LocalInfo):
     return 2 * e * w + 2 * s.alpha * np.abs(e) + 2 * e * (s.f_hat - s.xdot_d2) + s.lam * e**2
 
 
+@jittable
 def velocity_cbf(w, s: LocalInfo):
     r"""Robust velocity CBF condition (8): ``value >= 0``.
 
@@ -316,6 +335,7 @@ def velocity_cbf(w, s: LocalInfo):
     )
 
 
+@jittable
 def input_bound(w, s: LocalInfo):
     r"""Input bound (9), :math:`|w_i| \le q_i \underline g_i`, as two rows ``>= 0``.
 
@@ -334,6 +354,7 @@ def input_bound(w, s: LocalInfo):
     return s.w_max - w, s.w_max + w
 
 
+@jittable
 def exponential_position_cbf(w, s: LocalInfo):
     r"""Robust exponential (high-order) position CBF condition (10): ``value >= 0``.
 
@@ -360,6 +381,7 @@ def exponential_position_cbf(w, s: LocalInfo):
     )
 
 
+@jittable
 def braking_cbf_plus(w, s: LocalInfo):
     r"""Robust braking-distance CBF condition for :math:`h^+` (11): ``value >= 0``.
 
@@ -393,6 +415,7 @@ def braking_cbf_plus(w, s: LocalInfo):
     )
 
 
+@jittable
 def braking_cbf_minus(w, s: LocalInfo):
     r"""Robust braking-distance CBF condition for :math:`h^-` (12): ``value >= 0``.
 

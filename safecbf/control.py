@@ -8,6 +8,7 @@ from functools import lru_cache
 import numpy as np
 
 from . import constraints as C
+from . import kernels
 from .errors import InfeasibleStepError, ScenarioError, SolverFailureError
 from .qp import (
     INFEASIBLE,
@@ -15,10 +16,11 @@ from .qp import (
     SOLVER_FAILURE,
     STATUS_NAMES,
     ClarabelQP,
+    QPData,
     QPSolution,
     build_qp,
     check_controller,
-    solve_exact,
+    row_names,
 )
 from .scenario import Scenario
 
@@ -88,6 +90,13 @@ class StepController:
             p=sc.p, v=sc.v, w_max=sc.w_max, alpha=sc.alpha, f_hat=sc.f_hat, gamma=sc.gamma,
             lam=sc.lam, rho1=rho1, rho2=rho2, rho3=rho3, rho4=rho4,
         )
+        self._per_agent = np.ascontiguousarray(
+            np.broadcast_arrays(*(np.asarray(self._const[k], dtype=float)
+                                  for k in kernels.PER_AGENT), np.empty(sc.n_agents))[:-1])
+        self._scalars = np.array([sc.k1, sc.k2, sc.eps, sc.lam, rho1, rho2, rho3, rho4,
+                                  sc.slack_weight], dtype=float)
+        self._row_names = row_names(self.controller)
+        self._kernel = kernels.step_kernel(self.controller) if solver == "exact" else None
         self._clarabel = None
         if solver == "clarabel":
             tol = dict(CLARABEL_TOLERANCES)
@@ -130,12 +139,17 @@ class StepController:
         QPSolution
         """
         start = time.perf_counter()
-        qp = build_qp(self.controller, self.local_info(x1, x2, x01, x02),
-                      self.scenario.slack_weight)
         if self._clarabel is None:
-            w, delta, status, lower, upper = solve_exact(qp)
+            x1, x2 = np.ascontiguousarray(x1, dtype=float), np.ascontiguousarray(x2, dtype=float)
+            xi, xi_dot = C.consensus_errors(self._L, self._a0, x1, x2, x01, x02)
+            clf_a, clf_b, a, b, w, delta, status, lower, upper = self._kernel(
+                xi, xi_dot, x1, x2, self._per_agent, self._scalars)
+            qp = QPData(clf_a=clf_a, clf_b=clf_b, a=a, b=b,
+                        slack_weight=self.scenario.slack_weight, row_names=self._row_names)
             qp_time = np.full(w.shape, (time.perf_counter() - start) / w.shape[0])
         else:
+            qp = build_qp(self.controller, self.local_info(x1, x2, x01, x02),
+                          self.scenario.slack_weight)
             w, delta, status, texts, qp_time = self._clarabel.solve(qp)
             lower, upper, _ = qp.interval()
         if status.any():

@@ -9,18 +9,23 @@ Each agent solves
     a_{ki} w_i + b_{ki} \ge 0 \;\; (k = 1..R)
 
 where the CLF row comes from :func:`~safecbf.constraints.clf_condition` and the CBF and input
-rows from the families of the chosen controller (:data:`CONTROLLERS`). :func:`build_qp`
-evaluates those families once, for all agents, and returns a :class:`QPData`; both
-:func:`solve_exact` (closed form, vectorised) and :class:`ClarabelQP` (cvxpy + Clarabel, the
-readable reference) read the same :class:`QPData`.
+rows from the controller's row function (:func:`qp2_rows` and so on, listed in
+:data:`CONTROLLERS`), which calls the families of :mod:`safecbf.constraints`. :func:`build_qp`
+evaluates them once, for all agents, and returns a :class:`QPData`; both :func:`solve_exact`
+(the closed form :func:`solve_agent_qp`, compiled and applied to every agent) and
+:class:`ClarabelQP` (cvxpy + Clarabel, the readable reference) read the same :class:`QPData`.
+The simulator's fast path, :mod:`safecbf.kernels`, compiles the same row functions and
+closed form into one call per step.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 
 from . import constraints as C
 from .errors import ScenarioError
@@ -31,25 +36,99 @@ __all__ = [
     "ClarabelQP",
     "QPData",
     "QPSolution",
+    "Controller",
     "build_qp",
+    "clf_rows",
+    "qp1_rows",
+    "qp2_rows",
+    "solve_agent_qp",
     "solve_exact",
 ]
 
-#: Rows of each controller, in the paper's numbering: (row name, family). A family that
-#: returns two values (the input bound) contributes two rows.
+
+@C.jittable
+def clf_rows(w, s: C.LocalInfo):
+    """Rows of the CLF-only controller: the input bound (16).
+
+    Parameters
+    ----------
+    w : ndarray, float or cvxpy.Expression
+        Transformed input (see :mod:`safecbf.constraints`).
+    s : LocalInfo
+        Local information.
+
+    Returns
+    -------
+    tuple
+        ``(upper, lower)`` input rows, each ``>= 0``.
+    """
+    upper, lower = C.input_bound(w, s)
+    return (upper, lower)
+
+
+@C.jittable
+def qp1_rows(w, s: C.LocalInfo):
+    """Rows of QP1: exponential position CBF (14), velocity CBF (15), input bound (16).
+
+    Parameters
+    ----------
+    w : ndarray, float or cvxpy.Expression
+        Transformed input.
+    s : LocalInfo
+        Local information.
+
+    Returns
+    -------
+    tuple
+        Four rows, each ``>= 0``.
+    """
+    upper, lower = C.input_bound(w, s)
+    return (C.exponential_position_cbf(w, s), C.velocity_cbf(w, s), upper, lower)
+
+
+@C.jittable
+def qp2_rows(w, s: C.LocalInfo):
+    """Rows of QP2: braking CBFs (18)/(19), velocity CBF (20), input bound (21).
+
+    Parameters
+    ----------
+    w : ndarray, float or cvxpy.Expression
+        Transformed input.
+    s : LocalInfo
+        Local information.
+
+    Returns
+    -------
+    tuple
+        Five rows, each ``>= 0``.
+    """
+    upper, lower = C.input_bound(w, s)
+    return (C.braking_cbf_plus(w, s), C.braking_cbf_minus(w, s), C.velocity_cbf(w, s),
+            upper, lower)
+
+
+class Controller(NamedTuple):
+    """A controller's CBF and input rows (the CLF row (7) is common to all).
+
+    Attributes
+    ----------
+    rows : callable
+        ``rows(w, s) -> tuple`` of the rows' left-hand sides, each ``>= 0``.
+    row_names : tuple of str
+        One name per row, in the paper's numbering.
+    """
+
+    rows: object
+    row_names: tuple
+
+
+#: The three controllers of the paper.
 CONTROLLERS = {
-    "clf": (("input (16)", C.input_bound),),
-    "qp1": (
-        ("exponential position CBF (14)", C.exponential_position_cbf),
-        ("velocity CBF (15)", C.velocity_cbf),
-        ("input (16)", C.input_bound),
-    ),
-    "qp2": (
-        ("braking CBF h+ (18)", C.braking_cbf_plus),
-        ("braking CBF h- (19)", C.braking_cbf_minus),
-        ("velocity CBF (20)", C.velocity_cbf),
-        ("input (21)", C.input_bound),
-    ),
+    "clf": Controller(clf_rows, ("input (16) upper", "input (16) lower")),
+    "qp1": Controller(qp1_rows, ("exponential position CBF (14)", "velocity CBF (15)",
+                                 "input (16) upper", "input (16) lower")),
+    "qp2": Controller(qp2_rows, ("braking CBF h+ (18)", "braking CBF h- (19)",
+                                 "velocity CBF (20)", "input (21) upper", "input (21) lower")),
 }
 
 #: ``QPSolution.status`` codes.
@@ -93,13 +172,7 @@ def row_names(controller: str) -> tuple[str, ...]:
     tuple of str
         One name per row (the input bound gives ``"... upper"`` and ``"... lower"``).
     """
-    names = []
-    for name, family in CONTROLLERS[check_controller(controller)]:
-        if family is C.input_bound:
-            names += [f"{name} upper", f"{name} lower"]
-        else:
-            names.append(name)
-    return tuple(names)
+    return CONTROLLERS[check_controller(controller)].row_names
 
 
 @dataclass(slots=True)
@@ -135,13 +208,8 @@ class QPData:
         rows_without_w_hold : ndarray of bool, shape (N,)
             False where a row with ``a == 0`` has ``b < 0`` (no ``w`` can help).
         """
-        a, b = self.a, self.b
-        has_w = a != 0.0
-        root = -b / np.where(has_w, a, 1.0)
-        lower = np.where(a > 0.0, root, -np.inf).max(axis=0)
-        upper = np.where(a < 0.0, root, np.inf).min(axis=0)
-        rows_without_w_hold = (has_w | (b >= 0.0)).all(axis=0)
-        return lower, upper, rows_without_w_hold
+        _, _, _, lower, upper, rows_hold = _solve_arrays(self)
+        return lower, upper, rows_hold
 
 
 @dataclass(frozen=True, slots=True)
@@ -160,7 +228,7 @@ class QPSolution:
     qp : QPData
         The rows the solution answers.
     qp_time : ndarray, shape (N,)
-        Wall time per agent-QP in seconds (the exact solver's vectorised time divided by N).
+        Wall time per agent-QP in seconds (for the exact solver: the step's time divided by N).
     """
 
     w: np.ndarray
@@ -207,52 +275,109 @@ def build_qp(controller: str, s: C.LocalInfo, slack_weight: float, w01=_W01) -> 
     QPData
         Rows of every agent.
     """
+    ctrl = CONTROLLERS[check_controller(controller)]
     clf = C.clf_condition(w01, s)  # shape (2, N): values at w = 0 and w = 1
-    values = []
-    for _, family in CONTROLLERS[controller]:
-        out = family(w01, s)
-        if isinstance(out, tuple):
-            values.extend(out)
-        else:
-            values.append(out)
-    v = np.array(values)  # (R, 2, N)
+    v = np.array(np.broadcast_arrays(*ctrl.rows(w01, s)))  # (R, 2, N)
     b = v[:, 0]
     return QPData(
         clf_a=clf[1] - clf[0], clf_b=clf[0], a=v[:, 1] - b, b=b,
-        slack_weight=slack_weight, row_names=row_names(controller),
+        slack_weight=slack_weight, row_names=ctrl.row_names,
     )
 
 
-def unconstrained_minimiser(clf_a, clf_b, slack_weight):
-    r"""Minimiser of :math:`w^2 + c\max(0, a w + b)^2` over all ``w``.
+@C.jittable
+def solve_agent_qp(clf_a, clf_b, a, b, slack_weight):
+    r"""Solve one agent's QP in closed form (spec §5).
 
-    It is 0 when :math:`b \le 0`, else :math:`-c\,a\,b/(1 + c\,a^2)` (spec §5).
+    .. math::
+
+        \min_{w,\delta}\; w^2 + c\,\delta^2 \quad\text{s.t.}\quad
+        a^{\rm clf} w + b^{\rm clf} \le \delta, \qquad a_k w + b_k \ge 0 \;\;(k = 1..R)
+
+    Each row with :math:`a_k > 0` is a lower bound :math:`w \ge -b_k/a_k`, each row with
+    :math:`a_k < 0` an upper bound, and a row with :math:`a_k = 0` either always holds
+    (:math:`b_k \ge 0`) or never. Eliminating :math:`\delta = \max(0, a^{\rm clf}w +
+    b^{\rm clf})` leaves :math:`w^2 + c\max(0, a^{\rm clf}w + b^{\rm clf})^2`, convex in the
+    scalar ``w``, whose unconstrained minimiser is 0 when :math:`b^{\rm clf} \le 0` and
+    :math:`-c\,a^{\rm clf} b^{\rm clf}/(1 + c\,(a^{\rm clf})^2)` otherwise; the optimum is
+    that minimiser clipped into :math:`[l, u]`.
 
     Parameters
     ----------
-    clf_a, clf_b : ndarray, shape (N,)
-        CLF row coefficients.
+    clf_a, clf_b : float
+        CLF row.
+    a, b : sequence of float, length R
+        CBF and input rows.
     slack_weight : float
         ``c``.
 
     Returns
     -------
-    ndarray, shape (N,)
+    w, delta : float
+        Optimal input and slack (``w`` clipped into the interval even where it is empty).
+    feasible : bool
+        Whether some ``w`` satisfies every row (False if any coefficient is NaN).
+    lower, upper : float
+        The interval :math:`[l, u]` of ``w``.
+    rows_without_w_hold : bool
+        False where a row with :math:`a_k = 0` has :math:`b_k < 0`.
     """
+    lower, upper, rows_hold = -np.inf, np.inf, True
+    finite = clf_a == clf_a and clf_b == clf_b  # False for a NaN coefficient
+    for k in range(len(a)):
+        ak, bk = a[k], b[k]
+        if not (ak == ak and bk == bk):  # a NaN coefficient
+            finite = False
+        elif ak > 0.0:
+            lower = max(lower, -bk / ak)
+        elif ak < 0.0:
+            upper = min(upper, -bk / ak)
+        elif bk < 0.0:
+            rows_hold = False
     c = slack_weight
-    return np.where(clf_b > 0.0, -c * clf_a * clf_b / (1.0 + c * clf_a * clf_a), 0.0)
+    w0 = -c * clf_a * clf_b / (1.0 + c * clf_a * clf_a) if clf_b > 0.0 else 0.0
+    w = min(max(w0, lower), upper)
+    delta = max(0.0, clf_a * w + clf_b)
+    feasible = rows_hold and finite and lower <= upper
+    return w, delta, feasible, lower, upper, rows_hold
+
+
+@njit(cache=True)
+def _solve_columns(clf_a, clf_b, a, b, slack_weight):
+    m = clf_a.shape[0]
+    w, delta = np.empty(m), np.empty(m)
+    lower, upper = np.empty(m), np.empty(m)
+    status = np.empty(m, dtype=np.int8)
+    rows_hold = np.empty(m, dtype=np.bool_)
+    for i in range(m):
+        w[i], delta[i], ok, lower[i], upper[i], rows_hold[i] = solve_agent_qp(
+            clf_a[i], clf_b[i], a[:, i], b[:, i], slack_weight)
+        status[i] = OPTIMAL if ok else INFEASIBLE
+    return w, delta, status, lower, upper, rows_hold
+
+
+def _solve_arrays(qp: QPData):
+    """Apply :func:`solve_agent_qp` to every column of ``qp`` (any shape of agents)."""
+    shape = np.shape(qp.clf_a)
+    n_rows = qp.a.shape[0]
+    flat = (np.ascontiguousarray(qp.clf_a, dtype=float).reshape(-1),
+            np.ascontiguousarray(qp.clf_b, dtype=float).reshape(-1),
+            np.ascontiguousarray(qp.a, dtype=float).reshape(n_rows, -1),
+            np.ascontiguousarray(qp.b, dtype=float).reshape(n_rows, -1))
+    out = _solve_columns(*flat, float(qp.slack_weight))
+    return tuple(x.reshape(shape) for x in out)
 
 
 def solve_exact(qp: QPData):
-    r"""Solve every agent's QP in closed form (spec §5).
+    r"""Solve every agent's QP in closed form (spec §5), compiled, no Python loop over agents.
 
     .. math::
 
         w_i^* = \operatorname{clip}(w_i^0, l_i, u_i), \qquad
         \delta_i^* = \max(0, a^{\rm clf}_i w_i^* + b^{\rm clf}_i)
 
-    The objective :math:`w^2 + c\max(0, a w + b)^2` is convex in the scalar ``w``, so its
-    minimiser over the interval :math:`[l_i, u_i]` is the clipped unconstrained minimiser.
+    with :math:`w_i^0` the unconstrained minimiser and :math:`[l_i, u_i]` the interval the
+    rows allow; see :func:`solve_agent_qp`, which this applies to every agent.
 
     Parameters
     ----------
@@ -268,13 +393,7 @@ def solve_exact(qp: QPData):
     lower, upper : ndarray, shape (N,)
         The interval.
     """
-    lower, upper, rows_ok = qp.interval()
-    feasible = (lower <= upper) & rows_ok
-    w = np.minimum(np.maximum(unconstrained_minimiser(qp.clf_a, qp.clf_b, qp.slack_weight),
-                              lower), upper)
-    delta = np.maximum(0.0, qp.clf_a * w + qp.clf_b)
-    status = (~feasible).astype(np.int8)  # OPTIMAL = 0, INFEASIBLE = 1
-    return w, delta, status, lower, upper
+    return _solve_arrays(qp)[:5]
 
 
 def active_rows(a, b, w, status, tol: float = 1e-9) -> np.ndarray:

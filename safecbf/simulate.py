@@ -39,7 +39,7 @@ def versions() -> dict:
     import importlib.metadata as md
 
     out = {"python": sys.version.split()[0], "platform": platform.platform()}
-    for pkg in ("safecbf", "numpy", "scipy", "cvxpy", "clarabel", "matplotlib"):
+    for pkg in ("safecbf", "numpy", "numba", "scipy", "cvxpy", "clarabel", "matplotlib"):
         try:
             out[pkg] = md.version(pkg)
         except md.PackageNotFoundError:

@@ -7,6 +7,7 @@ from hypothesis import strategies as st
 
 from safecbf import StepController, solve_step
 from safecbf import constraints as C
+from safecbf.analysis import feasible_region
 from safecbf.control import CLARABEL_TOLERANCES
 from safecbf.qp import (
     INFEASIBLE,
@@ -16,6 +17,7 @@ from safecbf.qp import (
     QPData,
     build_qp,
     row_names,
+    solve_agent_qp,
     solve_exact,
 )
 
@@ -166,3 +168,89 @@ def test_cvxpy_expression_from_the_same_family(fig3):
         expr = C.velocity_cbf(w, info.agent(i))
         w.value = 0.37
         assert expr.value == pytest.approx(qp.a[2, i] * 0.37 + qp.b[2, i])
+
+
+@pytest.fixture(scope="module")
+def mixed_team(fig3):
+    """fig3 with every per-agent parameter different, so that a mixed-up agent or parameter
+    in the compiled step's inputs cannot go unnoticed."""
+    return fig3.replace(
+        p=[3.0, 3.5, 4.0, 2.8, 5.0], v=[2.5, 2.0, 3.0, 1.8, 2.2],
+        alpha=[1.0, 0.3, 0.6, 0.2, 0.45], beta=[0.1, 0.2, 0.05, 0.3, 0.02],
+        f_hat=[0.05, -0.2, 0.0, 0.3, -0.01], rho=(0.7, 1.3, 2.1, 0.9), lam=1.7,
+        slack_weight=3.0,
+    )
+
+
+@pytest.mark.parametrize("controller", ["clf", "qp1", "qp2"])
+def test_compiled_step_matches_build_qp_and_solve_exact(mixed_team, controller):
+    """StepController's compiled step gives the rows and solution of the readable path."""
+    sc = mixed_team
+    ctrl = StepController(sc, controller)
+    rng = np.random.default_rng(11)
+    n_infeasible = 0
+    for _ in range(300):
+        x1 = rng.uniform(-1.1, 1.1, 5) * sc.p
+        x2 = rng.uniform(-1.1, 1.1, 5) * sc.v
+        x01, x02 = rng.uniform(-4, 4), rng.uniform(-0.8, 0.8)
+        sol = ctrl.solve(0.0, x1, x2, x01, x02)
+        qp = build_qp(controller, ctrl.local_info(x1, x2, x01, x02), sc.slack_weight)
+        w, delta, status, lower, upper = solve_exact(qp)
+        for got, want in [(sol.qp.clf_a, qp.clf_a), (sol.qp.clf_b, qp.clf_b),
+                          (sol.qp.a, qp.a), (sol.qp.b, qp.b), (sol.lower, lower),
+                          (sol.upper, upper)]:
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(sol.status, status)
+        ok = status == OPTIMAL
+        np.testing.assert_allclose(sol.w[ok], w[ok], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(sol.delta[ok], delta[ok], rtol=1e-12, atol=1e-12)
+        n_infeasible += (~ok).sum()
+    assert sol.qp.row_names == row_names(controller)
+    if controller == "qp1":
+        assert n_infeasible > 20
+
+
+def test_solve_agent_qp_reads_the_rows():
+    # w >= 1 (row 0), w <= 3 (row 1), a w-free row that holds; CLF pulls towards w = 2.
+    w, delta, feasible, lower, upper, rows_hold = solve_agent_qp(
+        -1.0, 2.0, np.array([1.0, -1.0, 0.0]), np.array([-1.0, 3.0, 0.5]), 1e6)
+    assert feasible and rows_hold and (lower, upper) == (1.0, 3.0)
+    assert w == pytest.approx(2.0, abs=1e-5) and delta == pytest.approx(0.0, abs=1e-5)
+    # a w-free row that fails makes the QP infeasible whatever the interval
+    *_, feasible, _, _, rows_hold = solve_agent_qp(0.0, 0.0, [1.0, 0.0], [0.0, -1e-3], 1.0)
+    assert not feasible and not rows_hold
+    # an empty interval: the answer is clipped but reported infeasible
+    w, _, feasible, lower, upper, _ = solve_agent_qp(0.0, 0.0, [1.0, -1.0], [-2.0, 1.0], 1.0)
+    assert not feasible and (lower, upper) == (2.0, 1.0)
+
+
+@pytest.mark.parametrize("where", ["clf_b", "a", "b"])
+def test_a_nan_coefficient_is_infeasible_not_a_solution(where):
+    qp = QPData(clf_a=np.array([1.0, 1.0]), clf_b=np.array([0.5, 0.5]),
+                a=np.array([[1.0, 1.0], [-1.0, -1.0]]), b=np.array([[1.0, 1.0], [1.0, 1.0]]),
+                slack_weight=1.0, row_names=("r1", "r2"))
+    getattr(qp, where)[..., 1] = np.nan
+    status = solve_exact(qp)[2]
+    assert status.tolist() == [OPTIMAL, INFEASIBLE]
+
+
+def test_solve_exact_keeps_the_shape_of_a_grid(fig3):
+    """build_qp/solve_exact work on any grid of states (the feasibility maps use 2-D grids)."""
+    x1, x2 = np.meshgrid(np.linspace(-3.2, 3.2, 7), np.linspace(-2.6, 2.6, 4))
+    region = feasible_region(fig3, "qp2", 0, x1, x2)
+    assert region.shape == (4, 7) and region.dtype == bool
+    inside = (C.h_r_plus(x1, x2, 3.0, fig3.gamma[0]) > 0) & \
+        (C.h_r_minus(x1, x2, 3.0, fig3.gamma[0]) > 0) & (np.abs(x2) < 2.5)
+    assert region[inside].all()  # Theorem 2 on the grid
+
+
+def test_step_kernel_is_compiled_before_the_first_step(fig3):
+    """Compilation happens when the controller is built, so no timed step includes it."""
+    from safecbf import kernels
+
+    ctrl = StepController(fig3, "qp1")
+    assert kernels.step_kernel("qp1") is ctrl._kernel
+    assert len(ctrl._kernel.signatures) == 1
+    ctrl.solve(0.0, fig3.x1_0, fig3.x2_0, 0.0, 0.0)
+    ctrl.solve(0.0, fig3.x1_0[::-1].copy(), np.zeros(5, dtype=int), 0.0, 0.0)
+    assert len(ctrl._kernel.signatures) == 1  # the same compiled code for any input arrays
