@@ -20,7 +20,8 @@ def _fmt_summary(s: dict) -> str:
             f"{k} {v:.3g}" for k, v in s["max_violation"].items()),
         f"infeasible agent-steps: {inf['count']} ({first}); solver failures: "
         f"{inf['solver_failures']}",
-        f"tracking RMS over the second half: {s['tracking_rms_second_half']:.4f}",
+        f"tracking RMS over the second half: {s['tracking_rms_second_half']:.4f} from the "
+        f"leader, {s['reachable_tracking_rms_second_half']:.4f} from the leader clipped to ±p",
         f"per-agent QP time: mean {s['qp_time_mean_s'] * 1e6:.2f} us, "
         f"max {s['qp_time_max_s'] * 1e6:.2f} us",
     ]

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import gc
 import json
 import os
+import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +15,10 @@ from . import constraints as C
 from .qp import build_qp, check_controller
 from .scenario import Scenario
 
-__all__ = ["RECORD_DIR_ENV", "feasible_region", "record_claim", "record_figure", "record_finding"]
+__all__ = [
+    "RECORD_DIR_ENV", "feasible_region", "garbage_collector_paused", "gc_pauses", "record_claim",
+    "record_figure", "record_finding",
+]
 
 #: Environment variable naming the directory where notebooks write their measurements.
 RECORD_DIR_ENV = "SAFECBF_RECORD_DIR"
@@ -63,6 +69,53 @@ def feasible_region(scenario: Scenario, controller: str, agent: int, x1, x2) -> 
     qp = build_qp(controller, s, scenario.slack_weight, w01=w01)
     lower, upper, rows_ok = qp.interval()
     return (lower <= upper) & rows_ok
+
+
+@contextmanager
+def gc_pauses():
+    """Record the pauses of Python's garbage collector while the block runs.
+
+    Wall times measured in Python include these pauses; with large results and figures in
+    memory a full collection can take a tenth of a second, whatever code it interrupts.
+
+    Yields
+    ------
+    list of tuple
+        Filled in as the block runs: ``(generation, seconds)`` per collection.
+    """
+    pauses = []
+    started = [0.0]
+
+    def callback(phase, info):
+        if phase == "start":
+            started[0] = time.perf_counter()
+        else:
+            pauses.append((info["generation"], time.perf_counter() - started[0]))
+
+    gc.callbacks.append(callback)
+    try:
+        yield pauses
+    finally:
+        gc.callbacks.remove(callback)
+
+
+@contextmanager
+def garbage_collector_paused():
+    """Pause Python's garbage collector while the block runs, to time code without its pauses.
+
+    The collector is switched back on afterwards if it was on before.
+
+    Yields
+    ------
+    None
+    """
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 def _record_dir() -> Path | None:

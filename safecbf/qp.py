@@ -429,9 +429,10 @@ class ClarabelQP:
         a^{\rm clf} w + b^{\rm clf} \le \delta, \qquad a w + b \ge 0
 
     The row coefficients are :class:`cvxpy.Parameter` objects (the problem is DPP), so a
-    solve only updates numbers. Only status ``optimal`` is accepted as a solution: cvxpy can
-    report ``user_limit`` or ``optimal_inaccurate`` with a value filled in that is not the
-    optimum.
+    solve only updates numbers; the one compilation happens here, at construction
+    (:attr:`compile_seconds`), not in the first timed solve. Only status ``optimal`` is
+    accepted as a solution: cvxpy can report ``user_limit`` or ``optimal_inaccurate`` with a
+    value filled in that is not the optimum.
 
     Parameters
     ----------
@@ -462,6 +463,13 @@ class ClarabelQP:
             ],
         )
         self.tolerances = dict(tolerances or {})
+        # Compile the parametrised problem now (DPP: once), so that no timed solve pays it.
+        start = time.perf_counter()
+        for param in (self.clf_a, self.clf_b, self.a, self.b):
+            param.value = np.zeros(param.shape)
+        self.problem.get_problem_data(cp.CLARABEL)
+        #: Seconds spent compiling the cvxpy problem at construction.
+        self.compile_seconds = time.perf_counter() - start
 
     def solve_agent(self, qp: QPData, i: int):
         """Solve agent ``i``'s QP.
@@ -482,7 +490,7 @@ class ClarabelQP:
         status_text : str
             cvxpy's status (or the solver error's text).
         seconds : float
-            Wall time of the solve call.
+            Wall time of the solve call (cvxpy's work and the solver's).
         """
         cp = self._cp
         self.clf_a.value = float(qp.clf_a[i])
@@ -515,6 +523,7 @@ class ClarabelQP:
         status : ndarray of int8, shape (N,)
         status_text : list of str
         qp_time : ndarray, shape (N,)
+            Wall time of each solve call.
         """
         n = qp.clf_a.shape[0]
         w, delta, qp_time = np.empty(n), np.empty(n), np.empty(n)

@@ -42,9 +42,10 @@ MathJax.Ajax.loadComplete("[MathJax]/config/safecbf.js");
 HIDE_TAGS = {"answer"}
 #: Our explanation, per claim, should its measurement not reproduce the paper.
 WHY_NOT = {
-    "C6": "We think the chattering comes from the term k2 tanh(xi/eps) with eps = 0.01 under a "
-          "1 ms zero-order hold, which knowing the leader's velocity and the masses does not "
-          "remove; the paper's sampling and solver details are on the missing page.",
+    "C6": "In our reconstruction Fig. 3's inputs do not chatter, so there is nothing for the "
+          "leader's information to remove; Fig. 4's do at the 1 ms sampling, and a ten times "
+          "faster sampling removes that (see the finding above). The paper's sampling and "
+          "solver details are on the missing page.",
     "C5": "Safety holds; the tracking part depends on the reconstructed leader and graph.",
 }
 
@@ -219,7 +220,8 @@ def _index(record_dir: Path, timings: dict, pages: dict, wall: float) -> str:
         for f in _read(record_dir, "finding-*.json"))
     not_rep = [c for c in CLAIMS if claims[c]["verdict"] != "reproduced"]
     findings += "".join(
-        f"<li><b>{c} is {claims[c]['verdict']}.</b> {html.escape(claims[c]['measured'])}. "
+        f"<li><b>{c} is {claims[c]['verdict']}.</b> "
+        f"{html.escape(claims[c]['measured'][:1].upper() + claims[c]['measured'][1:])}. "
         f"{html.escape(WHY_NOT.get(c, ''))}</li>" for c in not_rep)
     ver = versions()
     env_rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(v))}</td></tr>"

@@ -82,7 +82,9 @@ class SimulationResult:
     row_names : tuple of str
         Names of the rows of ``active``.
     metadata : dict
-        Scenario description, provenance, versions, wall time.
+        Scenario description, provenance, versions, wall time of the run, and
+        ``setup_time_s``: building the controller (compiling the exact step or the cvxpy
+        problem), which no step time includes.
     """
 
     t: np.ndarray
@@ -163,6 +165,22 @@ class SimulationResult:
         r"""Tracking errors :math:`x_{i1} - x_{01}`, shape (n + 1, N)."""
         return self.x1 - self.leader[:, None]
 
+    @property
+    def reachable_tracking_error(self) -> np.ndarray:
+        r"""Errors from the nearest position each agent may take, shape (n + 1, N).
+
+        .. math::
+
+            x_{i1} - \operatorname{clip}(x_{01}, -p_i, p_i)
+
+        Where the leader leaves an agent's box, no safe controller can follow it, and the
+        plain :attr:`tracking_error` has a floor that says nothing about the controller
+        (0.55 RMS for the paper's leader :math:`4\cos(0.2t)` and :math:`p = 3`). This error
+        is zero when the agent waits at the bound nearest the leader.
+        """
+        reachable = np.clip(self.leader[:, None], -self.p, self.p)
+        return self.x1 - reachable
+
     def violations(self, rtol: float = 1e-12) -> dict:
         """Largest excess over each bound, per agent (0 where the bound always held).
 
@@ -207,20 +225,27 @@ class SimulationResult:
             "infeasible": int((self.status == INFEASIBLE).sum()),
         }
 
-    def tracking_rms(self, after: float | None = None) -> float:
+    def tracking_rms(self, after: float | None = None, relative_to: str = "leader") -> float:
         """RMS tracking error over all agents for ``t >= after`` (default: second half).
 
         Parameters
         ----------
         after : float, optional
             Start of the window in seconds.
+        relative_to : {"leader", "reachable"}
+            ``"leader"``: :attr:`tracking_error`; ``"reachable"``: the distance to the leader
+            saturated to each agent's position bound (:attr:`reachable_tracking_error`).
 
         Returns
         -------
         float
         """
+        errors = {"leader": "tracking_error", "reachable": "reachable_tracking_error"}
+        if relative_to not in errors:
+            raise ScenarioError(f"relative_to = {relative_to!r}, expected one of "
+                                f"{sorted(errors)}", parameter="relative_to")
         after = self.t[-1] / 2 if after is None else after
-        err = self.tracking_error[self.t >= after]
+        err = getattr(self, errors[relative_to])[self.t >= after]
         return float(np.sqrt(np.mean(err**2))) if err.size else float("nan")
 
     def input_total_variation(self) -> np.ndarray:
@@ -231,6 +256,30 @@ class SimulationResult:
         ndarray
         """
         return np.abs(np.diff(self.u, axis=0)).sum(axis=0)
+
+    def input_reversals(self, atol: float = 1e-9) -> np.ndarray:
+        r"""How often each agent's input changes direction, shape (N,): a chattering count.
+
+        The number of sign changes in the sequence of input increments
+        :math:`u_{k+1} - u_k`, skipping increments of size ``atol`` or less (a held or
+        saturated input does not count). A smooth input reverses a few times per swing of
+        the leader; a chattering one about every other step.
+
+        Parameters
+        ----------
+        atol : float
+            Increments at most this large are skipped.
+
+        Returns
+        -------
+        ndarray of int, shape (N,)
+        """
+        du = np.diff(self.u, axis=0)
+        counts = []
+        for column in du.T:  # post-processing, once per agent
+            signs = np.sign(column[np.abs(column) > atol])
+            counts.append(int(np.count_nonzero(signs[1:] != signs[:-1])))
+        return np.array(counts, dtype=int)
 
     def summary(self) -> dict:
         """Headline numbers of the run (JSON-serialisable).
@@ -250,7 +299,9 @@ class SimulationResult:
             "max_violation": {k: float(v.max()) for k, v in viol.items()},
             "infeasible": self.infeasible_steps(),
             "tracking_rms_second_half": self.tracking_rms(),
+            "reachable_tracking_rms_second_half": self.tracking_rms(relative_to="reachable"),
             "input_total_variation": self.input_total_variation().tolist(),
+            "input_reversals": self.input_reversals().tolist(),
             "step_time_mean_s": float(self.step_time.mean()) if self.step_time.size else 0.0,
             "qp_time_mean_s": float(qp.mean()) if qp.size else 0.0,
             "qp_time_max_s": float(qp.max()) if qp.size else 0.0,
@@ -358,7 +409,9 @@ def simulate(
     -------
     SimulationResult
     """
+    setup_start = time.perf_counter()
     ctrl = StepController(scenario, controller, solver, on_infeasible, clarabel_tolerances)
+    setup_time = time.perf_counter() - setup_start  # compilation, not counted in step_time
     n_total = scenario.n_steps
     if steps is not None:
         if not (isinstance(steps, int | np.integer) and 0 <= steps <= n_total):
@@ -409,7 +462,8 @@ def simulate(
             controller=controller, solver=solver, on_infeasible=on_infeasible,
             row_names=row_names(controller),
             metadata={"scenario": sc.to_dict(), "provenance": dict(sc.provenance),
-                      "versions": versions(), "wall_time_s": wall, "steps_completed": m,
+                      "versions": versions(), "wall_time_s": wall, "setup_time_s": setup_time,
+                      "steps_completed": m,
                       "steps_requested": n_total},
         )
 

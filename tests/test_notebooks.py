@@ -33,6 +33,10 @@ def test_notebook_is_stored_without_outputs(path):
     for cell in nb["cells"]:
         if cell["cell_type"] == "code":
             assert cell["outputs"] == [] and cell["execution_count"] is None, path.name
+    # nbformat 4.5 wants a unique id on every cell (a missing one is a warning now, an error later)
+    ids = [cell.get("id") for cell in nb["cells"]]
+    assert None not in ids and len(set(ids)) == len(ids), path.name
+    nbformat.validate(nbformat.from_dict(nb))
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)

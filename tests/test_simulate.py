@@ -1,5 +1,6 @@
 """The simulator, its result object, and the paper's checkable claims C2, C3, C5, C8."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -60,6 +61,7 @@ def test_save_load_roundtrip(tmp_path, runs):
     assert meta["metadata"]["provenance"]["alpha"] == "paper"
     assert meta["metadata"]["versions"]["cvxpy"]
     assert np.array_equal(back.active, r.active)
+    assert back.metadata["setup_time_s"] > 0
 
 
 def test_raise_policy_keeps_what_was_computed():
@@ -107,3 +109,52 @@ def test_cli_prints_summary(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "safecbf", "simulate", "fig3", "--dt", "-1"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "dt = -1" in bad.stderr
+
+
+def test_reachable_tracking_error_discounts_what_the_box_forbids(fig3):
+    r = simulate(fig3.replace(T=2.0), "qp2")
+    np.testing.assert_array_equal(
+        r.reachable_tracking_error, r.x1 - np.clip(r.leader[:, None], -fig3.p, fig3.p))
+    # an agent parked at +p while the leader is beyond it has zero reachable error
+    parked = dataclasses.replace(r, x1=np.full_like(r.x1, 3.0), leader=np.full_like(r.leader, 4.0))
+    assert parked.tracking_rms(relative_to="reachable") == 0.0
+    assert parked.tracking_rms() == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="relative_to = 'box'"):
+        r.tracking_rms(relative_to="box")
+
+
+def test_input_reversals_count_direction_changes(fig3):
+    r = simulate(fig3.replace(T=0.01), "qp2")
+    u = np.zeros((7, 5))
+    u[:, 0] = [0, 1, 2, 1, 1, 1 + 1e-12, 3]   # up, down, (held, a rounding step), up: 2
+    u[:, 1] = [0, 1, 0, 1, 0, 1, 0]           # chattering: 5
+    u[:, 2] = np.arange(7.0)                  # monotone: 0
+    r = dataclasses.replace(r, u=u)
+    np.testing.assert_array_equal(r.input_reversals(), [2, 5, 0, 0, 0])
+
+
+def test_gc_pauses_are_recorded():
+    import gc
+
+    from safecbf.analysis import gc_pauses
+
+    with gc_pauses() as pauses:
+        gc.collect()
+    assert pauses and pauses[-1][0] == 2 and pauses[-1][1] >= 0
+    n = len(pauses)
+    gc.collect()
+    assert len(pauses) == n  # the callback is gone after the block
+
+
+def test_garbage_collector_paused_restores_the_collector():
+    import gc
+
+    from safecbf.analysis import garbage_collector_paused
+
+    assert gc.isenabled()
+    with garbage_collector_paused():
+        assert not gc.isenabled()
+    assert gc.isenabled()
+    with pytest.raises(RuntimeError), garbage_collector_paused():
+        raise RuntimeError
+    assert gc.isenabled()

@@ -254,3 +254,10 @@ def test_step_kernel_is_compiled_before_the_first_step(fig3):
     ctrl.solve(0.0, fig3.x1_0, fig3.x2_0, 0.0, 0.0)
     ctrl.solve(0.0, fig3.x1_0[::-1].copy(), np.zeros(5, dtype=int), 0.0, 0.0)
     assert len(ctrl._kernel.signatures) == 1  # the same compiled code for any input arrays
+
+
+def test_clarabel_problem_is_compiled_at_construction():
+    ref = ClarabelQP("qp2", 1.0, CLARABEL_TOLERANCES)
+    assert ref.compile_seconds > 0
+    cache = ref.problem._cache  # cvxpy's DPP cache: filled, so the first solve reuses it
+    assert cache.param_prog is not None
