@@ -93,8 +93,8 @@ class StepController:
         self._per_agent = np.ascontiguousarray(
             np.broadcast_arrays(*(np.asarray(self._const[k], dtype=float)
                                   for k in kernels.PER_AGENT), np.empty(sc.n_agents))[:-1])
-        self._scalars = np.array([sc.k1, sc.k2, sc.eps, sc.lam, rho1, rho2, rho3, rho4,
-                                  sc.slack_weight], dtype=float)
+        scalars = dict(self._const, k1=sc.k1, k2=sc.k2, eps=sc.eps, slack_weight=sc.slack_weight)
+        self._scalars = np.array([scalars[k] for k in kernels.SCALARS], dtype=float)
         self._row_names = row_names(self.controller)
         self._kernel = kernels.step_kernel(self.controller) if solver == "exact" else None
         self._clarabel = None
