@@ -28,8 +28,10 @@ from functools import cache
 
 import numpy as np
 from numba import njit, types
+from numba.core.errors import NumbaError
 
 from . import constraints as C
+from .errors import ScenarioError
 from .qp import CONTROLLERS, INFEASIBLE, OPTIMAL, check_controller, solve_agent_qp
 
 __all__ = ["PER_AGENT", "SCALARS", "step_kernel"]
@@ -78,6 +80,19 @@ def _make_step_kernel(rows, n_rows):
 
 
 @cache
+def _compiled(rows, n_rows, controller):
+    try:
+        return _make_step_kernel(rows, n_rows)
+    except NumbaError as exc:
+        said = str(exc).strip().splitlines()
+        raise ScenarioError(
+            f"controller {controller!r}: its rows function {rows.__name__!r} cannot be compiled "
+            "for the exact solver; decorate it, and every function it calls, with "
+            "safecbf.constraints.jittable and use only operations Numba supports, or use "
+            f"solver='clarabel' (Numba: {' '.join(said[:2])})", parameter="controller",
+        ) from exc
+
+
 def step_kernel(controller: str):
     r"""Return the compiled step of ``controller``: local information in, all QPs solved.
 
@@ -88,8 +103,9 @@ def step_kernel(controller: str):
 
     Parameters
     ----------
-    controller : {"clf", "qp1", "qp2"}
-        Which rows.
+    controller : str
+        A key of :data:`~safecbf.qp.CONTROLLERS`: the paper's ``"clf"``, ``"qp1"``,
+        ``"qp2"``, or a controller you added there.
 
     Returns
     -------
@@ -99,6 +115,14 @@ def step_kernel(controller: str):
         :data:`PER_AGENT`) and ``scalars`` of shape (9,) (:data:`SCALARS`). It returns
         ``clf_a, clf_b`` (N,), ``a, b`` (R, N), ``w, delta`` (N,), ``status`` (N,) int8 and
         ``lower, upper`` (N,).
+
+    Raises
+    ------
+    ScenarioError
+        If the controller's rows function cannot be compiled (not marked
+        :func:`~safecbf.constraints.jittable`, or using what Numba does not support).
     """
     ctrl = CONTROLLERS[check_controller(controller)]
-    return _make_step_kernel(ctrl.rows, len(ctrl.row_names))
+    # cached by the rows function itself, so that a controller registered again under the
+    # same name gets its own kernel
+    return _compiled(ctrl.rows, len(ctrl.row_names), controller)

@@ -16,6 +16,9 @@ evaluates them once, for all agents, and returns a :class:`QPData`; both :func:`
 :class:`ClarabelQP` (cvxpy + Clarabel, the readable reference) read the same :class:`QPData`.
 The simulator's fast path, :mod:`safecbf.kernels`, compiles the same row functions and
 closed form into one call per step.
+
+A new controller is a row function marked :func:`~safecbf.constraints.jittable`, added to
+:data:`CONTROLLERS` as ``Controller(rows, row_names)``; both solvers then accept its name.
 """
 
 from __future__ import annotations

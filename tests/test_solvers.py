@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from safecbf import StepController, solve_step
+from safecbf import StepController, simulate, solve_step
 from safecbf import constraints as C
 from safecbf.analysis import feasible_region
 from safecbf.control import CLARABEL_TOLERANCES
@@ -261,3 +261,36 @@ def test_clarabel_problem_is_compiled_at_construction():
     assert ref.compile_seconds > 0
     cache = ref.problem._cache  # cvxpy's DPP cache: filled, so the first solve reuses it
     assert cache.param_prog is not None
+
+
+@C.jittable
+def braking_rows_only(w, s):
+    """QP2 without its velocity row: a user-defined controller."""
+    upper, lower = C.input_bound(w, s)
+    return (C.braking_cbf_plus(w, s), C.braking_cbf_minus(w, s), upper, lower)
+
+
+def test_a_controller_added_by_a_user_runs_on_both_solvers(fig3, monkeypatch):
+    from safecbf.qp import CONTROLLERS, Controller
+
+    monkeypatch.setitem(CONTROLLERS, "braking", Controller(
+        braking_rows_only, ("h+", "h-", "input upper", "input lower")))
+    sc = fig3.replace(T=0.3)
+    a = simulate(sc, "braking")
+    b = simulate(sc, "braking", solver="clarabel")
+    assert a.row_names == ("h+", "h-", "input upper", "input lower")
+    assert np.abs(a.w - b.w).max() < 1e-6 and a.feasible.all()
+
+
+def test_a_rows_function_numba_cannot_compile_is_named(fig3, monkeypatch):
+    from safecbf.qp import CONTROLLERS, Controller
+
+    def plain_rows(w, s):  # not marked jittable
+        return C.input_bound(w, s)
+
+    monkeypatch.setitem(CONTROLLERS, "plain", Controller(plain_rows, ("up", "lo")))
+    with pytest.raises(ValueError, match=r"controller 'plain': its rows function 'plain_rows' "
+                                         r"cannot be compiled.*solver='clarabel'"):
+        StepController(fig3, "plain")
+    ref = StepController(fig3, "plain", solver="clarabel")  # the reference needs no compiling
+    assert ref.solve(0.0, fig3.x1_0, fig3.x2_0, 0.0, 0.0).feasible.all()
