@@ -153,12 +153,12 @@ class SimulationResult:
     @property
     def h_r_plus(self) -> np.ndarray:
         """Braking barrier :math:`h^+`, shape (n + 1, N)."""
-        return C.braking_barriers(self.x1, self.x2, self.p, self.gamma)[0]
+        return C.h_r_plus(self.x1, self.x2, self.p, self.gamma)
 
     @property
     def h_r_minus(self) -> np.ndarray:
         """Braking barrier :math:`h^-`, shape (n + 1, N)."""
-        return C.braking_barriers(self.x1, self.x2, self.p, self.gamma)[1]
+        return C.h_r_minus(self.x1, self.x2, self.p, self.gamma)
 
     @property
     def tracking_error(self) -> np.ndarray:
