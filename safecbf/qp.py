@@ -24,6 +24,7 @@ A new controller is a row function marked :func:`~safecbf.constraints.jittable`,
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -44,6 +45,8 @@ __all__ = [
     "clf_rows",
     "qp1_rows",
     "qp2_rows",
+    "ROUNDING_ALLOWANCE",
+    "row_allowance",
     "solve_agent_qp",
     "solve_exact",
 ]
@@ -288,6 +291,39 @@ def build_qp(controller: str, s: C.LocalInfo, slack_weight: float, w01=_W01) -> 
     )
 
 
+#: Relative rounding allowance of a row's computed values at ``w = 0`` and ``w = 1``
+#: (:func:`solve_agent_qp`): 16 units in the last place, about 1.8e-15.
+ROUNDING_ALLOWANCE = 16 * 2.0**-53
+
+
+@C.jittable
+def row_allowance(ak, bk, w):
+    r"""Return the rounding allowance of the computed row :math:`a_k w + b_k` at ``w``.
+
+    .. math::
+
+        \tau_k(w) = \eta\,\big(|b_k|\,|1 - w| + |a_k + b_k|\,|w|\big),
+        \qquad \eta = 16\,u, \quad u = 2^{-53}
+
+    The row's value at ``w`` is :math:`(1 - w)\,r_k(0) + w\,r_k(1)`, and :math:`b_k = r_k(0)`,
+    :math:`a_k + b_k = r_k(1)` are the two values the row was evaluated at; each carries a
+    relative error of at most :math:`\eta` (see :func:`solve_agent_qp`).
+
+    Parameters
+    ----------
+    ak, bk : float
+        The row's coefficients.
+    w : float
+        Where the row is evaluated.
+
+    Returns
+    -------
+    float
+        :math:`\tau_k(w) \ge 0`.
+    """
+    return ROUNDING_ALLOWANCE * (abs(bk) * abs(1.0 - w) + abs(ak + bk) * abs(w))
+
+
 @C.jittable
 def solve_agent_qp(clf_a, clf_b, a, b, slack_weight):
     r"""Solve one agent's QP in closed form (spec §5).
@@ -305,6 +341,38 @@ def solve_agent_qp(clf_a, clf_b, a, b, slack_weight):
     :math:`-c\,a^{\rm clf} b^{\rm clf}/(1 + c\,(a^{\rm clf})^2)` otherwise; the optimum is
     that minimiser clipped into :math:`[l, u]`.
 
+    **Emptiness, with a rounding allowance.** Two rows' bounds can coincide exactly in real
+    arithmetic: at a state on the braking barrier's boundary, :math:`h^+_{ri} = 0` with
+    :math:`\hat f_i = \beta_i`, the bound of (11) is
+    :math:`-(\hat f_i + \alpha_i + \gamma_i) + \rho_4 h^+_{ri}\gamma_i/x_{i2} = -q_i g_i`,
+    the lower input bound (9), and so is the bound of (12) on :math:`+q_i g_i` where
+    :math:`\hat f_i = -\beta_i`. The computed bounds then differ by a few rounding errors,
+    and half of such states would come out "empty" by some 1e-16 (relative); with a small
+    :math:`\gamma_i` (1e-9 and below) every state near the boundary is of this kind.
+
+    The coefficients come from evaluating each row at :math:`w = 0` and :math:`w = 1`:
+    :math:`b_k = r_k(0)`, :math:`a_k = r_k(1) - r_k(0)`, so the row at ``w`` is
+    :math:`(1 - w) r_k(0) + w\,r_k(1)`. Each of the paper's rows (7)–(12) is a sum of at
+    most six terms of at most three factors; its computed value has a relative error below
+    :math:`\eta = 16u` (:math:`u = 2^{-53}`; a sum of :math:`m` such terms is within
+    :math:`(m + 3)u` of its value relative to the terms' magnitudes, and the terms of a row
+    whose bound sits at an input bound all carry the same sign, so their magnitudes add up to
+    the row's value; 16 leaves a margin for the subtraction and the division). The computed
+    row value at ``w`` is therefore uncertain by
+    :math:`\tau_k(w) = \eta(|b_k||1 - w| + |a_k + b_k||w|)` (:func:`row_allowance`), and its
+    bound :math:`w_k = -b_k/a_k` by :math:`\sigma_k = \tau_k(w_k)/|a_k|`. The QP is
+    reported infeasible only when the interval is empty beyond that allowance,
+
+    .. math::
+
+        \max_{a_k > 0}(w_k - \sigma_k) \;>\; \min_{a_k < 0}(w_k + \sigma_k),
+
+    that is, when no ``w`` satisfies every row to within its :math:`\tau_k`. An interval
+    that is not empty keeps its verdict (:math:`\sigma_k \ge 0`), and an interval empty by
+    more than about 1e-14 relative (QP1's infeasible states are empty by 6e-4 and more)
+    stays infeasible. Where the interval is empty within the allowance, ``w`` is its upper
+    end, which satisfies every row to within :math:`\tau_k`.
+
     Parameters
     ----------
     clf_a, clf_b : float
@@ -319,29 +387,37 @@ def solve_agent_qp(clf_a, clf_b, a, b, slack_weight):
     w, delta : float
         Optimal input and slack (``w`` clipped into the interval even where it is empty).
     feasible : bool
-        Whether some ``w`` satisfies every row (False if any coefficient is NaN).
+        Whether some ``w`` satisfies every row to within its rounding allowance (False if any
+        coefficient is NaN).
     lower, upper : float
-        The interval :math:`[l, u]` of ``w``.
+        The interval :math:`[l, u]` of ``w`` (as computed, without the allowance).
     rows_without_w_hold : bool
         False where a row with :math:`a_k = 0` has :math:`b_k < 0`.
     """
     lower, upper, rows_hold = -np.inf, np.inf, True
+    lower_relaxed, upper_relaxed = -np.inf, np.inf  # the bounds widened by sigma_k
     finite = clf_a == clf_a and clf_b == clf_b  # False for a NaN coefficient
     for k in range(len(a)):
         ak, bk = a[k], b[k]
         if not (ak == ak and bk == bk):  # a NaN coefficient
             finite = False
         elif ak > 0.0:
-            lower = max(lower, -bk / ak)
+            wk = -bk / ak
+            lower = max(lower, wk)
+            relaxed = wk - row_allowance(ak, bk, wk) / ak
+            lower_relaxed = max(lower_relaxed, relaxed if relaxed == relaxed else wk)
         elif ak < 0.0:
-            upper = min(upper, -bk / ak)
+            wk = -bk / ak
+            upper = min(upper, wk)
+            relaxed = wk - row_allowance(ak, bk, wk) / ak
+            upper_relaxed = min(upper_relaxed, relaxed if relaxed == relaxed else wk)
         elif bk < 0.0:
             rows_hold = False
     c = slack_weight
     w0 = -c * clf_a * clf_b / (1.0 + c * clf_a * clf_a) if clf_b > 0.0 else 0.0
     w = min(max(w0, lower), upper)
     delta = max(0.0, clf_a * w + clf_b)
-    feasible = rows_hold and finite and lower <= upper
+    feasible = rows_hold and finite and lower_relaxed <= upper_relaxed
     return w, delta, feasible, lower, upper, rows_hold
 
 
@@ -502,7 +578,12 @@ class ClarabelQP:
         self.b.value = qp.b[:, i]
         start = time.perf_counter()
         try:
-            self.problem.solve(solver=cp.CLARABEL, **self.tolerances)
+            with warnings.catch_warnings():
+                # cvxpy warns "Solution may be inaccurate" for optimal_inaccurate; the status
+                # is classified below (only "optimal" counts), so the warning says nothing more.
+                warnings.filterwarnings("ignore", message="Solution may be inaccurate",
+                                        category=UserWarning)
+                self.problem.solve(solver=cp.CLARABEL, **self.tolerances)
             text = self.problem.status
         except cp.error.SolverError as exc:
             text = f"solver_error: {exc}"

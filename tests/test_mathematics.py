@@ -18,6 +18,7 @@ import pytest
 from safecbf import InfeasibleStepError, Scenario, StepController, simulate, solve_step
 from safecbf import constraints as C
 from safecbf.qp import (
+    OPTIMAL,
     QPData,
     active_rows,
     build_qp,
@@ -603,3 +604,104 @@ def test_desired_dynamics_simulation_is_forward_euler(team):
     close(out["error_norm"], np.linalg.norm(x - A_LEAD * np.cos(W_LEAD * t)[:, None], axis=1),
           10.0)
 
+
+# --------------------------------------------------------------------------- numerical edges
+ETA = 16 * U  # the relative rounding allowance solve_agent_qp documents
+
+
+def allowance(a, b, w):
+    """The documented uncertainty of a computed row a w + b: eta (|b| |1 - w| + |a + b| |w|)."""
+    return ETA * (np.abs(b) * np.abs(1 - w) + np.abs(a + b) * np.abs(w))
+
+
+def test_emptiness_is_decided_with_the_rounding_allowance():
+    # a lower bound from the input row (w >= -1.37) and an upper bound from a steep row,
+    # as the braking row (11) is when gamma is small
+    a1, b1 = 1.0, 1.37
+    a2 = -1e5
+    lo = -b1 / a1
+    sigma1 = allowance(a1, b1, lo) / a1
+    sigma2 = allowance(a2, -lo * a2, lo) / abs(a2)
+    for factor, feasible in [(0.5, True), (2.0, False), (0.0, True), (-1.0, True)]:
+        up = lo - factor * (sigma1 + sigma2)
+        b2 = -up * a2
+        w, _, ok, lower, upper, _ = solve_agent_qp(0.3, 0.4, np.array([a1, a2]),
+                                                   np.array([b1, b2]), C_SLACK)
+        assert ok == feasible, (factor, lower - upper, sigma1 + sigma2)
+        assert (lower, upper) == (lo, -b2 / a2) and w == min(max(w, lower), upper)
+    # an interval empty by 1e-9 (relative) is far beyond it
+    w, _, ok, *_ = solve_agent_qp(0.0, 0.0, np.array([1.0, -1.0]),
+                                  np.array([1.37, -1.37 * (1 + 1e-9)]), C_SLACK)
+    assert not ok
+
+
+def boundary_states(rng, n, p, v, gamma):
+    """Safe states of one agent within 1e-12 of the boundary of its QP2 safe set."""
+    reach = math.sqrt(4 * p * gamma)  # the largest speed with h+ >= 0 and h- >= 0
+    x2max = min(v, reach)
+    d = rng.uniform(0, 1e-12, n)
+    mode = rng.integers(0, 5, n)
+    s = rng.uniform(0, 1, n) * x2max
+    x2 = np.select([mode == 0, mode == 1, mode == 2, mode == 3],
+                   [s, -s, np.zeros(n), np.where(rng.random(n) < 0.5, x2max, -x2max)], s)
+    brake = x2 * x2 / (2 * gamma)
+    x1 = np.select(
+        [mode == 0, mode == 1, mode == 2, mode == 3],
+        [p - brake - d, -p + brake + d, np.where(rng.random(n) < 0.5, p - d, -p + d),
+         np.where(x2 > 0, p - brake - d, -p + brake + d)],
+        -p + d)  # mode 4: moving away from -p, right next to it
+    safe = (ref_h_plus(x1, x2, p, gamma) >= 0) & (ref_h_minus(x1, x2, p, gamma) >= 0) & \
+        (np.abs(x2) <= v)
+    return x1[safe], x2[safe]
+
+
+@pytest.mark.parametrize("gamma", [1e-6, 1e-9, 1e-12])
+def test_qp2_is_feasible_at_safe_states_next_to_the_boundary(gamma):
+    """gamma = q g - alpha - beta down to 1e-12: every safe state has a solution, also where
+    the braking row's bound and the input bound coincide (f_hat = +-beta)."""
+    beta = TEAM["beta"]
+    alpha = Q_G - beta - gamma
+    f_hat = np.array([1.0, -1.0, 0.3, 1.0, -1.0]) * beta
+    gam = Q_G - alpha - beta  # as the scenario computes it: within 1e-16 of gamma
+    v = TEAM["v"].copy()
+    v[3] = 0.6 * math.sqrt(4 * TEAM["p"][3] * gam[3])  # |x2| = v is part of the boundary
+    sc = make_team(alpha=alpha, f_hat=f_hat, v=v, true_mass=None, x2_0=0.0)
+    np.testing.assert_allclose(sc.gamma, gamma, rtol=1e-3)
+    rng = np.random.default_rng(10)
+    cols = [boundary_states(rng, 3000, TEAM["p"][i], v[i], gam[i]) for i in range(N)]
+    m = min(len(c[0]) for c in cols)
+    assert m > 2000
+    x1 = np.stack([c[0][:m] for c in cols], axis=1)
+    x2 = np.stack([c[1][:m] for c in cols], axis=1)
+    assert (x2 == 0).any() and (x2 > 0).any() and (x2 < 0).any()
+    assert (np.abs(x2[:, 3]) == v[3]).sum() > 100
+    ctrl = StepController(sc, "qp2")
+    n_ties = 0
+    for k in range(m):
+        x01 = 3.0 * math.sin(k)
+        sol = ctrl.solve(0.0, x1[k], x2[k], x01, 0.0)
+        assert sol.feasible.all(), (k, x1[k], x2[k], sol.lower - sol.upper)
+        qp = build_qp("qp2", ctrl.local_info(x1[k], x2[k], x01, 0.0), sc.slack_weight)
+        assert (solve_exact(qp)[2] == OPTIMAL).all()
+        n_ties += (sol.lower > sol.upper).sum()  # empty before the allowance
+        a, b = sol.qp.a, sol.qp.b
+        brake = -Q_G * np.sign(x2[k])
+        assert np.all(a * brake + b >= -allowance(a, b, brake)), (k, a * brake + b)
+        assert np.all(a * sol.w + b >= -allowance(a, b, sol.w)), (k, a * sol.w + b)
+    assert n_ties > 20  # the sample does sit on the coincidences
+
+
+def test_ordinary_verdicts_are_unchanged(team):
+    """QP1's infeasible states are empty by far more than the allowance, and every verdict
+    at random states is that of the interval itself (l <= u)."""
+    rng = np.random.default_rng(12)
+    for sc in (team, make_team(alpha=np.array([0.2, 0.3, 0.1, 0.4, 0.25]), true_mass=None)):
+        ctrl = StepController(sc, "qp1")
+        gaps = []
+        for _ in range(400):
+            x1 = rng.uniform(-1.1, 1.1, N) * TEAM["p"]
+            x2 = rng.uniform(-1.1, 1.1, N) * TEAM["v"]
+            sol = ctrl.solve(0.0, x1, x2, rng.uniform(-3, 3), 0.0)
+            np.testing.assert_array_equal(sol.status, (sol.lower > sol.upper).astype(int))
+            gaps.extend((sol.lower - sol.upper)[sol.lower > sol.upper])
+        assert len(gaps) > 100 and min(gaps) > 1e-6
