@@ -16,8 +16,9 @@ from .qp import build_qp, check_controller
 from .scenario import Scenario
 
 __all__ = [
-    "RECORD_DIR_ENV", "feasible_region", "garbage_collector_paused", "gc_pauses", "record_claim",
-    "record_figure", "record_finding",
+    "RECORD_DIR_ENV", "feasible_region", "garbage_collector_paused", "gc_pauses",
+    "record_figure", "record_finding", "record_measurement", "record_safety", "safety_margins",
+    "solver_agreement", "write_record",
 ]
 
 #: Environment variable naming the directory where notebooks write their measurements.
@@ -69,6 +70,63 @@ def feasible_region(scenario: Scenario, controller: str, agent: int, x1, x2) -> 
     qp = build_qp(controller, s, scenario.slack_weight, w01=w01)
     lower, upper, rows_ok = qp.interval()
     return (lower <= upper) & rows_ok
+
+
+def solver_agreement(scenario: Scenario, controller: str, n_states: int, seed: int = 0) -> dict:
+    """Solve the QPs of random team states with both solvers and compare the answers.
+
+    Each state draws every agent's position and velocity uniformly within 1.1 times its
+    bounds (so inside and outside the safe sets) and the leader's position and velocity at
+    random; every agent's QP is then solved in closed form and by cvxpy + Clarabel.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Bounds, gains and graph.
+    controller : str
+        Which QP.
+    n_states : int
+        Number of random team states (each gives N agent-QPs).
+    seed : int
+        Seed of the random states.
+
+    Returns
+    -------
+    dict
+        ``controller``, ``qps`` (agent-QPs compared), ``infeasible`` (by the closed form),
+        ``verdict_mismatches`` (feasible by one solver, infeasible by the other; Clarabel's
+        failures excluded), ``clarabel_failures`` (neither a solution nor a certificate),
+        ``max_abs_dw`` and ``max_abs_ddelta`` (over the QPs both solved).
+    """
+    from .control import CLARABEL_TOLERANCES, StepController
+    from .qp import OPTIMAL, SOLVER_FAILURE, ClarabelQP, solve_exact
+
+    check_controller(controller)
+    rng = np.random.default_rng(seed)
+    ctrl = StepController(scenario, controller)
+    ref = ClarabelQP(controller, scenario.slack_weight, CLARABEL_TOLERANCES)
+    qps = infeasible = mismatches = failures = 0
+    max_dw = max_dd = 0.0
+    peak = max(scenario.k2, 1.0)
+    for _ in range(n_states):
+        x1 = rng.uniform(-1.1, 1.1, scenario.n_agents) * scenario.p
+        x2 = rng.uniform(-1.1, 1.1, scenario.n_agents) * scenario.v
+        info = ctrl.local_info(x1, x2, rng.uniform(-4, 4), rng.uniform(-peak, peak))
+        qp = build_qp(controller, info, scenario.slack_weight)
+        w, delta, status, _, _ = solve_exact(qp)
+        w_ref, d_ref, s_ref, _, _ = ref.solve(qp)
+        failed = s_ref == SOLVER_FAILURE
+        both = (status == OPTIMAL) & (s_ref == OPTIMAL)
+        qps += status.size
+        infeasible += int((status != OPTIMAL).sum())
+        failures += int(failed.sum())
+        mismatches += int(((status == OPTIMAL) != (s_ref == OPTIMAL))[~failed].sum())
+        if both.any():
+            max_dw = max(max_dw, float(np.abs(w - w_ref)[both].max()))
+            max_dd = max(max_dd, float(np.abs(delta - d_ref)[both].max()))
+    return {"controller": controller, "qps": qps, "infeasible": infeasible,
+            "verdict_mismatches": mismatches, "clarabel_failures": failures,
+            "max_abs_dw": max_dw, "max_abs_ddelta": max_dd}
 
 
 @contextmanager
@@ -127,39 +185,114 @@ def _record_dir() -> Path | None:
     return path
 
 
-def record_claim(claim: str, statement: str, measured: str, verdict: str, values: dict,
-                 notebook: str, section: str) -> dict:
-    """Record one claim's measurement for the report (written only when the report runs).
+def write_record(stem: str, record: dict) -> Path | None:
+    """Write ``record`` as ``<stem>.json`` into the report's record directory, atomically.
+
+    Nothing is written outside a report build (when :data:`RECORD_DIR_ENV` is unset).
 
     Parameters
     ----------
-    claim : str
-        ``"C1"`` ... ``"C9"``.
-    statement : str
-        The paper's claim, in words.
-    measured : str
-        What we measured, with numbers.
-    verdict : {"reproduced", "partly", "not reproduced"}
-        The verdict.
+    stem : str
+        File stem, for example ``"claim-C3"``.
+    record : dict
+        JSON-serialisable content.
+
+    Returns
+    -------
+    Path or None
+        The file written, or None outside a report build.
+    """
+    d = _record_dir()
+    if d is None:
+        return None
+    path = d / f"{stem}.json"
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(record, indent=1, default=float))
+    os.replace(tmp, path)
+    return path
+
+
+def safety_margins(result) -> dict:
+    """How close a run came to each bound: barrier minima, excess, infeasible steps.
+
+    The position is checked at the samples and between them: over a held period the
+    acceleration is constant, so the velocity is monotone and the position is a parabola
+    whose only interior extremum lies where the velocity crosses zero, at
+    :math:`x_1(t_k) - x_2(t_k)^2 / (2a_k)`. Velocity and input extremes lie at the samples.
+
+    Parameters
+    ----------
+    result : SimulationResult
+        A simulation.
+
+    Returns
+    -------
+    dict
+        ``min_h_plus``, ``min_h_minus``, ``min_h_s`` (barrier minima over the samples),
+        ``position_excess``, ``position_excess_between_samples``, ``velocity_excess``,
+        ``input_excess`` (largest excess over the bound, 0 when it held) and
+        ``infeasible_steps`` (agent-steps without a QP solution).
+    """
+    viol = result.violations()
+    x1, x2 = result.x1, result.x2
+    acc = np.diff(x2, axis=0) / np.diff(result.t)[:, None]
+    turns = (x2[:-1] * x2[1:] < 0) & (acc != 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        peak = np.where(turns, np.abs(x1[:-1] - x2[:-1] ** 2 / (2 * acc)), 0.0)
+    between = np.max(peak - result.p, axis=0, initial=-np.inf) if peak.size else np.zeros(0)
+    between = np.where(between > 1e-12 * result.p, between, 0.0)
+    return {
+        "min_h_plus": float(result.h_r_plus.min()), "min_h_minus": float(result.h_r_minus.min()),
+        "min_h_s": float(result.h_s.min()),
+        "position_excess": float(viol["position"].max()),
+        "position_excess_between_samples": float(between.max(initial=0.0)),
+        "velocity_excess": float(viol["velocity"].max()),
+        "input_excess": float(viol["input"].max()),
+        "infeasible_steps": int(result.infeasible_steps()["count"]),
+    }
+
+
+def record_safety(name: str, result) -> dict:
+    """Record one run's :func:`safety_margins` for the report's safety table.
+
+    Parameters
+    ----------
+    name : str
+        The scenario's name (``"fig3"``).
+    result : SimulationResult
+        Its run.
+
+    Returns
+    -------
+    dict
+        ``scenario``, ``controller``, ``steps``, ``dt`` and the margins.
+    """
+    rec = {"scenario": name, "controller": result.controller, "steps": int(result.w.shape[0]),
+           "dt": float(result.t[1] - result.t[0]) if result.t.size > 1 else None,
+           **safety_margins(result)}
+    write_record(f"safety-{name}", rec)
+    return rec
+
+
+def record_measurement(key: str, text: str, values: dict) -> dict:
+    """Record a measurement the report quotes (for example the two solvers' agreement).
+
+    Parameters
+    ----------
+    key : str
+        File stem (``"solver-agreement"``).
+    text : str
+        The sentence the report prints, with the measured numbers.
     values : dict
-        The raw numbers (JSON-serialisable).
-    notebook : str
-        Notebook file stem.
-    section : str
-        Anchor of the notebook section that shows it.
+        The raw numbers.
 
     Returns
     -------
     dict
         The record.
     """
-    if verdict not in ("reproduced", "partly", "not reproduced"):
-        raise ValueError(f"verdict = {verdict!r}, expected reproduced, partly or not reproduced")
-    rec = {"claim": claim, "statement": statement, "measured": measured, "verdict": verdict,
-           "values": values, "notebook": notebook, "section": section}
-    d = _record_dir()
-    if d is not None:
-        (d / f"claim-{claim}.json").write_text(json.dumps(rec, indent=1, default=float))
+    rec = {"key": key, "text": text, "values": values}
+    write_record(f"measurement-{key}", rec)
     return rec
 
 
@@ -184,8 +317,10 @@ def record_figure(name: str, fig, caption: str) -> Path | None:
     if d is None:
         return None
     path = d / f"figure-{name}.png"
-    fig.savefig(path, dpi=90)
-    (d / f"figure-{name}.json").write_text(json.dumps({"name": name, "caption": caption}))
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    fig.savefig(tmp, dpi=90, format="png")
+    os.replace(tmp, path)
+    write_record(f"figure-{name}", {"name": name, "caption": caption})
     return path
 
 
@@ -211,7 +346,5 @@ def record_finding(key: str, title: str, text: str, values: dict, notebook: str)
         The record.
     """
     rec = {"key": key, "title": title, "text": text, "values": values, "notebook": notebook}
-    d = _record_dir()
-    if d is not None:
-        (d / f"finding-{key}.json").write_text(json.dumps(rec, indent=1, default=float))
+    write_record(f"finding-{key}", rec)
     return rec

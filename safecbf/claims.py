@@ -1,0 +1,417 @@
+r"""The paper's claims C1–C9 as data: what is measured, and the criterion that judges it.
+
+A notebook measures; it never decides. It hands its numbers to :func:`record`, which judges
+them by the claim's criterion, written here once as code (the claim's ``judge``) and once as
+a sentence (its ``criterion``) that the report prints beside the verdict. A verdict is one
+of :data:`VERDICTS`; "not reproduced" is a result like the others, recorded and shown.
+
+Each criterion compares the measurement with the baseline the claim is about (the
+unconstrained CLF-only run, the best any safe controller can do, the paper's own threshold),
+with the tolerance stated in the sentence.
+
+>>> CLAIMS["C3"].judge({"count": 12, "solver_failures": 0, "first_time": 11.6,
+...                     "first_agent": 1, "agent_steps": 250000, "max_gap": 1e-3,
+...                     "fallback_excess": 0.0})
+'reproduced'
+>>> CLAIMS["C3"].judge({"count": 0, "solver_failures": 0, "first_time": None,
+...                     "first_agent": None, "agent_steps": 250000, "max_gap": 0.0,
+...                     "fallback_excess": 0.0})
+'not reproduced'
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+
+from .errors import SafeCBFError
+
+__all__ = ["CLAIMS", "VERDICTS", "Claim", "ClaimError", "format_record", "judge", "record"]
+
+REPRODUCED, PARTLY, NOT_REPRODUCED = "reproduced", "partly", "not reproduced"
+#: The three verdicts, best first.
+VERDICTS = (REPRODUCED, PARTLY, NOT_REPRODUCED)
+
+#: C5: QP2's RMS distance to the leader clipped to the box may be at most this many times
+#: the CLF-only run's RMS error from the leader (the team's unconstrained tracking quality).
+C5_TRACKING_FACTOR = 2.0
+#: C7: with p = 5 the leader never leaves the box, so QP2 should track about as well as the
+#: unconstrained CLF-only run: at most this many times its RMS error.
+C7_TRACKING_FACTOR = 1.25
+#: C2: "practical tracking" means an RMS error below this fraction of the error of an agent
+#: that stays at the origin (the leader's own RMS).
+C2_TRACKING_FRACTION = 0.25
+#: C8: an agent "cannot follow" when it stays this far short of the leader's peak |x_01|.
+C8_SHORTFALL = 0.5
+#: C9: the paper's bound on a local QP solve, in seconds.
+C9_LIMIT_S = 0.05
+#: Times after which tracking errors are measured (the second half of the 50 s run).
+AFTER_S = 25.0
+
+
+class ClaimError(SafeCBFError, ValueError):
+    """A claim record is malformed: unknown claim, or a measurement without a needed value."""
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One claim of the paper, with its measurement and its criterion.
+
+    Attributes
+    ----------
+    key : str
+        ``"C1"`` ... ``"C9"``.
+    statement : str
+        What the paper says.
+    measures : str
+        What we measure, in words.
+    criterion : str
+        The criterion, as the sentence the ledger prints; :attr:`judge` is the same rule in
+        code.
+    judge : callable
+        ``judge(values) -> verdict``.
+    describe : callable
+        ``describe(values) -> str``: the measurement in one sentence with its numbers.
+    notebook : str
+        The notebook (file stem) that measures it.
+    section : str
+        The anchor of the notebook section that shows it.
+    """
+
+    key: str
+    statement: str
+    measures: str
+    criterion: str
+    judge: Callable[[Mapping], str]
+    describe: Callable[[Mapping], str]
+    notebook: str
+    section: str
+
+
+def _three(both: bool, one: bool) -> str:
+    return REPRODUCED if both else PARTLY if one else NOT_REPRODUCED
+
+
+def _safe(v: Mapping) -> bool:
+    """No excess over any bound (at the samples and between them), no infeasible step."""
+    s = v["safety"]
+    return (s["position_excess"] == 0.0 and s["position_excess_between_samples"] == 0.0
+            and s["velocity_excess"] == 0.0 and s["input_excess"] == 0.0
+            and s["infeasible_steps"] == 0)
+
+
+def _safety_text(s: Mapping) -> str:
+    if (s["position_excess"] == s["position_excess_between_samples"] == s["velocity_excess"]
+            == s["input_excess"] == 0.0):
+        excess = "no excess over any bound"
+    else:
+        excess = (f"largest excess: position {s['position_excess']:.3g} "
+                  f"({s['position_excess_between_samples']:.3g} between samples), velocity "
+                  f"{s['velocity_excess']:.3g}, input {s['input_excess']:.3g}")
+    return (f"{excess}, {s['infeasible_steps']} infeasible agent-steps, smallest barrier "
+            f"values h+ {s['min_h_plus']:.3g}, h- {s['min_h_minus']:.3g}, h_s "
+            f"{s['min_h_s']:.3g}")
+
+
+# --------------------------------------------------------------------------- C1
+def _judge_c1(v):
+    err, bound = v["error"], v["bound"]  # ordered from the largest eps to the smallest
+    within = all(e <= b for e, b in zip(err, bound, strict=True))
+    shrink = all(b1 < b0 for b0, b1 in zip(bound, bound[1:], strict=False)) and \
+        all(e1 < e0 for e0, e1 in zip(err, err[1:], strict=False))
+    return REPRODUCED if within and shrink else PARTLY if within else NOT_REPRODUCED
+
+
+def _describe_c1(v):
+    pairs = "; ".join(f"eps = {e:g}: {x:.3g} (bound {b:.3g})"
+                      for e, x, b in zip(v["eps"], v["error"], v["bound"], strict=True))
+    return f"largest ||x~||_2 after t = {AFTER_S:g} s: {pairs}"
+
+
+# --------------------------------------------------------------------------- C2
+def _judge_c2(v):
+    leaves = v["max_abs_x1"] > v["p"]
+    tracks = v["rms"] < C2_TRACKING_FRACTION * v["rms_standing_still"]
+    return _three(leaves and tracks, leaves or tracks)
+
+
+def _describe_c2(v):
+    return (f"max |x_i1| = {v['max_abs_x1']:.2f} against p = {v['p']:g} (agent "
+            f"{v['max_agent']}); RMS error from the leader after t = {AFTER_S:g} s "
+            f"{v['rms']:.3f}, against {v['rms_standing_still']:.3f} for an agent standing "
+            f"still at the origin")
+
+
+# --------------------------------------------------------------------------- C3
+def _judge_c3(v):
+    return REPRODUCED if v["count"] > 0 else NOT_REPRODUCED
+
+
+def _describe_c3(v):
+    if v["count"] == 0:
+        return (f"no infeasible QP1 step in {v['agent_steps']} agent-steps "
+                f"({v['solver_failures']} solver failures)")
+    return (f"first infeasible QP1 step at t = {v['first_time']:.3f} s (agent "
+            f"{v['first_agent']}); {v['count']} of {v['agent_steps']} agent-steps infeasible; "
+            f"the empty interval is at most {v['max_gap']:.2g} wide (l - u); "
+            + ("under the fallback input no position left the box" if v["fallback_excess"] == 0
+               else f"under the fallback input a position left the box by "
+                    f"{v['fallback_excess']:.3g}"))
+
+
+# --------------------------------------------------------------------------- C4
+def _judge_c4(v):
+    qp2_ok = v["qp2_infeasible_grid"] == 0 and v["qp2_infeasible_random"] == 0
+    return _three(qp2_ok and v["qp1_infeasible_in_safe_set"] > 0, qp2_ok)
+
+
+def _describe_c4(v):
+    return (f"QP2 infeasible at {v['qp2_infeasible_grid']} of {v['grid_states']} safe grid "
+            f"states (5 agents) and at {v['qp2_infeasible_random']} of {v['random_states']} "
+            f"random safe states; QP1 infeasible at {v['qp1_infeasible_in_safe_set']} of the "
+            f"same safe grid states")
+
+
+# --------------------------------------------------------------------------- C5
+def _judge_c5(v):
+    tracks = v["rms_reachable"] <= C5_TRACKING_FACTOR * v["rms_clf"]
+    return _three(_safe(v) and tracks, _safe(v))
+
+
+def _describe_c5(v):
+    return (f"{_safety_text(v['safety'])}; RMS distance to the leader clipped to the box "
+            f"after t = {AFTER_S:g} s {v['rms_reachable']:.3f} (0 is the best a safe "
+            f"controller can do), against {v['rms_clf']:.3f} for the unconstrained CLF-only "
+            f"run; RMS error from the leader {v['rms_inside']:.3f} while it is inside the box "
+            f"and distance to the clipped leader {v['rms_outside']:.3f} while it is outside")
+
+
+# --------------------------------------------------------------------------- C6
+def _judge_c6(v):
+    fewer = v["reversals_fig4"] < v["reversals_fig3"]
+    smaller = v["tv_u_fig4"] < v["tv_u_fig3"]
+    return _three(fewer and smaller, fewer or smaller)
+
+
+def _describe_c6(v):
+    return (f"mean input reversals per agent over {v['T']:g} s: {v['reversals_fig4']:.0f} "
+            f"(Fig. 4) against {v['reversals_fig3']:.0f} (Fig. 3); mean total variation of u "
+            f"{v['tv_u_fig4']:.1f} against {v['tv_u_fig3']:.1f}")
+
+
+# --------------------------------------------------------------------------- C7
+def _judge_c7(v):
+    tracks = v["rms"] <= C7_TRACKING_FACTOR * v["rms_clf"]
+    return _three(_safe(v) and tracks, _safe(v))
+
+
+def _describe_c7(v):
+    return (f"{_safety_text(v['safety'])}; RMS error from the leader after t = {AFTER_S:g} s "
+            f"{v['rms']:.3f}, against {v['rms_clf']:.3f} for the unconstrained CLF-only run "
+            f"(which reaches |x_i1| = {v['clf_max_abs_x1']:.2f}, beyond p = 5)")
+
+
+# --------------------------------------------------------------------------- C8
+def _judge_c8(v):
+    short = max(v["leader_peak"] - r for r in v["reach"]) > C8_SHORTFALL
+    return _three(_safe(v) and short, _safe(v))
+
+
+def _describe_c8(v):
+    reach = ", ".join(f"{r:.2f}" for r in v["reach"])
+    bounds = ", ".join(f"{p:g}" for p in v["p"])
+    return (f"{_safety_text(v['safety'])}; max |x_i1| per agent: {reach} (bounds {bounds}; "
+            f"the leader reaches {v['leader_peak']:.2f})")
+
+
+# --------------------------------------------------------------------------- C9
+def _judge_c9(v):
+    p99 = max(v["exact_p99_s"], v["clarabel_p99_s"])
+    median = max(v["exact_median_s"], v["clarabel_median_s"])
+    return _three(p99 < C9_LIMIT_S, median < C9_LIMIT_S)
+
+
+def _describe_c9(v):
+    def ms(x):
+        return f"{x * 1e3:.3g} ms"
+
+    return (f"per agent-QP, garbage collector running, on {v['machine']}: exact solver median "
+            f"{ms(v['exact_median_s'])}, 99th percentile {ms(v['exact_p99_s'])}, max "
+            f"{ms(v['exact_max_s'])} ({v['exact_count']} QPs); cvxpy + Clarabel median "
+            f"{ms(v['clarabel_median_s'])}, 99th percentile {ms(v['clarabel_p99_s'])}, max "
+            f"{ms(v['clarabel_max_s'])} ({v['clarabel_count']} QPs); the longest garbage "
+            f"collection during the Clarabel run took {ms(v['longest_gc_s'])}")
+
+
+_SAFE_SENTENCE = ("no excess over the position, velocity or input bound at any sample or "
+                  "between samples, and no infeasible step")
+
+#: The nine claims, in the paper's order.
+CLAIMS = {c.key: c for c in [
+    Claim("C1", "Theorem 1: the desired dynamics give practical consensus; the bound tends to "
+          "0 as eps -> 0",
+          "the largest tracking-error norm after t = 25 s under the desired dynamics, and "
+          "Theorem 1's bound, for eps = 1, 0.3, 0.1, 0.03, 0.01",
+          "reproduced when at every eps the error is within the bound and both the error and "
+          "the bound shrink from each eps to the next smaller one; partly when within the "
+          "bound without shrinking; not reproduced when the error exceeds the bound",
+          _judge_c1, _describe_c1, "01_desired_dynamics", "c1"),
+    Claim("C2", "Fig. 1: the CLF-only controller achieves practical tracking but violates "
+          "p = 3",
+          "the largest |x_i1| of the CLF-only run, and its RMS tracking error after t = 25 s",
+          "reproduced when the run leaves the box (max |x_i1| > p) and tracks, with an RMS "
+          f"error below {C2_TRACKING_FRACTION:g} times that of an agent standing still at the "
+          "origin; partly when only one of the two holds; not reproduced when neither does",
+          _judge_c2, _describe_c2, "02_clf_condition", "c2"),
+    Claim("C3", "Fig. 2: with the exponential CBF, QP1 becomes infeasible",
+          "infeasible QP1 agent-steps on Fig. 2's scenario (the rows' interval of w empty), "
+          "when the first occurs, and how wide the gap is",
+          "reproduced when at least one agent-step is infeasible (a solver failure does not "
+          "count: the closed form decides); not reproduced otherwise",
+          _judge_c3, _describe_c3, "04_qp1_infeasibility", "c3"),
+    Claim("C4", "Theorem 2: with the modified CBF a feasible w exists at every safe state",
+          "QP2's and QP1's feasibility on a dense grid of every agent's safe set "
+          "{h+ > 0, h- > 0, h_s > 0} and on random safe states",
+          "reproduced when QP2 is feasible at every safe state and QP1 is infeasible at some "
+          "of the same states (the modified barrier makes the difference); partly when QP2 is "
+          "always feasible but so is QP1; not reproduced when QP2 is infeasible at some safe "
+          "state",
+          _judge_c4, _describe_c4, "03_constraint_families", "c4"),
+    Claim("C5", "Fig. 3: QP2 keeps all constraints; agents track only where the leader is "
+          "inside [-3, 3]",
+          "bound excess, barrier minima and infeasible steps of Fig. 3's run; its RMS distance "
+          "to the leader clipped to the box after t = 25 s, against the CLF-only run",
+          f"reproduced when there is {_SAFE_SENTENCE}, and the RMS distance to the clipped "
+          f"leader is at most {C5_TRACKING_FACTOR:g} times the unconstrained CLF-only run's "
+          "RMS error; partly when safe but tracking worse; not reproduced when a bound is "
+          "exceeded or a QP is infeasible",
+          _judge_c5, _describe_c5, "05_qp2_safe_tracking", "c5"),
+    Claim("C6", "Fig. 4: with the leader's information and the dynamics known the inputs are "
+          "continuous (no chattering)",
+          "how often each input reverses direction, and the inputs' total variation, in "
+          "Fig. 4 against Fig. 3",
+          "reproduced when Fig. 4's inputs reverse less often and have a smaller total "
+          "variation than Fig. 3's; partly when only one of the two holds; not reproduced "
+          "when neither does",
+          _judge_c6, _describe_c6, "05_qp2_safe_tracking", "c6"),
+    Claim("C7", "Fig. 5: with p = 5 the agents track the leader within the constraints",
+          "bound excess and infeasible steps of Fig. 5's run, and its RMS tracking error "
+          "after t = 25 s against the CLF-only run",
+          f"reproduced when there is {_SAFE_SENTENCE}, and the RMS error is at most "
+          f"{C7_TRACKING_FACTOR:g} times the unconstrained CLF-only run's (the leader never "
+          "leaves this box, so the best safe controller tracks as well as the unconstrained "
+          "one); partly when safe but tracking worse; not reproduced when unsafe",
+          _judge_c7, _describe_c7, "06_position_bounds", "c7"),
+    Claim("C8", "Fig. 6: with p = [2, 3, 2, 4, 2] not every agent can follow the leader, yet "
+          "all stay safe",
+          "bound excess and infeasible steps of Fig. 6's run, and how far each agent gets",
+          f"reproduced when there is {_SAFE_SENTENCE}, and some agent stays more than "
+          f"{C8_SHORTFALL:g} short of the leader's peak; partly when safe but every agent "
+          "follows; not reproduced when unsafe",
+          _judge_c8, _describe_c8, "06_position_bounds", "c8"),
+    Claim("C9", "The local QP solve time is below 0.05 s",
+          "the distribution of wall times per agent-QP of both solvers, with Python's garbage "
+          "collector running",
+          "reproduced when the 99th percentile of both solvers is below 0.05 s; partly when "
+          "only the median is; not reproduced when the median is not (the maximum is shown "
+          "but not judged: in Python it measures the garbage collector's pauses as much as "
+          "the solver)",
+          _judge_c9, _describe_c9, "06_position_bounds", "c9"),
+]}
+
+
+def judge(key: str, values: Mapping) -> str:
+    """Judge a measurement by claim ``key``'s criterion.
+
+    Parameters
+    ----------
+    key : str
+        ``"C1"`` ... ``"C9"``.
+    values : mapping
+        The measurement (the keys the claim's ``judge`` reads).
+
+    Returns
+    -------
+    str
+        One of :data:`VERDICTS`.
+
+    Raises
+    ------
+    ClaimError
+        If the claim is unknown or the measurement lacks a value the criterion needs.
+    """
+    if key not in CLAIMS:
+        raise ClaimError(f"claim {key!r} does not exist, expected one of {list(CLAIMS)}")
+    try:
+        return CLAIMS[key].judge(values)
+    except (KeyError, TypeError) as exc:
+        raise ClaimError(f"claim {key}: the measurement lacks {exc}") from None
+
+
+def _jsonable(value):
+    """Plain JSON types for a measurement (numpy scalars and arrays included)."""
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if hasattr(value, "tolist"):  # numpy arrays and scalars
+        return _jsonable(value.tolist())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None if math.isnan(value) else value
+    return value
+
+
+def record(key: str, values: Mapping) -> dict:
+    """Judge claim ``key`` on ``values`` and record it for the report.
+
+    The record is written (as ``claim-<key>.json``) only while the report is being built;
+    outside a build it is just returned, so a notebook can print it.
+
+    Parameters
+    ----------
+    key : str
+        ``"C1"`` ... ``"C9"``.
+    values : mapping
+        The measurement.
+
+    Returns
+    -------
+    dict
+        ``claim``, ``statement``, ``measures``, ``criterion``, ``measured`` (the sentence
+        with the numbers), ``verdict``, ``values``, ``notebook``, ``section``.
+
+    Raises
+    ------
+    ClaimError
+        As :func:`judge`.
+    """
+    from .analysis import write_record
+
+    values = _jsonable(values)
+    verdict = judge(key, values)
+    c = CLAIMS[key]
+    rec = {"claim": key, "statement": c.statement, "measures": c.measures,
+           "criterion": c.criterion, "measured": c.describe(values), "verdict": verdict,
+           "values": values, "notebook": c.notebook, "section": c.section}
+    json.dumps(rec)  # fail here, in the notebook, if something is not JSON
+    write_record(f"claim-{key}", rec)
+    return rec
+
+
+def format_record(rec: Mapping) -> str:
+    """Format a claim record as the notebook prints it: verdict, measurement, criterion.
+
+    Parameters
+    ----------
+    rec : mapping
+        A record returned by :func:`record`.
+
+    Returns
+    -------
+    str
+        Three lines.
+    """
+    return (f"{rec['claim']}: {rec['verdict'].upper()}\n  measured: {rec['measured']}\n"
+            f"  criterion: {rec['criterion']}")

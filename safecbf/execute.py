@@ -1,0 +1,178 @@
+"""Run a notebook as Jupyter does, and fail on anything a reader would see as an error.
+
+Both the test suite and the report build execute the classroom notebooks through
+:func:`run_notebook`, so what the tests check is what a reader gets: figures rendered by the
+inline backend (a mathtext error in a legend shows up at that moment, not earlier), and every
+output inspected. A cell that raises, an error output that did not stop the cell (IPython
+shows a failing figure formatter that way), and any text on stderr all stop the run with a
+:class:`NotebookError` naming the notebook and the cell, counted from 1 as a reader counts.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import tempfile
+from pathlib import Path
+
+from .analysis import RECORD_DIR_ENV
+from .errors import SafeCBFError
+
+__all__ = ["INLINE_BACKEND", "NotebookError", "first_problem", "run_notebook"]
+
+#: The backend Jupyter uses: figures become PNG outputs of the cell that shows them.
+INLINE_BACKEND = "module://matplotlib_inline.backend_inline"
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
+class NotebookError(SafeCBFError):
+    """A notebook failed: a cell raised, showed an error, wrote to stderr, or the kernel died.
+
+    Parameters
+    ----------
+    message : str
+        One line: the notebook, the cell (counted from 1) and what went wrong.
+    notebook : str
+        The notebook's file name.
+    cell : int or None
+        The failing cell, counted from 1 (None when no cell was running).
+    """
+
+    def __init__(self, message: str, notebook: str, cell: int | None):
+        super().__init__(message)
+        self.notebook, self.cell = notebook, cell
+
+
+def plain(text: str) -> str:
+    """Return ``text`` without ANSI colour codes.
+
+    Parameters
+    ----------
+    text : str
+        Text, possibly coloured by IPython.
+
+    Returns
+    -------
+    str
+    """
+    return _ANSI.sub("", text)
+
+
+def _one_line(text: str) -> str:
+    return " ".join(line.strip() for line in plain(text).splitlines() if line.strip())
+
+
+def _last_line(text: str) -> str:
+    lines = [line.strip() for line in plain(text).strip().splitlines() if line.strip()]
+    return lines[-1] if lines else ""
+
+
+def first_problem(nb) -> tuple[int, str] | None:
+    """Find the first cell whose outputs show an error or stderr text.
+
+    Parameters
+    ----------
+    nb : nbformat.NotebookNode
+        An executed notebook.
+
+    Returns
+    -------
+    (int, str) or None
+        The cell (counted from 1) and a one-line description, or None when all is clean.
+    """
+    for index, cell in enumerate(nb.cells, 1):
+        for out in cell.get("outputs", []):
+            if out.get("output_type") == "error":
+                return index, f"{out.get('ename', 'Error')}: {_one_line(out.get('evalue', ''))}"
+            if out.get("output_type") == "stream" and out.get("name") == "stderr":
+                return index, f"wrote to stderr: {_last_line(out.get('text', ''))}"
+    return None
+
+
+def run_notebook(path, record_dir=None, timeout: int = 600):
+    """Execute ``path`` in a fresh kernel, as Jupyter would, and check every output.
+
+    Parameters
+    ----------
+    path : str or Path
+        The notebook.
+    record_dir : str or Path, optional
+        Where the notebook's checks write their records (see :mod:`safecbf.analysis`);
+        None: they write nothing.
+    timeout : int
+        Seconds allowed per cell.
+
+    Returns
+    -------
+    nbformat.NotebookNode
+        The executed notebook, with its outputs.
+
+    Raises
+    ------
+    NotebookError
+        If a cell raises, times out, shows an error output or writes to stderr, or the kernel
+        dies; the message names the notebook and the cell (counted from 1).
+    """
+    import nbformat
+    from nbclient import NotebookClient
+    from nbclient.exceptions import CellExecutionError, CellTimeoutError, DeadKernelError
+    from traitlets.config import Config
+
+    path = Path(path)
+    nb = nbformat.read(path, as_version=4)
+    running = {}
+
+    def on_cell_start(cell, cell_index):
+        running["index"] = cell_index + 1
+
+    # IPC transport: the kernel talks over local sockets, so it does not warn on stderr that
+    # it runs over TCP without encryption.
+    # The socket path must be absolute: the kernel runs in the notebook's directory.
+    sockets = Path(tempfile.mkdtemp(prefix="safecbf-kernel-"))
+    # nbclient creates (and shuts down) the kernel manager from this configuration.
+    config = Config({"KernelManager": {"transport": "ipc", "ip": str(sockets / "kernel")}})
+    client = NotebookClient(nb, timeout=timeout, kernel_name="python3", config=config,
+                            resources={"metadata": {"path": str(path.parent)}},
+                            on_cell_start=on_cell_start)
+    # The kernel inherits this process's environment: point it at the record directory and
+    # give it Jupyter's inline backend (a MPLBACKEND=Agg inherited from a test runner would
+    # leave every figure unrendered, and a broken one unnoticed).
+    changes = {RECORD_DIR_ENV: None if record_dir is None else str(record_dir),
+               "MPLBACKEND": INLINE_BACKEND}
+    saved = {k: os.environ.get(k) for k in changes}
+    for key, value in changes.items():
+        _set_env(key, value)
+
+    def fail(what: str):
+        cell = running.get("index")
+        where = f"cell {cell}" if cell is not None else "before its first cell"
+        return NotebookError(f"notebook {path.name} failed in {where}: {what}", path.name, cell)
+
+    try:
+        client.execute()
+    except CellTimeoutError:
+        raise fail(f"the cell ran longer than {timeout} s") from None
+    except CellExecutionError as exc:
+        ename = getattr(exc, "ename", "") or "Error"
+        evalue = _one_line(getattr(exc, "evalue", "") or _last_line(str(exc)))
+        raise fail(f"{ename}: {evalue}") from None
+    except DeadKernelError:
+        raise fail("the kernel died") from None
+    finally:
+        for key, value in saved.items():
+            _set_env(key, value)
+        shutil.rmtree(sockets, ignore_errors=True)
+    problem = first_problem(nb)
+    if problem is not None:
+        cell, what = problem
+        raise NotebookError(f"notebook {path.name} failed in cell {cell}: {what}", path.name,
+                            cell)
+    return nb
+
+
+def _set_env(key: str, value: str | None) -> None:
+    if value is None:
+        os.environ.pop(key, None)
+    else:
+        os.environ[key] = value
