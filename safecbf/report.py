@@ -1,35 +1,63 @@
-"""The reproduction report: execute every notebook, convert to HTML, write a claims ledger.
+"""The reproduction report: execute every notebook, convert it, compose the index from records.
 
-``make report`` (``python -m safecbf report``) builds into a temporary directory beside the
-target and swaps it in only when every notebook ran, so a failure leaves the previous
-complete report in place. The notebooks' checks write their measurements (claims, figures,
-findings) as JSON into the build; the index is composed from those records only.
+``make report`` (``python -m safecbf report``) runs each notebook in a fresh kernel through
+:func:`safecbf.execute.run_notebook` (so a cell that raises, an error output or any stderr
+text stops the build, naming the notebook and the cell), converts it to HTML, and composes the
+index from the records the notebooks wrote during this build: claims and their verdicts,
+safety margins, the solvers' agreement, figures and findings. The pages come from the Jinja2
+templates and the stylesheet in ``reports/``; this module only gathers and renders.
+
+Nothing of the user's is lost:
+
+* the build goes into a temporary directory beside the target and replaces it only when
+  everything succeeded, so a failure or Ctrl-C leaves the previous report as it was;
+* a target that holds anything safecbf did not write (no :data:`MARKER` file) is refused,
+  never emptied; a target that is a file is refused too;
+* a lock file serialises concurrent builds of one target (the second waits), and every path
+  out of a build, success, failure or interruption, removes its temporary directories.
 """
 
 from __future__ import annotations
 
 import base64
+import contextlib
 import datetime as dt
-import html
+import fcntl
 import json
 import os
 import platform
+import re
 import shutil
+import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
-from .analysis import RECORD_DIR_ENV
+from .claims import CLAIMS, VERDICTS
 from .errors import SafeCBFError
-from .scenarios import CAPTIONS, FIGURES, PAPER_CONTROLLER, PROVENANCE, REASONS, paper
+from .execute import NotebookError, run_notebook
+from .scenarios import (
+    CAPTIONS,
+    FIG4_REASONS,
+    FIGURES,
+    PAPER_CONTROLLER,
+    REASONS,
+    paper,
+)
 from .simulate import versions
 
-__all__ = ["ReportError", "build_report"]
+__all__ = ["EDITIONS", "MARKER", "ReportError", "build_report", "render_index"]
 
 ROOT = Path(__file__).resolve().parent.parent
 NOTEBOOKS = ROOT / "notebooks"
-CLAIMS = [f"C{k}" for k in range(1, 10)]
+REPORTS = ROOT / "reports"
+TEMPLATES = REPORTS / "templates"
+#: The file that marks a directory as a report safecbf wrote (and may therefore replace).
+MARKER = ".safecbf-report"
+#: ``student``: exercise answers removed; ``teacher``: answers shown.
+EDITIONS = ("student", "teacher")
 #: MathJax 2 from jupyter-server-mathjax. Its HTML-CSS output needs web fonts, which a
 #: browser refuses to load from file:// pages; the local config written by
 #: :func:`_copy_mathjax` selects the native MathML output instead (no fonts, no network).
@@ -39,83 +67,149 @@ MATHJAX_LOCAL_CONFIG = """MathJax.Hub.Config({menuSettings: {renderer: "NativeMM
                imageFont: null}});
 MathJax.Ajax.loadComplete("[MathJax]/config/safecbf.js");
 """
-HIDE_TAGS = {"answer"}
-#: Our explanation, per claim, should its measurement not reproduce the paper.
+ANSWER_TAG = "answer"
+#: Where a claim is not reproduced, what we think the reason is (no numbers: those are in
+#: the claim's record and the findings).
 WHY_NOT = {
-    "C6": "In our reconstruction Fig. 3's inputs do not chatter, so there is nothing for the "
-          "leader's information to remove; Fig. 4's do at the 1 ms sampling, and a ten times "
-          "faster sampling removes that (see the finding above). The paper's sampling and "
-          "solver details are on the missing page.",
-    "C5": "Safety holds; the tracking part depends on the reconstructed leader and graph.",
+    "C5": "The safety part of the claim is judged separately from the tracking part in the "
+          "criterion; tracking depends on the reconstructed leader, graph and gains.",
+    "C6": "The finding on sampling above says what a finer sampling changes; the paper's "
+          "sampling period and solver details are on the missing page.",
 }
 
 
 class ReportError(SafeCBFError):
-    """A notebook failed while the report was being built.
+    """The report could not be built; the previous report, if any, is untouched.
 
     Parameters
     ----------
     message : str
-        Which notebook, which cell, which error.
-    notebook : str
-        The notebook's file name.
-    cell : int or None
-        Zero-based index of the failing cell.
+        One line: what went wrong (the notebook and its cell, counted from 1, when a
+        notebook failed) and what to do.
+    notebook : str, optional
+        The failing notebook's file name.
+    cell : int, optional
+        The failing cell, counted from 1.
     """
 
-    def __init__(self, message: str, notebook: str, cell: int | None):
+    def __init__(self, message: str, notebook: str | None = None, cell: int | None = None):
         super().__init__(message)
         self.notebook, self.cell = notebook, cell
 
 
-def _execute(path: Path, record_dir: Path, timeout: int):
-    import nbformat
-    from nbclient import NotebookClient
-    from nbclient.exceptions import CellExecutionError
+# --------------------------------------------------------------------------- the target
+def _check_target(out: Path) -> None:
+    """Refuse a target that is a file, or a directory holding files we did not write."""
+    if out.exists() and not out.is_dir():
+        raise ReportError(f"--out {out} is a file, not a directory; the report is a directory "
+                          "of pages: choose a new directory, an empty one or an earlier report")
+    if out.is_dir() and not (out / MARKER).exists():
+        foreign = sorted(p.name for p in out.iterdir())
+        if foreign:
+            shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+            raise ReportError(
+                f"--out {out} holds files that safecbf did not write ({shown}); nothing was "
+                "touched. Choose a new or empty directory, or one holding an earlier report")
 
-    nb = nbformat.read(path, as_version=4)
-    failed = {}
 
-    def on_cell_error(cell, cell_index, execute_reply):
-        failed["index"] = cell_index
+@contextlib.contextmanager
+def _locked(out: Path):
+    """Hold an exclusive lock on ``out`` for the whole build; wait if another build holds it.
 
-    client = NotebookClient(nb, timeout=timeout, kernel_name="python3",
-                            resources={"metadata": {"path": str(path.parent)}},
-                            on_cell_error=on_cell_error)
-    # The kernel inherits this process's environment: point it at the record directory, and
-    # give it the inline backend (headless too) so that figures land in the pages; a
-    # MPLBACKEND=Agg inherited from the Makefile would leave the pages without figures.
-    saved = {k: os.environ.get(k) for k in (RECORD_DIR_ENV, "MPLBACKEND")}
-    os.environ[RECORD_DIR_ENV] = str(record_dir)
-    os.environ["MPLBACKEND"] = "module://matplotlib_inline.backend_inline"
+    The lock file sits beside the target and is removed when released; after acquiring, the
+    file is checked to be the one at the path (a releasing build may have just removed it).
+    """
+    path = out.parent / f".{out.name}.lock"
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "another process"
+            print(f"waiting: the report in {out} is being built by process {holder}",
+                  file=sys.stderr, flush=True)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        try:
+            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)  # the file was removed by the build we waited for: lock the new one
     try:
-        client.execute()
-    except CellExecutionError as exc:
-        idx = failed.get("index")
-        last = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
-        raise ReportError(f"notebook {path.name} failed in cell {idx}: {last}", path.name,
-                          idx) from exc
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        yield
     finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
-    return nb
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(path)
+        os.close(fd)
 
 
-def _to_html(nb, title: str) -> str:
+def _swap(tmp: Path, out: Path) -> None:
+    """Put the finished build ``tmp`` in place of ``out``, with Ctrl-C held off meanwhile."""
+    old = None
+    masked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        if out.exists():
+            old = Path(tempfile.mkdtemp(prefix=f"{out.name}.old-", dir=out.parent))
+            os.rename(out, old / out.name)
+        try:
+            os.rename(tmp, out)
+        except OSError:
+            if old is not None:
+                os.rename(old / out.name, out)
+            raise
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, masked)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+# --------------------------------------------------------------------------- pages
+def _jinja():
+    import jinja2
+
+    return jinja2.Environment(loader=jinja2.FileSystemLoader(TEMPLATES),
+                              autoescape=jinja2.select_autoescape(["html", "j2"]),
+                              undefined=jinja2.StrictUndefined, keep_trailing_newline=True)
+
+
+def _nav(env, pages: list[dict], index: int | None) -> str:
+    prev = pages[index - 1] if index is not None and index > 0 else None
+    nxt = pages[index + 1] if index is not None and index + 1 < len(pages) else None
+    return env.get_template("nav.html.j2").render(prev=prev, next=nxt)
+
+
+def _notebook_html(nb, title: str, nav: str, edition: str) -> str:
     from nbconvert import HTMLExporter
     from nbconvert.preprocessors import TagRemovePreprocessor
 
     exporter = HTMLExporter(template_name="lab")
     exporter.mathjax_url = f"mathjax/MathJax.js?config={MATHJAX_CONFIG}"
-    exporter.register_preprocessor(TagRemovePreprocessor(remove_cell_tags=HIDE_TAGS),
-                                   enabled=True)
+    if edition == "student":
+        exporter.register_preprocessor(TagRemovePreprocessor(remove_cell_tags={ANSWER_TAG}),
+                                       enabled=True)
     body, _ = exporter.from_notebook_node(nb, resources={"metadata": {"name": title}})
     # require.js is fetched from a CDN by the lab template and only serves widgets, which
-    # these notebooks do not use; the report must open offline.
-    return body.replace(f'<script src="{exporter.require_js_url}"></script>', "")
+    # the static pages do not run; the report must open offline.
+    body = body.replace(f'<script src="{exporter.require_js_url}"></script>', "")
+    return re.sub(r"(<body[^>]*>)", lambda m: m.group(1) + nav, body, count=1)
+
+
+def _mathematics_html(env, nav_pages: list[dict]) -> str:
+    from nbconvert.filters.markdown_mistune import markdown2html_mistune
+
+    text = (REPORTS / "mathematics.md").read_text(encoding="utf-8")
+    return env.get_template("page.html.j2").render(
+        title="safecbf: the mathematics", mathjax_config=MATHJAX_CONFIG,
+        content=_markup(markdown2html_mistune(text)), prev=None, next=None)
+
+
+def _markup(html: str):
+    from markupsafe import Markup
+
+    return Markup(html)  # our own page, converted from our own markdown: no escaping
 
 
 def _copy_mathjax(target: Path) -> None:
@@ -137,203 +231,269 @@ def _git_commit() -> str:
         return "unknown"
 
 
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+# --------------------------------------------------------------------------- the index
 def _read(record_dir: Path, pattern: str) -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted(record_dir.glob(pattern))]
 
 
-def _parameters_table() -> str:
-    rows = []
+def _fmt(v) -> str:
+    import numpy as np
+
+    if isinstance(v, np.ndarray):
+        v = np.round(v, 3)
+        return f"{v[0]:g}" if np.all(v == v[0]) else "[" + ", ".join(f"{x:g}" for x in v) + "]"
+    if isinstance(v, tuple):
+        return "[" + ", ".join(f"{x:g}" for x in v) + "]"
+    return str(v)
+
+
+#: The parameter table's rows: name (a key of the scenarios' provenance) -> value getter.
+PARAMETERS = [
+    ("N", lambda s: s.n_agents), ("m_hat (g = 1/m_hat)", lambda s: 1 / s.g),
+    ("alpha", lambda s: s.alpha), ("beta", lambda s: s.beta), ("f_hat", lambda s: s.f_hat),
+    ("p", lambda s: s.p), ("q", lambda s: s.q), ("v", lambda s: s.v),
+    ("true_mass", lambda s: s.true_mass), ("k1", lambda s: s.k1), ("k2", lambda s: s.k2),
+    ("eps", lambda s: s.eps), ("lam", lambda s: s.lam), ("rho", lambda s: s.rho),
+    ("slack_weight", lambda s: s.slack_weight),
+    ("adjacency", lambda s: "ring 1-2-3-4-5-1, unit weights"),
+    ("leader_weights", lambda s: s.leader_weights), ("leader", lambda s: s.leader),
+    ("leader_velocity_known", lambda s: s.leader_velocity_known),
+    ("x1_0", lambda s: s.x1_0), ("x2_0", lambda s: s.x2_0), ("T", lambda s: s.T),
+    ("dt", lambda s: s.dt),
+    ("infeasibility policy", lambda s: "midpoint of the empty interval, saturated"),
+]
+
+
+def _parameters() -> list[dict]:
+    """Each parameter's value and provenance, grouped by the figures that share them."""
     scs = {name: paper(name) for name in FIGURES}
-    fields = [("N", lambda s: s.n_agents), ("m_hat (g = 1/m_hat)", lambda s: 1 / s.g),
-              ("alpha", lambda s: s.alpha), ("beta", lambda s: s.beta),
-              ("f_hat", lambda s: s.f_hat), ("p", lambda s: s.p), ("q", lambda s: s.q),
-              ("v", lambda s: s.v), ("true_mass", lambda s: s.true_mass),
-              ("k1", lambda s: s.k1), ("k2", lambda s: s.k2), ("eps", lambda s: s.eps),
-              ("lam", lambda s: s.lam), ("rho", lambda s: s.rho),
-              ("slack_weight", lambda s: s.slack_weight),
-              ("adjacency", lambda s: "ring 1-2-3-4-5-1, unit weights"),
-              ("leader_weights", lambda s: s.leader_weights), ("leader", lambda s: s.leader),
-              ("leader_velocity_known", lambda s: s.leader_velocity_known),
-              ("x1_0", lambda s: s.x1_0), ("x2_0", lambda s: s.x2_0), ("T", lambda s: s.T),
-              ("dt", lambda s: s.dt),
-              ("infeasibility policy", lambda s: "midpoint of the empty interval, saturated")]
-
-    def fmt(v):
-        import numpy as np
-
-        if isinstance(v, np.ndarray):
-            v = np.round(v, 3)
-            return str(v[0]) if np.all(v == v[0]) else str(v.tolist())
-        if isinstance(v, tuple):
-            return str(list(v))
-        return str(v)
-
-    for name, get in fields:
-        values = {f: fmt(get(s)) for f, s in scs.items()}
-        distinct = sorted(set(values.values()), key=list(values.values()).index)
-        if len(distinct) == 1:
-            shown = html.escape(distinct[0])
-        else:
-            shown = "<br>".join(
-                html.escape(f"{', '.join(f for f in FIGURES if values[f] == d)}: {d}")
-                for d in distinct)
-        prov = PROVENANCE[name]
-        rows.append(f"<tr><td><code>{html.escape(name)}</code></td><td>{shown}</td>"
-                    f"<td class='{prov}'>{prov}</td>"
-                    f"<td>{html.escape(REASONS.get(name, ''))}</td></tr>")
-    return ("<table><tr><th>parameter</th><th>value</th><th>provenance</th><th>note</th></tr>"
-            + "".join(rows) + "</table>")
+    rows = []
+    for name, get in PARAMETERS:
+        groups: list[dict] = []
+        for fig, sc in scs.items():
+            prov = sc.provenance[name]
+            reason = (FIG4_REASONS.get(name) if fig == "fig4" and name in FIG4_REASONS
+                      else REASONS.get(name, ""))
+            key = (_fmt(get(sc)), prov, reason)
+            for g in groups:
+                if g["key"] == key:
+                    g["figs"].append(fig)
+                    break
+            else:
+                groups.append({"key": key, "figs": [fig]})
+        rows.append({"name": name, "groups": [
+            {"figures": "" if len(groups) == 1 else ", ".join(g["figs"]), "value": g["key"][0],
+             "provenance": g["key"][1], "reason": g["key"][2]} for g in groups]})
+    return rows
 
 
-def _img(path: Path) -> str:
-    data = base64.b64encode(path.read_bytes()).decode()
-    return f"<img alt='{path.stem}' src='data:image/png;base64,{data}'>"
+def _claim_list(keys: list[str]) -> str:
+    return ", ".join(keys)
 
 
-def _index(record_dir: Path, timings: dict, pages: dict, wall: float) -> str:
+def _summary(claims: dict, safety: list[dict], agreement: dict) -> list[str]:
+    """Compose the summary's sentences, each from a record of this build."""
+    by_verdict = {v: [c for c in CLAIMS if claims[c]["verdict"] == v] for v in VERDICTS}
+    counts = "; ".join(f"{len(keys)} {verdict} ({_claim_list(keys)})"
+                       for verdict, keys in by_verdict.items() if keys)
+    out = [f"We rebuilt both controllers and two solvers for them. {agreement['text']}",
+           f"Of the paper's {len(CLAIMS)} claims: {counts}. The ledger gives each measurement "
+           "and the criterion that judged it."]
+    c3 = claims["C3"]["values"]
+    if c3["count"] > 0:
+        out.append(f"QP1 first became infeasible at t = {c3['first_time']:.2f} s on Fig. 2's "
+                   f"scenario ({c3['count']} infeasible agent-steps in all).")
+    else:
+        out.append("QP1 never became infeasible on Fig. 2's scenario in this build.")
+    qp2 = [s for s in safety if s["controller"] == "qp2"]
+    unsafe = [s["scenario"] for s in qp2 if s["infeasible_steps"] or any(
+        s[k] > 0 for k in ("position_excess", "position_excess_between_samples",
+                           "velocity_excess", "input_excess"))]
+    names = ", ".join(s["scenario"] for s in qp2)
+    if not unsafe:
+        out.append(f"In the {len(qp2)} QP2 runs ({names}) no bound was exceeded and no QP was "
+                   "infeasible, measured on the sampled-data simulation at every sample and "
+                   "between samples; the paper's guarantee itself is for continuous time (see "
+                   "the safety table).")
+    else:
+        out.append(f"Of the {len(qp2)} QP2 runs ({names}), {', '.join(unsafe)} exceeded a "
+                   "bound or had an infeasible step in the sampled-data simulation (see the "
+                   "safety table).")
+    return out
+
+
+def render_index(record_dir, timings: dict | None = None, pages: dict | None = None,
+                 wall: float = 0.0, edition: str = "student") -> str:
+    """Compose the index page from the records a build's notebooks wrote.
+
+    Parameters
+    ----------
+    record_dir : str or Path
+        The records (``claim-*.json``, ``safety-*.json``, ``measurement-*.json``,
+        ``figure-*``, ``finding-*.json``).
+    timings : dict, optional
+        Notebook stem -> seconds it took.
+    pages : dict, optional
+        Notebook stem -> its page's file name (a claim links to its notebook when present).
+    wall : float
+        Seconds the build took.
+    edition : {"student", "teacher"}
+        Which edition the index belongs to.
+
+    Returns
+    -------
+    str
+        The HTML page.
+
+    Raises
+    ------
+    ReportError
+        If a claim, a figure, the safety records or the solvers' agreement were not recorded.
+    """
+    record_dir = Path(record_dir)
+    timings, pages = dict(timings or {}), dict(pages or {})
     claims = {r["claim"]: r for r in _read(record_dir, "claim-*.json")}
     missing = [c for c in CLAIMS if c not in claims]
     if missing:
-        raise ReportError(f"no notebook recorded claim(s) {missing}", "index", None)
-    verdicts = [claims[c]["verdict"] for c in CLAIMS]
-    n_rep = verdicts.count("reproduced")
-    ledger = []
-    for c in CLAIMS:
-        r = claims[c]
-        link = f"{pages[r['notebook']]}#{r['section']}"
-        ledger.append(
-            f"<tr id='{c}'><td>{c}</td><td>{html.escape(r['statement'])}</td>"
-            f"<td class='measured'>{html.escape(r['measured'])}</td>"
-            f"<td class='verdict {r['verdict'].replace(' ', '-')}'>{r['verdict']}</td>"
-            f"<td><a href='{link}'>{r['notebook']}</a></td></tr>")
+        raise ReportError(f"no notebook recorded claim(s) {missing}")
+    safety = sorted(_read(record_dir, "safety-*.json"), key=lambda s: s["scenario"])
+    if not safety:
+        raise ReportError("no notebook recorded a run's safety margins")
+    measurements = {r["key"]: r for r in _read(record_dir, "measurement-*.json")}
+    if "solver-agreement" not in measurements:
+        raise ReportError("no notebook recorded the solvers' agreement")
     figures = []
     for name in FIGURES:
         png = record_dir / f"figure-{name}.png"
         if not png.exists():
-            raise ReportError(f"no notebook recorded figure {name}", "index", None)
-        figures.append(f"<figure>{_img(png)}<figcaption><b>{name}</b> "
-                       f"({PAPER_CONTROLLER[name].upper()}): "
-                       f"{html.escape(CAPTIONS[name])}</figcaption></figure>")
-    findings = "".join(
-        f"<li><b>{html.escape(f['title'])}.</b> {html.escape(f['text'])} "
-        f"(<a href='{pages[f['notebook']]}'>{f['notebook']}</a>)</li>"
-        for f in _read(record_dir, "finding-*.json"))
-    not_rep = [c for c in CLAIMS if claims[c]["verdict"] != "reproduced"]
-    findings += "".join(
-        f"<li><b>{c} is {claims[c]['verdict']}.</b> "
-        f"{html.escape(claims[c]['measured'][:1].upper() + claims[c]['measured'][1:])}. "
-        f"{html.escape(WHY_NOT.get(c, ''))}</li>" for c in not_rep)
-    ver = versions()
-    env_rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(v))}</td></tr>"
-                       for k, v in ver.items())
-    env_rows += (f"<tr><td>machine</td><td>{html.escape(platform.machine())}, "
-                 f"{os.cpu_count()} cores</td></tr>"
-                 f"<tr><td>date</td><td>{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M UTC}"
-                 f"</td></tr><tr><td>git commit</td><td>{html.escape(_git_commit())}</td></tr>")
-    env_rows += "".join(f"<tr><td>notebook {html.escape(k)}</td><td>{v:.1f} s</td></tr>"
-                        for k, v in timings.items())
-    env_rows += f"<tr><td>report build</td><td>{wall:.1f} s</td></tr>"
-    nav = " · ".join(f"<a href='{p}'>{html.escape(k)}</a>" for k, p in pages.items())
-    return f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8">
-<title>safecbf: reproduction report</title>
-<script type="text/x-mathjax-config">
-MathJax.Hub.Config({{tex2jax: {{inlineMath: [['$','$']], displayMath: [['$$','$$']]}},
-  messageStyle: 'none'}});
-</script>
-<script src="mathjax/MathJax.js?config={MATHJAX_CONFIG}"></script>
-<style>
-body {{ font-family: sans-serif; max-width: 1100px; margin: 2em auto; line-height: 1.45;
-       padding: 0 1em; }}
-table {{ border-collapse: collapse; margin: 1em 0; }}
-td, th {{ border: 1px solid #ccc; padding: 4px 8px; vertical-align: top; font-size: 0.92em; }}
-.reproduced {{ background: #dff0d8; }} .partly {{ background: #fcf8e3; }}
-.not-reproduced {{ background: #f2dede; }} .paper {{ color: #2a6; }}
-.reconstructed {{ color: #b60; }} figure {{ margin: 1.5em 0; }} img {{ max-width: 100%; }}
-</style></head><body>
-<h1>Safe consensus tracking with CBFs: a reproduction</h1>
-<p>J. Fu, G. Wen, X. Yu, <i>Safe Consensus Tracking With Guaranteed Full State and Input
-Constraints: A Control Barrier Function-Based Approach</i>, IEEE TAC 68(12):8075–8081, 2023.</p>
-<p>Notebooks: {nav}</p>
-<h2 id="summary">Summary</h2>
-<ol>
-<li>The paper: robots track a leader with a QP mixing a CLF consensus condition and CBF conditions
- on position, velocity and input; the exponential CBF (QP1) can become infeasible, the
- braking-distance CBF (QP2) cannot.</li>
-<li>We rebuilt both controllers, an exact closed-form solver and a cvxpy + Clarabel reference that
- agree, and simulated the paper's six scenarios (parameters the missing page lacks are
- reconstructed, see below).</li>
-<li>{n_rep} of the 9 claims reproduce; {', '.join(not_rep) or 'none'}
- {'do' if len(not_rep) != 1 else 'does'} not fully (see the ledger).</li>
-<li>QP1 loses feasibility at t = {claims['C3']['values']['first_time']:.2f} s; QP2 keeps
- every constraint with no infeasible step in every scenario.</li>
-<li>The barrier used by QP2 is $h^+_{{ri}} = p_i - x_{{i1}} - \\frac{{x_{{i2}}^2}}{{2\\gamma_i}}$, the
- braking distance at the guaranteed deceleration $\\gamma_i = q_i g_i - \\alpha_i - \\beta_i$.</li>
-</ol>
-<h2 id="claims">Claims ledger</h2>
-<table><tr><th>#</th><th>the paper says</th><th>we measured</th><th>verdict</th><th>shown in</th></tr>
-{''.join(ledger)}</table>
-<h2 id="parameters">Parameters and their provenance</h2>
-<p>The page of the paper that holds QP2, Theorem 4 and the start of the simulation section
-(p. 8079) is missing from our source text. Every parameter printed on the surviving pages is
-marked <span class="paper">paper</span>; the others are <span class="reconstructed">reconstructed</span>:
-chosen by this project so that every qualitative claim can be checked, with the reason given.</p>
-{_parameters_table()}
-<h2 id="figures">Figures</h2>
-{''.join(figures)}
-<h2 id="beyond">Beyond the paper</h2><ul>{findings}</ul>
-<h2 id="environment">Environment</h2><table>{env_rows}</table>
-</body></html>"""
+            raise ReportError(f"no notebook recorded figure {name}")
+        figures.append({"name": name, "controller": PAPER_CONTROLLER[name].upper(),
+                        "caption": CAPTIONS[name],
+                        "png": base64.b64encode(png.read_bytes()).decode()})
+
+    def href(notebook, section=None):
+        page = pages.get(notebook)
+        return None if page is None else page + (f"#{section}" if section else "")
+
+    ledger = [dict(claims[c], href=href(claims[c]["notebook"], claims[c]["section"]))
+              for c in CLAIMS]
+    findings = [dict(f, href=href(f["notebook"])) for f in _read(record_dir, "finding-*.json")]
+    explanations = [dict(claims[c], why=WHY_NOT.get(c, "")) for c in CLAIMS
+                    if claims[c]["verdict"] != "reproduced"]
+    environment = [(k, str(v)) for k, v in versions().items()]
+    environment += [("machine", f"{_cpu_name()}, {platform.machine()}, {os.cpu_count()} cores"),
+                    ("date", f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M UTC}"),
+                    ("git commit", _git_commit())]
+    environment += [(f"notebook {k}", f"{v:.1f} s") for k, v in timings.items()]
+    environment.append(("report build", f"{wall:.1f} s"))
+    env = _jinja()
+    page_list = [{"href": p, "title": k} for k, p in pages.items()]
+    return env.get_template("index.html.j2").render(
+        title="safecbf: reproduction report", mathjax_config=MATHJAX_CONFIG, prev=None,
+        next=page_list[0] if page_list else None, edition=edition,
+        built=f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M UTC}", commit=_git_commit(),
+        pages=page_list, summary=_summary(claims, safety, measurements["solver-agreement"]),
+        claims=ledger, safety=safety, agreement=measurements["solver-agreement"]["text"],
+        parameters=_parameters(), figures=figures, findings=findings,
+        explanations=explanations, environment=environment)
+
+
+# --------------------------------------------------------------------------- the build
+def _progress(line: str) -> None:
+    print(line, flush=True)
+
+
+def _build_into(tmp: Path, notebooks: list[Path], timeout: int, edition: str,
+                start: float) -> None:
+    records = tmp / "records"
+    records.mkdir()
+    env = _jinja()
+    pages = {path.stem: f"{path.stem}.html" for path in notebooks}
+    page_list = [{"href": p, "title": k} for k, p in pages.items()]
+    timings = {}
+    width = max((len(p.stem) for p in notebooks), default=0)
+    for k, path in enumerate(notebooks):
+        t0 = time.perf_counter()
+        try:
+            nb = run_notebook(path, records, timeout)
+        except NotebookError as exc:
+            raise ReportError(str(exc), exc.notebook, exc.cell) from None
+        timings[path.stem] = time.perf_counter() - t0
+        html = _notebook_html(nb, path.stem, _nav(env, page_list, k), edition)
+        (tmp / pages[path.stem]).write_text(html, encoding="utf-8")
+        _progress(f"[{k + 1}/{len(notebooks)}] {path.stem:{width}s} {timings[path.stem]:5.1f} s")
+    _copy_mathjax(tmp)
+    shutil.copy(REPORTS / "style.css", tmp / "style.css")
+    (tmp / "mathematics.html").write_text(_mathematics_html(env, page_list), encoding="utf-8")
+    index = render_index(records, timings, pages, time.perf_counter() - start, edition)
+    (tmp / "index.html").write_text(index, encoding="utf-8")
+    (tmp / MARKER).write_text("This directory is a report written by safecbf; "
+                              "`python -m safecbf report` may replace it.\n")
 
 
 def build_report(out="reports/build", notebooks: list[Path] | None = None,
-                 timeout: int = 600) -> Path:
+                 timeout: int = 600, edition: str = "student") -> Path:
     """Execute the notebooks, convert them, and write the report to ``out``.
 
     Parameters
     ----------
     out : str or Path
-        Target directory; replaced only when the whole build succeeds.
+        Target directory: new, empty, or holding an earlier report (anything else is
+        refused); replaced only when the whole build succeeds.
     notebooks : list of Path, optional
-        Notebooks to run (default: every ``notebooks/*.ipynb``).
+        Notebooks to run, in order (default: every ``notebooks/*.ipynb``).
     timeout : int
-        Per-cell timeout in seconds.
+        Seconds allowed per cell.
+    edition : {"student", "teacher"}
+        ``"student"`` removes the exercise answers; ``"teacher"`` shows them.
 
     Returns
     -------
     Path
         ``out / "index.html"``.
+
+    Raises
+    ------
+    ReportError
+        If ``out`` is a file or holds files safecbf did not write, or a notebook failed (the
+        message names it and the cell, counted from 1), or a record is missing. The previous
+        report is kept.
+    KeyboardInterrupt
+        On Ctrl-C, after removing the temporary build; the previous report is kept.
     """
     start = time.perf_counter()
+    if edition not in EDITIONS:
+        raise ReportError(f"edition = {edition!r}, expected one of {EDITIONS}")
     out = Path(out).resolve()
-    notebooks = sorted(NOTEBOOKS.glob("*.ipynb")) if notebooks is None else list(notebooks)
-    tmp = out.parent / f"{out.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    records = tmp / "records"
-    records.mkdir()
-    timings, pages = {}, {}
-    try:
-        for k, path in enumerate(notebooks, 1):
-            print(f"[{k}/{len(notebooks)}] {path.stem} ...", end=" ", flush=True)
-            t0 = time.perf_counter()
-            nb = _execute(path, records, timeout)
-            timings[path.stem] = time.perf_counter() - t0
-            pages[path.stem] = f"{path.stem}.html"
-            (tmp / pages[path.stem]).write_text(_to_html(nb, path.stem), encoding="utf-8")
-            print(f"{timings[path.stem]:.1f} s", flush=True)
-        _copy_mathjax(tmp)
-        index = _index(records, timings, pages, time.perf_counter() - start)
-        (tmp / "index.html").write_text(index, encoding="utf-8")
-    except BaseException:
-        print("failed", file=sys.stderr)
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    old = out.parent / f"{out.name}.old-{os.getpid()}"
-    if out.exists():
-        out.rename(old)
-    tmp.rename(out)
-    shutil.rmtree(old, ignore_errors=True)
-    print(f"report: {out / 'index.html'} ({time.perf_counter() - start:.1f} s)")
+    notebooks = sorted(NOTEBOOKS.glob("*.ipynb")) if notebooks is None else \
+        [Path(p) for p in notebooks]
+    _check_target(out)  # at once, before waiting for another build
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with _locked(out):
+        _check_target(out)  # again: the build we waited for may have changed it
+        tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; a report is for reading
+        try:
+            _build_into(tmp, notebooks, timeout, edition, start)
+            _swap(tmp, out)
+        except KeyboardInterrupt:
+            print(f"interrupted: the report in {out} was not changed", file=sys.stderr,
+                  flush=True)
+            raise
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    _progress(f"report: {out / 'index.html'} ({time.perf_counter() - start:.1f} s)")
     return out / "index.html"

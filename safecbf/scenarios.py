@@ -37,7 +37,8 @@ CAPTIONS = {
     "fig2": "QP1 (exponential CBF): the QP becomes infeasible.",
     "fig3": "QP2 (braking-distance CBF), p = 3: every constraint holds; agents track only "
             "where the leader is inside [-3, 3].",
-    "fig4": "QP2 with the leader's velocity and the dynamics known: continuous inputs.",
+    "fig4": "QP2 with the leader's velocity and the dynamics known (the paper: continuous "
+            "inputs; see claim C6 for what we measured).",
     "fig5": "QP2, p = 5: full tracking within the constraints.",
     "fig6": "QP2, p = [2, 3, 2, 4, 2]: not every agent can follow the leader, yet all stay "
             "safe.",
@@ -73,6 +74,14 @@ REASONS = {
     "infeasibility policy": "when QP1 has no solution the midpoint of the empty interval, "
                             "saturated to the input bound, is applied.",
     "slack_weight": "the paper's objective weighs w^2 and delta^2 equally.",
+}
+#: Fig. 4 ("leader's information available and dynamics known"): the controller's gains and
+#: uncertainty bounds are our reading of that sentence, not numbers from the paper.
+FIG4_PROVENANCE = {"m_hat (g = 1/m_hat)": RECON, "alpha": RECON}
+FIG4_REASONS = {
+    "m_hat (g = 1/m_hat)": "Fig. 4, 'dynamics known': the controller uses the true masses "
+                           "(g = 1/m_true) instead of the estimates.",
+    "alpha": "Fig. 4, 'dynamics known': no uncertainty left, alpha = 0.",
 }
 P_BOUNDS = {"fig5": 5.0, "fig6": np.array([2.0, 3.0, 2.0, 4.0, 2.0])}
 
@@ -120,6 +129,8 @@ def paper(name: str) -> Scenario:
                             parameter="name")
     known = name == "fig4"
     provenance = dict(PROVENANCE)
+    if known:  # Fig. 4's "dynamics known" is our reading: true masses, no uncertainty
+        provenance.update(FIG4_PROVENANCE)
     return Scenario(
         adjacency=ring_adjacency(5),
         leader_weights=np.array([1.0, 0, 0, 0, 0]),
