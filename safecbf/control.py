@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from functools import lru_cache
 
 import numpy as np
@@ -22,15 +23,16 @@ from .qp import (
     check_controller,
     row_names,
 )
-from .scenario import Scenario
+from .scenario import Scenario, _real_array, _real_scalar
 
 __all__ = [
     "CLARABEL_TOLERANCES", "INFEASIBLE", "OPTIMAL", "POLICIES", "SOLVERS", "SOLVER_FAILURE",
-    "STATUS_NAMES", "StepController", "solve_step",
+    "STATUS_NAMES", "StepController", "check_arguments", "check_clarabel_tolerances",
+    "clarabel_setting_names", "solve_step",
 ]
 
 SOLVERS = ("exact", "clarabel")
-#: What to apply when an agent's QP has no solution (spec §6 uses ``"midpoint"``).
+#: What to apply when an agent's QP has no solution (the paper's runs use ``"midpoint"``).
 POLICIES = ("midpoint", "brake", "raise")
 
 #: Clarabel tolerances used by default: tighter than its defaults, so that the reference
@@ -42,6 +44,105 @@ CLARABEL_TOLERANCES = {
 
 
 DENSE_LIMIT = 256
+
+
+def _choice(name: str, value, choices) -> None:
+    if not isinstance(value, str):
+        hint = " (one name, not a list)" if isinstance(value, list | tuple) else ""
+        raise ScenarioError(f"{name} = {value!r}, expected one of {list(choices)}{hint}",
+                            parameter=name)
+    if value not in choices:
+        raise ScenarioError(f"{name} = {value!r}, expected one of {list(choices)}",
+                            parameter=name)
+
+
+def check_arguments(scenario, controller, solver: str, on_infeasible: str) -> None:
+    """Check the arguments of :func:`solve_step`, :func:`~safecbf.simulate`, StepController.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Must be a :class:`~safecbf.Scenario`.
+    controller, solver, on_infeasible : str
+        Must name a registered controller, one of :data:`SOLVERS`, one of :data:`POLICIES`.
+
+    Raises
+    ------
+    ScenarioError
+        Naming the first argument that is wrong and the value.
+    """
+    if not isinstance(scenario, Scenario):
+        raise ScenarioError(f"scenario is {type(scenario).__name__} ({_short(scenario)}), "
+                            "expected a Scenario (for example safecbf.scenarios.paper('fig3'))",
+                            parameter="scenario")
+    from .qp import CONTROLLERS
+
+    _choice("controller", controller, sorted(CONTROLLERS))
+    _choice("solver", solver, SOLVERS)
+    _choice("on_infeasible", on_infeasible, POLICIES)
+
+
+def _short(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def clarabel_setting_names() -> list[str]:
+    """Names of Clarabel's settings (the attributes of ``clarabel.DefaultSettings()``).
+
+    Returns
+    -------
+    list of str
+    """
+    import clarabel
+
+    settings = clarabel.DefaultSettings()
+    return sorted(a for a in dir(settings)
+                  if not a.startswith("_") and not callable(getattr(settings, a)))
+
+
+def check_clarabel_tolerances(tolerances) -> dict:
+    """Check Clarabel settings: known names, values Clarabel accepts.
+
+    Parameters
+    ----------
+    tolerances : mapping or None
+        Setting name -> value.
+
+    Returns
+    -------
+    dict
+        A copy (empty for None).
+
+    Raises
+    ------
+    ScenarioError
+        If ``tolerances`` is not a mapping, names an unknown setting (the message lists the
+        valid names) or gives a value Clarabel refuses.
+    """
+    if tolerances is None:
+        return {}
+    if not isinstance(tolerances, Mapping):
+        raise ScenarioError(f"clarabel_tolerances = {_short(tolerances)}, expected a dict of "
+                            "Clarabel settings such as {'tol_gap_abs': 1e-10}",
+                            parameter="clarabel_tolerances")
+    import clarabel
+
+    names = clarabel_setting_names()
+    settings = clarabel.DefaultSettings()
+    for key, value in tolerances.items():
+        if key not in names:
+            raise ScenarioError(
+                f"clarabel_tolerances[{key!r}]: not a Clarabel setting; valid names are "
+                f"{', '.join(names)}", parameter="clarabel_tolerances")
+        try:
+            setattr(settings, key, value)
+        except Exception as exc:  # Clarabel's own type and range checks
+            raise ScenarioError(
+                f"clarabel_tolerances[{key!r}] = {_short(value)}: Clarabel refuses it "
+                f"({type(exc).__name__}: {exc}); its default is {getattr(settings, key)!r}",
+                parameter="clarabel_tolerances") from None
+    return dict(tolerances)
 
 
 class StepController:
@@ -57,29 +158,30 @@ class StepController:
         Closed-form solver or the cvxpy + Clarabel reference.
     on_infeasible : {"midpoint", "brake", "raise"}
         Policy where a QP has no solution (or, for Clarabel, fails): ``"midpoint"`` applies
-        the midpoint of the empty interval saturated to the input bound (spec §6);
+        the midpoint of the empty interval saturated to the input bound;
         ``"brake"`` applies full braking :math:`-q_i g_i\,\mathrm{sgn}(x_{i2})`;
         ``"raise"`` raises :class:`~safecbf.errors.InfeasibleStepError` (or
         :class:`~safecbf.errors.SolverFailureError`).
     clarabel_tolerances : dict, optional
-        Overrides :data:`CLARABEL_TOLERANCES`.
+        Clarabel settings (names of ``clarabel.DefaultSettings``) overriding
+        :data:`CLARABEL_TOLERANCES`; checked for every solver, used by ``"clarabel"``.
+
+    Raises
+    ------
+    ScenarioError
+        If ``scenario`` is not a :class:`~safecbf.Scenario`, a name is not one of the
+        choices (or not a string), or a Clarabel setting is unknown or has a value Clarabel
+        refuses.
     """
 
     def __init__(
         self, scenario: Scenario, controller: str, solver: str = "exact",
         on_infeasible: str = "midpoint", clarabel_tolerances: dict | None = None,
     ):
-        if not isinstance(scenario, Scenario):
-            raise ScenarioError(f"scenario is {type(scenario).__name__}, expected a Scenario",
-                                parameter="scenario")
+        check_arguments(scenario, controller, solver, on_infeasible)
+        tolerances = check_clarabel_tolerances(clarabel_tolerances)
         self.scenario = scenario
         self.controller = check_controller(controller)
-        if solver not in SOLVERS:
-            raise ScenarioError(f"solver = {solver!r}, expected one of {SOLVERS}",
-                                parameter="solver")
-        if on_infeasible not in POLICIES:
-            raise ScenarioError(f"on_infeasible = {on_infeasible!r}, expected one of {POLICIES}",
-                                parameter="on_infeasible")
         self.solver, self.on_infeasible = solver, on_infeasible
         sc = scenario
         # A dense Laplacian multiplies faster than a sparse one for small teams.
@@ -100,7 +202,7 @@ class StepController:
         self._clarabel = None
         if solver == "clarabel":
             tol = dict(CLARABEL_TOLERANCES)
-            tol.update(clarabel_tolerances or {})
+            tol.update(tolerances)
             self._clarabel = ClarabelQP(self.controller, sc.slack_weight, tol)
 
     def local_info(self, x1, x2, x01, x02) -> C.LocalInfo:
@@ -191,7 +293,7 @@ def _cached_controller(scenario, controller, solver, on_infeasible):
 
 
 def _state(name: str, value, n: int) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
+    arr = _real_array(name, value)
     if arr.shape != (n,):
         raise ScenarioError(f"{name} has shape {arr.shape}, expected ({n},)", parameter=name)
     bad = np.flatnonzero(~np.isfinite(arr))
@@ -211,7 +313,7 @@ def solve_step(
     .. math::
 
         \min_{w_i,\delta_i}\; w_i^2 + c\,\delta_i^2 \quad\text{s.t. the rows of the
-        controller (spec §5)}
+        controller}
 
     Parameters
     ----------
@@ -232,13 +334,27 @@ def solve_step(
     -------
     QPSolution
         ``w``, ``delta``, ``status`` (and ``feasible``), active rows, interval, times.
+
+    Raises
+    ------
+    ScenarioError
+        If an argument is invalid: not a Scenario, an unknown (or non-string) controller,
+        solver or policy, a time that is not one finite number, states of the wrong shape or
+        not finite real numbers, or a leader that fails at ``t``.
+    InfeasibleStepError, SolverFailureError
+        With ``on_infeasible="raise"``, as for :class:`StepController`.
     """
+    check_arguments(scenario, controller, solver, on_infeasible)
     ctrl = _cached_controller(scenario, controller, solver, on_infeasible)
     n = scenario.n_agents
     x1, x2 = _state("x1", x1, n), _state("x2", x2, n)
+    if np.ndim(t) != 0:
+        raise ScenarioError(f"t = {_short(t)}, expected one time in seconds (a number)",
+                            parameter="t")
+    t = _real_scalar("t", t)
     if not np.isfinite(t):
         raise ScenarioError(f"t = {t}, expected a finite time", parameter="t")
-    x01, v01 = scenario.leader(float(t))
-    x02 = float(v01) if scenario.leader_velocity_known else 0.0
-    return ctrl.solve(float(t), x1, x2, float(x01), x02)
+    x01, v01 = scenario.leader_state(t)
+    x02 = v01 if scenario.leader_velocity_known else 0.0
+    return ctrl.solve(t, x1, x2, x01, x02)
 

@@ -4,19 +4,34 @@ The tree is small on purpose::
 
     SafeCBFError
     ├── ScenarioError (also ValueError)     bad input: a parameter, a shape, a graph, a state
+    ├── ResultFileError (also ValueError)   a result file that cannot be read or written
     ├── InfeasibleStepError                 a QP had no solution and the policy is "raise"
     └── SolverFailureError                  the reference solver returned neither a solution
                                             nor a certificate of infeasibility
 
-Errors raised in the middle of a simulation carry the part of the run that was already
-computed in ``partial_result``, so nothing is lost.
+Any exception that stops :func:`safecbf.simulate` in the middle of a run (these, a user's own
+controller failing, ``KeyboardInterrupt``, ``MemoryError``) leaves the part of the run already
+computed in its ``partial_result`` attribute, so nothing is lost.
 """
 
 from __future__ import annotations
 
+__all__ = [
+    "InfeasibleStepError", "ResultFileError", "SafeCBFError", "ScenarioError",
+    "SolverFailureError",
+]
+
 
 class SafeCBFError(Exception):
-    """Base class of every error raised by safecbf."""
+    """Base class of every error raised by safecbf.
+
+    Attributes
+    ----------
+    partial_result : SimulationResult or None
+        The run so far, when the error stopped a simulation (``None`` otherwise).
+    """
+
+    partial_result = None
 
 
 class ScenarioError(SafeCBFError, ValueError):
@@ -36,6 +51,26 @@ class ScenarioError(SafeCBFError, ValueError):
         super().__init__(message)
         self.parameter = parameter
         self.agent = agent
+
+
+class ResultFileError(SafeCBFError, ValueError):
+    """A result file cannot be read or written.
+
+    Raised by :meth:`safecbf.SimulationResult.load` for a missing, foreign, truncated or
+    corrupted file, a checksum mismatch or a newer format, and by
+    :meth:`~safecbf.SimulationResult.save` when the target cannot be written.
+
+    Parameters
+    ----------
+    message : str
+        The file and what is wrong with it.
+    path : str or Path
+        The file concerned.
+    """
+
+    def __init__(self, message: str, path=None):
+        super().__init__(message)
+        self.path = path
 
 
 class InfeasibleStepError(SafeCBFError):

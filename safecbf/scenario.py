@@ -1,16 +1,18 @@
 """The scenario model: graph, agents, bounds, gains, leader and time grid.
 
-A :class:`Scenario` is a frozen, validated description of one simulation (spec §1 and §6).
-Every per-agent parameter accepts a scalar (broadcast to all agents) or an array of shape
-``(N,)``; after construction each is a read-only ``float64`` array of shape ``(N,)``.
-Invalid input raises :class:`~safecbf.errors.ScenarioError` naming the parameter, the agent
-and the value.
+A :class:`Scenario` is a frozen, validated description of one simulation (the paper's
+system of Section II and its simulation setup). Every per-agent parameter accepts a scalar
+(broadcast to all agents) or an array of shape ``(N,)``; after construction each is a
+read-only ``float64`` array of shape ``(N,)``. Invalid input raises
+:class:`~safecbf.errors.ScenarioError` naming the parameter, the agent and the value.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
+import reprlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -22,9 +24,210 @@ from scipy.sparse.csgraph import connected_components
 
 from .errors import ScenarioError
 
-__all__ = ["CosineLeader", "Scenario"]
+__all__ = ["EPS_MIN", "MAX_STEPS", "CosineLeader", "Scenario", "available_memory", "check_memory"]
 
 PER_AGENT = ("p", "v", "q", "g", "alpha", "beta", "f_hat", "x1_0", "x2_0")
+
+#: Smallest accepted boundary-layer width ``eps`` of (3). Below about 1e-12 the layer
+#: ``tanh(xi/eps)`` is narrower than the round-off of the consensus errors, so a smaller
+#: value changes nothing but round-off (measured on fig3: the runs for 1e-12 ... 1e-300
+#: agree), and a subnormal ``eps`` (below about 2.2e-308) overflows ``k2/eps`` and makes
+#: every step "infeasible".
+EPS_MIN = 1e-12
+#: Largest number of sampling periods ``T/dt`` a scenario may hold (beyond it the grid's
+#: instants are no longer distinct in double precision).
+MAX_STEPS = 10**15
+#: Relative rounding allowed when ``true_mass`` is checked against ``alpha``: the paper's
+#: scenarios set ``alpha_i = q_i |1/m_i - g_i|`` exactly, up to a few ulps.
+MASS_RTOL = 1e-9
+#: Horizons with more instants than this check the leader at this many evenly spaced grid
+#: instants when the scenario is built; :func:`~safecbf.simulate` checks the rest.
+LEADER_CHECK_POINTS = 2**21
+
+_REPR = reprlib.Repr()
+_REPR.maxstring, _REPR.maxother, _REPR.maxlist, _REPR.maxtuple = 40, 60, 6, 6
+
+
+def _show(value) -> str:
+    """Return a short repr of a user's value, for error messages."""
+    if isinstance(value, np.ndarray):
+        text = np.array2string(value, threshold=6, edgeitems=3, separator=", ")
+        return text if len(text) <= 80 else text[:77] + "..."
+    return _REPR.repr(value)
+
+
+def available_memory() -> int | None:
+    """Bytes of memory this process can still allocate, or None when unknown.
+
+    The smaller of the system's available memory (``psutil``, else ``MemAvailable`` of
+    ``/proc/meminfo``) and what the process's control group still allows (cgroup v2).
+
+    Returns
+    -------
+    int or None
+    """
+    avail = None
+    try:
+        import psutil
+
+        avail = int(psutil.virtual_memory().available)
+    except Exception:  # psutil missing or unsupported here: fall back to /proc
+        try:
+            with open("/proc/meminfo") as f:
+                for line in f:
+                    if line.startswith("MemAvailable:"):
+                        avail = int(line.split()[1]) * 1024
+                        break
+        except (OSError, ValueError, IndexError):
+            pass
+    try:
+        with open("/sys/fs/cgroup/memory.max") as f:
+            limit = f.read().strip()
+        if limit != "max":
+            with open("/sys/fs/cgroup/memory.current") as f:
+                room = int(limit) - int(f.read().strip())
+            avail = room if avail is None else min(avail, room)
+    except (OSError, ValueError):
+        pass
+    return avail
+
+
+#: Refuse a run whose recording would take more than this share of the available memory.
+MEMORY_SHARE = 0.8
+
+
+def check_memory(nbytes: float, what: str, advice: str, parameter: str,
+                 unit_bytes: float | None = None) -> None:
+    """Refuse an allocation of about ``nbytes`` that would not fit in memory.
+
+    Parameters
+    ----------
+    nbytes : float
+        Estimated size.
+    what : str
+        What needs it (starts the message).
+    advice : str
+        The cheaper option (ends the message); ``{fit}`` in it is replaced by how many units
+        of ``unit_bytes`` would fit.
+    parameter : str
+        Parameter to blame.
+    unit_bytes : float, optional
+        Size of one unit (a step, an agent) for ``{fit}``.
+
+    Raises
+    ------
+    ScenarioError
+        If ``nbytes`` exceeds :data:`MEMORY_SHARE` of :func:`available_memory`.
+    """
+    avail = available_memory()
+    if avail is not None and nbytes > MEMORY_SHARE * avail:
+        if unit_bytes:
+            advice = advice.replace("{fit}", f"{int(MEMORY_SHARE * avail // unit_bytes):,}")
+        raise ScenarioError(
+            f"{what} needs about {nbytes / 1e9:.3g} GB, more than the {avail / 1e9:.3g} GB of "
+            f"memory available; {advice}", parameter=parameter)
+
+
+def _agent(i: int) -> str:
+    return f"agent {i + 1} (index {i})"
+
+
+def _is_real(x) -> bool:
+    """Whether ``x`` is one real number (a bool is not)."""
+    return isinstance(x, numbers.Real) and not isinstance(x, bool | np.bool_)
+
+
+class _NotReal(Exception):
+    """Internal: the entry at ``index`` of a value is not a real number."""
+
+    def __init__(self, index, element, reason):
+        super().__init__(reason)
+        self.index, self.element, self.reason = index, element, reason
+
+
+def _to_real(value, allow_bool: bool = False) -> np.ndarray:
+    """Read ``value`` as a float64 array, or raise :class:`_NotReal` naming the culprit."""
+    if value is None or isinstance(value, str | bytes):
+        raise _NotReal(None, value, "expected a real number")
+    if isinstance(value, Mapping | set | frozenset):
+        raise _NotReal(None, value, f"a {type(value).__name__}, expected numbers")
+    try:
+        arr = np.asarray(value)
+    except (ValueError, TypeError):  # ragged nesting
+        arr = None
+    kind = None if arr is None else arr.dtype.kind
+    if kind in ("i", "u", "f") or (kind == "b" and allow_bool):
+        return arr.astype(float)
+    if kind == "c":
+        flat = arr.reshape(-1)
+        nonreal = np.flatnonzero(flat.imag != 0)
+        k = int(nonreal[0]) if nonreal.size else 0
+        index = np.unravel_index(k, arr.shape) if arr.ndim else None
+        raise _NotReal(index, flat[k] if flat.size else value,
+                       "a complex number, expected a real number")
+    try:
+        objects = np.asarray(value, dtype=object)
+    except (ValueError, TypeError):
+        objects = np.empty((), dtype=object)
+        objects[()] = value
+    shape, flat = objects.shape, objects.reshape(-1)
+    for k, element in enumerate(flat):
+        if not _is_real(element):
+            index = np.unravel_index(k, shape) if len(shape) else None
+            if isinstance(element, bool | np.bool_):
+                reason = "a bool, expected a number"
+            elif isinstance(element, complex | np.complexfloating):
+                reason = "a complex number, expected a real number"
+            elif isinstance(element, list | tuple | np.ndarray):
+                reason = "a nested sequence of a different length, expected a number"
+            else:
+                reason = "expected a real number"
+            raise _NotReal(index, element, reason)
+    try:
+        return objects.astype(float)
+    except (OverflowError, ValueError, TypeError) as exc:
+        raise _NotReal(None, value, f"not convertible to float64 ({exc})") from None
+
+
+def _where(name: str, index, per_agent: bool) -> str:
+    if index is None:
+        return name
+    if per_agent and len(index) == 1:
+        i = int(index[0])
+        return f"{name}[{i}] ({_agent(i)})"
+    return f"{name}[{', '.join(str(int(k)) for k in index)}]"
+
+
+def _real_array(name: str, value, per_agent: bool = True, allow_bool: bool = False):
+    """Read a user's array of real numbers; one clear ScenarioError otherwise."""
+    try:
+        return _to_real(value, allow_bool=allow_bool)
+    except _NotReal as bad:
+        agent = (int(bad.index[0]) if per_agent and bad.index is not None
+                 and len(bad.index) == 1 else None)
+        raise ScenarioError(
+            f"{_where(name, bad.index, per_agent)} = {_show(bad.element)}: {bad.reason}"
+            + ("" if bad.index is None else
+               f" (the whole {name} is {_show(value)})"),
+            parameter=name, agent=agent,
+        ) from None
+
+
+def _real_scalar(name: str, value) -> float:
+    """Read one real number (a 0-d array is accepted; str, bool, complex, None are not)."""
+    if isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "iuf":
+        value = value[()]
+    if not _is_real(value):
+        what = ("a bool" if isinstance(value, bool | np.bool_) else
+                "a complex number" if isinstance(value, complex | np.complexfloating) else
+                f"a {type(value).__name__}")
+        raise ScenarioError(f"{name} = {_show(value)} is {what}, expected a real number",
+                            parameter=name)
+    try:
+        return float(value)
+    except (OverflowError, ValueError, TypeError) as exc:
+        raise ScenarioError(f"{name} = {_show(value)}: {exc}, expected a real number",
+                            parameter=name) from None
 
 
 @dataclass(frozen=True)
@@ -37,10 +240,23 @@ class CosineLeader:
         :math:`A`.
     omega : float
         :math:`\omega` in rad/s.
+
+    Raises
+    ------
+    ScenarioError
+        If ``amplitude`` or ``omega`` is not a finite real number.
     """
 
     amplitude: float = 4.0
     omega: float = 0.2
+
+    def __post_init__(self):
+        for name in ("amplitude", "omega"):
+            x = _real_scalar(f"leader CosineLeader {name}", getattr(self, name))
+            if not math.isfinite(x):
+                raise ScenarioError(f"leader CosineLeader {name} = {x}, expected a finite "
+                                    "number", parameter="leader")
+            object.__setattr__(self, name, x)
 
     def __call__(self, t):
         """Return the leader's position and velocity at time(s) ``t``.
@@ -62,19 +278,20 @@ class CosineLeader:
         )
 
 
-def _agent(i: int) -> str:
-    return f"agent {i + 1} (index {i})"
-
-
-def _per_agent(name: str, value, n: int) -> np.ndarray:
-    """Broadcast a scalar or check an (N,) array; reject NaN/inf."""
-    arr = np.asarray(value, dtype=float)
+def _per_agent(name: str, value, n: int, allow_bool: bool = False) -> np.ndarray:
+    """Broadcast a scalar or check an (N,) array of real numbers; reject NaN/inf."""
+    arr = _real_array(name, value, allow_bool=allow_bool)
     if arr.ndim == 0:
         arr = np.full(n, float(arr))
+    elif arr.ndim == 1 and arr.shape[0] != n:
+        raise ScenarioError(
+            f"adjacency is {n}x{n} but {name} has {arr.shape[0]} entries; expected {n} "
+            f"(one per agent) or a scalar", parameter=name,
+        )
     elif arr.shape != (n,):
         raise ScenarioError(
-            f"{name} has shape {arr.shape}, expected ({n},) or a scalar for N = {n} agents",
-            parameter=name,
+            f"{name} has shape {arr.shape}, expected ({n},) or a scalar for N = {n} agents "
+            f"(the adjacency is {n}x{n})", parameter=name,
         )
     bad = np.flatnonzero(~np.isfinite(arr))
     if bad.size:
@@ -98,22 +315,79 @@ def _require(name: str, arr: np.ndarray, ok: np.ndarray, expected: str) -> None:
         )
 
 
-def _positive_scalar(name: str, value, allow_zero: bool = False) -> float:
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise ScenarioError(f"{name} = {value!r}, expected a number", parameter=name) from None
+def _positive_scalar(name: str, value, allow_zero: bool = False,
+                     minimum: float | None = None) -> float:
+    x = _real_scalar(name, value)
     if not math.isfinite(x) or x < 0 or (x == 0 and not allow_zero):
         raise ScenarioError(
-            f"{name} = {value!r}, expected a finite number {'>= 0' if allow_zero else '> 0'}",
-            parameter=name,
+            f"{name} = {_show(value)}, expected a finite number "
+            f"{'>= 0' if allow_zero else '> 0'}", parameter=name,
+        )
+    if minimum is not None and x < minimum:
+        raise ScenarioError(f"{name} = {x:g} is below the smallest accepted value {minimum:g}",
+                            parameter=name)
+    return x
+
+
+def check_eps(value) -> float:
+    """Check a boundary-layer width ``eps`` of (3).
+
+    Parameters
+    ----------
+    value : float
+        Candidate ``eps``.
+
+    Returns
+    -------
+    float
+
+    Raises
+    ------
+    ScenarioError
+        If ``eps`` is not a finite real number of at least :data:`EPS_MIN`.
+    """
+    x = _positive_scalar("eps", value)
+    if x < EPS_MIN:
+        raise ScenarioError(
+            f"eps = {x:g} is below the smallest accepted boundary layer {EPS_MIN:g}: "
+            "tanh(xi/eps) is then a sign function at the round-off of xi, and a subnormal "
+            "eps overflows k2/eps; expected eps >= 1e-12", parameter="eps",
         )
     return x
 
 
+def _json_data(where: str, value):
+    """Return ``value`` as JSON data (numpy scalars and arrays converted), or refuse it."""
+    if value is None or isinstance(value, str | bool):
+        return value
+    if isinstance(value, int | float):
+        return value
+    if isinstance(value, np.generic):
+        item = value.item()
+        if not isinstance(item, np.generic):
+            return _json_data(where, item)
+    elif isinstance(value, np.ndarray) and value.dtype.kind in "biuf":
+        return value.tolist()
+    elif isinstance(value, list | tuple):
+        return [_json_data(f"{where}[{k}]", v) for k, v in enumerate(value)]
+    elif isinstance(value, Mapping):
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise ScenarioError(f"{where} has key {_show(k)} ({type(k).__name__}), "
+                                    "expected str keys", parameter="provenance")
+            out[k] = _json_data(f"{where}[{k!r}]", v)
+        return out
+    raise ScenarioError(
+        f"{where} = {_show(value)} ({type(value).__name__}) is not JSON data; expected a "
+        "str (for example 'paper' or 'reconstructed'), a number, a bool, None, or a list or "
+        "dict of these", parameter="provenance",
+    )
+
+
 @dataclass(frozen=True, eq=False)
 class Scenario:
-    r"""A validated multi-agent consensus-tracking scenario (spec §1, §6).
+    r"""A validated multi-agent consensus-tracking scenario.
 
     Agent :math:`i` follows :math:`\dot x_{i1} = x_{i2}`,
     :math:`\dot x_{i2} = f_i + g_i u_i` and must keep :math:`|x_{i1}| \le p_i`,
@@ -133,31 +407,52 @@ class Scenario:
     alpha, beta : float or array_like, shape (N,)
         Uncertainty bounds :math:`|f_i - \hat f_i| \le \alpha_i`, :math:`|\hat f_i| \le \beta_i`.
     leader : callable
-        ``leader(t) -> (position, velocity)``, vectorised over an array ``t``.
+        ``leader(t) -> (position, velocity)`` for a float ``t`` (one number each) and for an
+        ndarray ``t`` (arrays of its shape). Both forms are checked here.
     x1_0, x2_0 : float or array_like, shape (N,)
         Initial positions and velocities; must lie strictly inside the safe set.
     true_mass : array_like, shape (N,), optional
         Plant :math:`m_i \ddot x_{i1} = u_i`. ``None`` (default): the plant is the model,
-        :math:`\ddot x_{i1} = g_i u_i + \hat f_i`.
+        :math:`\ddot x_{i1} = g_i u_i + \hat f_i`. With a true mass the drift the controller
+        does not model, :math:`f_i - \hat f_i = (1/m_i - g_i) u_i - \hat f_i`, must stay
+        within :math:`\alpha_i` for every :math:`|u_i| \le q_i`:
+        :math:`|1/m_i - g_i|\,q_i + |\hat f_i| \le \alpha_i` (relative rounding
+        :data:`MASS_RTOL` allowed).
     f_hat : float or array_like, shape (N,)
         Known nominal drift :math:`\hat f_i` (constant), default 0.
     leader_velocity_known : bool
         Whether followers use :math:`x_{02} = \dot x_{01}` in :math:`\dot\xi_i`
-        (otherwise :math:`x_{02} = 0`, spec §3).
-    k1, k2, eps : float
+        (otherwise :math:`x_{02} = 0`).
+    k1, k2 : float
         Desired-dynamics gains of (3); ``k2`` must be at least the leader's peak speed.
+    eps : float
+        Boundary-layer width of (3), at least :data:`EPS_MIN` (1e-12).
     lam : float
         CLF decay rate :math:`\lambda` of (7).
-    rho : tuple of 4 floats
+    rho : sequence of 4 floats
         CBF rates :math:`\rho_1..\rho_4` of (8), (10), (11)/(12).
     slack_weight : float
         Weight :math:`c` of :math:`\delta^2` in the QP objective :math:`w^2 + c\,\delta^2`.
     T, dt : float
-        Horizon and sampling period (zero-order hold), ``0 < dt <= T``.
+        Horizon and sampling period (zero-order hold), ``0 < dt <= T``, at most
+        :data:`MAX_STEPS` periods.
     name : str
         Label used in plots, files and reports.
     provenance : mapping
-        Parameter name -> ``"paper"`` or ``"reconstructed"``.
+        Parameter name -> ``"paper"`` or ``"reconstructed"`` (any JSON data is accepted;
+        numpy scalars and arrays are converted to numbers and lists here, so that a result
+        can always be saved).
+
+    Raises
+    ------
+    ScenarioError
+        For any invalid parameter, naming the parameter, the agent and the value: a value
+        that is not a real number (a string, a complex number, None), a per-agent array whose
+        length differs from the adjacency's size, a graph that is not symmetric,
+        non-negative, loop-free and connected, bounds that are not positive, an uncertainty
+        the controller cannot absorb, a leader that fails or returns anything but two finite
+        numbers (scalar ``t``) or two arrays of ``t``'s shape (array ``t``), or an initial
+        state outside the safe set.
     """
 
     adjacency: Any
@@ -188,30 +483,47 @@ class Scenario:
     # ------------------------------------------------------------------ validation
     def __post_init__(self):
         set_ = object.__setattr__
-        adj = self._check_adjacency(self.adjacency)
+        # Sizes first: the adjacency fixes N, every per-agent parameter must agree with it
+        # before the graph itself is judged (a 3x3 graph with 5-agent parameters is a size
+        # mismatch, not a disconnected graph).
+        adj = self._read_adjacency(self.adjacency)
         n = adj.shape[0]
-        set_(self, "adjacency", adj)
-        set_(self, "leader_weights", _per_agent("leader_weights", self.leader_weights, n))
+        set_(self, "leader_weights",
+             _per_agent("leader_weights", self.leader_weights, n, allow_bool=True))
         for name in PER_AGENT:
             set_(self, name, _per_agent(name, getattr(self, name), n))
         if self.true_mass is not None:
             set_(self, "true_mass", _per_agent("true_mass", self.true_mass, n))
             _require("true_mass", self.true_mass, self.true_mass > 0, "> 0")
-        for name in ("k1", "k2", "eps", "slack_weight", "T", "dt"):
+        self._check_graph(adj)
+        set_(self, "adjacency", adj)
+        for name in ("k1", "k2", "slack_weight", "T", "dt"):
             set_(self, name, _positive_scalar(name, getattr(self, name)))
+        set_(self, "eps", check_eps(self.eps))
         set_(self, "lam", _positive_scalar("lam", self.lam, allow_zero=True))
-        rho = tuple(np.atleast_1d(np.asarray(self.rho, dtype=float)).tolist())
-        if len(rho) != 4:
+        set_(self, "rho", self._read_rho(self.rho))
+        if not isinstance(self.leader_velocity_known, bool | np.bool_):
             raise ScenarioError(
-                f"rho has {len(rho)} entries, expected 4 (rho1..rho4)", parameter="rho"
-            )
-        set_(self, "rho", tuple(_positive_scalar(f"rho{k + 1}", r) for k, r in enumerate(rho)))
+                f"leader_velocity_known = {_show(self.leader_velocity_known)}, expected True "
+                "or False", parameter="leader_velocity_known")
         set_(self, "leader_velocity_known", bool(self.leader_velocity_known))
-        set_(self, "provenance", dict(self.provenance))
+        if not isinstance(self.name, str):
+            raise ScenarioError(f"name = {_show(self.name)}, expected a str", parameter="name")
+        if not isinstance(self.provenance, Mapping):
+            raise ScenarioError(
+                f"provenance = {_show(self.provenance)}, expected a mapping of parameter "
+                "names to 'paper' or 'reconstructed'", parameter="provenance")
+        set_(self, "provenance", _json_data("provenance", self.provenance))
         if self.dt > self.T:
             raise ScenarioError(
                 f"dt = {self.dt:g} is larger than T = {self.T:g}, expected 0 < dt <= T",
                 parameter="dt",
+            )
+        if self.T / self.dt > MAX_STEPS:
+            raise ScenarioError(
+                f"T = {self.T:g} at dt = {self.dt:g} is {self.T / self.dt:.3g} sampling "
+                f"periods, more than the {MAX_STEPS:.0e} a time grid can hold; expected a "
+                "shorter T or a larger dt", parameter="dt",
             )
         lw = self.leader_weights
         _require("leader_weights", lw, lw >= 0, ">= 0")
@@ -239,15 +551,38 @@ class Scenario:
                 "precondition: the guaranteed braking deceleration must be positive)",
                 parameter="alpha", agent=i,
             )
+        self._check_true_mass()
         self._check_leader()
         self._check_initial_state()
 
     @staticmethod
-    def _check_adjacency(adjacency) -> sp.csr_array:
+    def _read_rho(rho) -> tuple:
+        if isinstance(rho, str | bytes) or not np.iterable(rho):
+            raise ScenarioError(f"rho = {_show(rho)}, expected a sequence of 4 numbers "
+                                "(rho1..rho4)", parameter="rho")
+        rho = list(rho)
+        if len(rho) != 4:
+            raise ScenarioError(
+                f"rho has {len(rho)} entries, expected 4 (rho1..rho4)", parameter="rho"
+            )
+        return tuple(_positive_scalar(f"rho{k + 1}", r) for k, r in enumerate(rho))
+
+    @staticmethod
+    def _read_adjacency(adjacency) -> sp.csr_array:
+        """Read the adjacency as a float CSR matrix and check its shape and entries' types."""
         if sp.issparse(adjacency):
+            if adjacency.dtype.kind not in "biuf":
+                raise ScenarioError(
+                    f"adjacency is a sparse matrix of dtype {adjacency.dtype}, expected real "
+                    "weights", parameter="adjacency")
             adj = sp.csr_array(adjacency, dtype=float)
         else:
-            dense = np.asarray(adjacency, dtype=float)
+            if isinstance(adjacency, str):
+                raise ScenarioError(
+                    f"adjacency = {_show(adjacency)}, expected an (N, N) array of weights or a "
+                    "scipy sparse matrix (for a ring: safecbf.scenarios.ring_adjacency(n))",
+                    parameter="adjacency")
+            dense = _real_array("adjacency", adjacency, per_agent=False, allow_bool=True)
             if dense.ndim != 2:
                 raise ScenarioError(
                     f"adjacency has shape {dense.shape}, expected (N, N)", parameter="adjacency"
@@ -264,6 +599,11 @@ class Scenario:
         if not np.all(np.isfinite(adj.data)):
             raise ScenarioError("adjacency contains nan or inf, expected finite weights",
                                 parameter="adjacency")
+        return adj
+
+    @staticmethod
+    def _check_graph(adj: sp.csr_array) -> None:
+        """Non-negative, loop-free, symmetric, connected."""
         coo = adj.tocoo()
         neg = np.flatnonzero(coo.data < 0)
         if neg.size:
@@ -296,25 +636,113 @@ class Scenario:
                 f"cannot reach {_agent(0)}; expected a connected graph", parameter="adjacency",
                 agent=cut,
             )
-        return adj
+
+    def _check_true_mass(self) -> None:
+        if self.true_mass is None:
+            return
+        inv_m = 1.0 / self.true_mass
+        drift = np.abs(inv_m - self.g) * self.q + np.abs(self.f_hat)
+        slack = MASS_RTOL * np.maximum(self.alpha, np.maximum(inv_m, self.g) * self.q)
+        bad = np.flatnonzero(drift > self.alpha + slack)
+        if bad.size:
+            i = int(bad[0])
+            raise ScenarioError(
+                f"{_agent(i)}: true_mass = {self.true_mass[i]:g} gives an unmodelled drift of "
+                f"up to |1/m - g|*q + |f_hat| = {drift[i]:.6g}, above alpha = "
+                f"{self.alpha[i]:.6g}; expected at most alpha (the bound on |f - f_hat| the "
+                f"controller is robust to): raise alpha[{i}] to at least {drift[i]:.6g} or "
+                "bring g closer to 1/true_mass", parameter="true_mass", agent=i,
+            )
+
+    # ------------------------------------------------------------------ the leader
+    def leader_state(self, t):
+        """Return the leader's position and velocity at ``t``, checked.
+
+        Parameters
+        ----------
+        t : float or ndarray
+            A time in seconds, or an array of times.
+
+        Returns
+        -------
+        position, velocity : float or ndarray
+            Two floats for a scalar ``t``; two float64 arrays of ``t``'s shape otherwise.
+
+        Raises
+        ------
+        ScenarioError
+            If the leader fails, or returns anything but a pair of finite numbers (scalar
+            ``t``) or of arrays broadcastable to ``t``'s shape.
+        """
+        scalar = np.ndim(t) == 0
+        if scalar:
+            t = _real_scalar("t", t)
+        where = f"leader({float(t)!r})" if scalar else f"leader(t) for t of shape {np.shape(t)}"
+        try:
+            out = self.leader(t)
+        except Exception as exc:  # a user's callable may fail in any way
+            raise ScenarioError(
+                f"{where} failed: {type(exc).__name__}: {exc}; expected a callable that takes "
+                "a float t or an ndarray t and returns (position, velocity)",
+                parameter="leader") from exc
+        if isinstance(out, str | bytes) or out is None or not np.iterable(out) or (
+                isinstance(out, np.ndarray) and out.ndim == 0):
+            hint = (" (pass an instance, for example CosineLeader(4.0, 0.2), not the class)"
+                    if isinstance(self.leader, type) else "")
+            raise ScenarioError(f"{where} returned {_show(out)}, expected a pair (position, "
+                                f"velocity){hint}", parameter="leader")
+        parts = list(out) if not isinstance(out, np.ndarray) else [out[k] for k in
+                                                                   range(out.shape[0])]
+        if len(parts) != 2:
+            raise ScenarioError(
+                f"{where} returned {len(parts)} values ({_show(out)}), expected a pair "
+                "(position, velocity)", parameter="leader")
+        values = []
+        for label, part in zip(("position", "velocity"), parts, strict=True):
+            try:
+                arr = _to_real(part)
+            except _NotReal as bad:
+                raise ScenarioError(f"{where} returned the {label} {_show(part)}: {bad.reason}",
+                                    parameter="leader") from None
+            if scalar:
+                if arr.size != 1:
+                    raise ScenarioError(
+                        f"{where} returned a {label} of shape {arr.shape}, expected one "
+                        "number for a scalar t", parameter="leader")
+                arr = arr.reshape(())
+            else:
+                try:
+                    arr = np.broadcast_to(arr, np.shape(t))
+                except ValueError:
+                    raise ScenarioError(
+                        f"{where} returned a {label} of shape {arr.shape}, expected the shape "
+                        f"of t, {np.shape(t)}", parameter="leader") from None
+            bad = np.flatnonzero(~np.isfinite(arr.reshape(-1)))
+            if bad.size:
+                at = float(t) if scalar else float(np.asarray(t).reshape(-1)[bad[0]])
+                raise ScenarioError(
+                    f"{where} returned a {label} of {arr.reshape(-1)[bad[0]]} at t = {at:g} s, "
+                    "expected finite values (nan or inf)", parameter="leader")
+            values.append(float(arr) if scalar else arr)
+        return values[0], values[1]
 
     def _check_leader(self) -> None:
         if not callable(self.leader):
-            raise ScenarioError(f"leader = {self.leader!r}, expected a callable t -> "
+            raise ScenarioError(f"leader = {_show(self.leader)}, expected a callable t -> "
                                 "(position, velocity)", parameter="leader")
-        t = self.time_grid
-        try:
-            pos, vel = self.leader(t)
-        except Exception as exc:  # a user's callable may fail in any way
-            raise ScenarioError(f"leader(t) failed on the time grid: {exc!r}",
-                                parameter="leader") from exc
-        pos, vel = np.broadcast_to(pos, t.shape), np.broadcast_to(vel, t.shape)
-        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
-            raise ScenarioError("leader(t) returned nan or inf on [0, T], expected finite values",
-                                parameter="leader")
-        peak = float(np.max(np.abs(vel)))
+        self.leader_state(0.0)
+        if self.n_steps + 1 <= LEADER_CHECK_POINTS:
+            t = self.time_grid
+        else:  # evenly spaced grid instants; simulate checks the instants it uses
+            t = np.unique(np.linspace(0, self.n_steps, LEADER_CHECK_POINTS).round()) * self.dt
+        self._check_leader_speed(t, self.leader_state(t)[1])
+
+    def _check_leader_speed(self, t: np.ndarray, velocity: np.ndarray) -> None:
+        if velocity.size == 0:
+            return
+        peak = float(np.max(np.abs(velocity)))
         if self.k2 < peak:
-            k = int(np.argmax(np.abs(vel)))
+            k = int(np.argmax(np.abs(velocity)))
             raise ScenarioError(
                 f"k2 = {self.k2:g} is below the leader's peak speed {peak:g} (at t = {t[k]:g} s) "
                 "on [0, T]; expected k2 >= v_L (Theorem 1)", parameter="k2",
@@ -347,11 +775,17 @@ class Scenario:
         -------
         Scenario
             The new, validated scenario.
+
+        Raises
+        ------
+        ScenarioError
+            If a name is not a field of :class:`Scenario`, or the new scenario is invalid.
         """
-        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
+        fields = [f.name for f in dataclasses.fields(self)]
+        unknown = set(changes) - set(fields)
         if unknown:
-            raise ScenarioError(f"unknown Scenario field(s): {sorted(unknown)}",
-                                parameter=sorted(unknown)[0])
+            raise ScenarioError(f"unknown Scenario field(s): {sorted(unknown)}; the fields are "
+                                f"{', '.join(fields)}", parameter=sorted(unknown)[0])
         return dataclasses.replace(self, **changes)
 
     @property

@@ -1,17 +1,20 @@
-"""The paper's six simulation scenarios (spec §6) and scaled-up variants.
+"""The paper's six simulation scenarios and scaled-up variants.
 
 Every number carries its provenance: :data:`PROVENANCE` says, for each parameter, whether it
 is printed in the paper or reconstructed by this project (the page of the paper with the
-simulation setup is missing from our source, see spec §6), and :data:`REASONS` says why.
+simulation setup is missing from our source), and :data:`REASONS` says why.
 """
 
 from __future__ import annotations
+
+import math
+import numbers
 
 import numpy as np
 import scipy.sparse as sp
 
 from .errors import ScenarioError
-from .scenario import CosineLeader, Scenario
+from .scenario import CosineLeader, Scenario, check_memory
 
 __all__ = [
     "FIGURES", "PAPER_CONTROLLER", "PROVENANCE", "REASONS", "paper", "ring", "ring_adjacency",
@@ -86,6 +89,25 @@ FIG4_REASONS = {
 P_BOUNDS = {"fig5": 5.0, "fig6": np.array([2.0, 3.0, 2.0, 4.0, 2.0])}
 
 
+#: Memory a scenario takes per agent while it is built (parameters, their copies, graph).
+BYTES_PER_AGENT = 500
+
+
+def _agent_count(n) -> int:
+    """Check a number of agents: an integer >= 1 (an integral float such as 1e4 is accepted)."""
+    if isinstance(n, bool | np.bool_) or not isinstance(n, numbers.Real):
+        raise ScenarioError(f"n = {n!r}, expected a whole number of agents >= 1", parameter="n")
+    if isinstance(n, numbers.Integral):
+        count = int(n)
+    elif math.isfinite(n) and float(n).is_integer():
+        count = int(n)
+    else:
+        raise ScenarioError(f"n = {n!r}, expected a whole number of agents >= 1", parameter="n")
+    if count < 1:
+        raise ScenarioError(f"n = {n!r}, expected at least 1 agent", parameter="n")
+    return count
+
+
 def ring_adjacency(n: int) -> sp.csr_array:
     """Unit-weight undirected ring 1-2-...-n-1 (a path for n = 2, a single node for n = 1).
 
@@ -97,9 +119,13 @@ def ring_adjacency(n: int) -> sp.csr_array:
     Returns
     -------
     scipy.sparse.csr_array, shape (n, n)
+
+    Raises
+    ------
+    ScenarioError
+        If ``n`` is not a whole number >= 1.
     """
-    if n < 1:
-        raise ScenarioError(f"n = {n}, expected at least 1 agent", parameter="n")
+    n = _agent_count(n)
     if n == 1:
         return sp.csr_array((1, 1))
     i = np.arange(n)
@@ -111,7 +137,7 @@ def ring_adjacency(n: int) -> sp.csr_array:
 
 
 def paper(name: str) -> Scenario:
-    """Return one of the paper's scenarios, ``"fig1"`` ... ``"fig6"`` (spec §6).
+    """Return one of the paper's scenarios, ``"fig1"`` ... ``"fig6"``.
 
     Parameters
     ----------
@@ -123,8 +149,13 @@ def paper(name: str) -> Scenario:
     Scenario
         With ``name`` and ``provenance`` set. The controller each figure uses is
         :data:`PAPER_CONTROLLER` ``[name]``.
+
+    Raises
+    ------
+    ScenarioError
+        If ``name`` is not one of :data:`FIGURES`.
     """
-    if name not in FIGURES:
+    if not isinstance(name, str) or name not in FIGURES:
         raise ScenarioError(f"paper scenario {name!r} does not exist, expected one of {FIGURES}",
                             parameter="name")
     known = name == "fig4"
@@ -171,7 +202,16 @@ def ring(n: int, base: str = "fig3", T: float | None = None) -> Scenario:
     Returns
     -------
     Scenario
+
+    Raises
+    ------
+    ScenarioError
+        If ``n`` is not a whole number >= 1, ``base`` is not a paper scenario, or ``T`` is
+        invalid.
     """
+    n = _agent_count(n)
+    check_memory(BYTES_PER_AGENT * n, f"ring({n}): a scenario of {n} agents",
+                 "expected fewer agents", "n")
     sc = paper(base)
     idx = np.arange(n) % 5
     lw = np.zeros(n)

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from safecbf import CosineLeader, Scenario, ScenarioError
-from safecbf.scenarios import FIGURES, PROVENANCE, paper, ring
+from safecbf.scenarios import FIG4_PROVENANCE, FIGURES, PROVENANCE, paper, ring
 
 RING5 = ring(5).adjacency.toarray()
 
@@ -12,7 +12,7 @@ def test_paper_scenarios_validate_and_carry_provenance():
         sc = paper(name)
         assert sc.n_agents == 5
         assert set(sc.provenance.values()) <= {"paper", "reconstructed"}
-        assert sc.provenance == PROVENANCE
+        assert sc.provenance == (PROVENANCE | FIG4_PROVENANCE if name == "fig4" else PROVENANCE)
     assert np.array_equal(paper("fig6").p, [2, 3, 2, 4, 2])
     assert np.all(paper("fig5").p == 5)
 
@@ -38,10 +38,10 @@ def test_replace_revalidates(fig3):
         ({"adjacency": np.zeros((5, 5))}, "disconnected"),
         ({"adjacency": np.ones((5, 5))}, r"adjacency\[0, 0\] = 1, expected 0"),
         ({"adjacency": -RING5}, r"adjacency\[0, 1\] = -1 between agent 1"),
-        ({"adjacency": ring(4).adjacency}, r"leader_weights has shape \(5,\), expected \(4,\)"),
+        ({"adjacency": ring(4).adjacency}, "adjacency is 4x4 but leader_weights has 5 entries"),
         ({"leader_weights": np.zeros(5)}, "no agent sees the leader"),
         ({"q": [7.5, 9.75, -9, 8.25, 13.5]}, r"q\[2\] \(agent 3 \(index 2\)\) = -9"),
-        ({"p": np.ones(4)}, r"p has shape \(4,\), expected \(5,\)"),
+        ({"p": np.ones(4)}, "adjacency is 5x5 but p has 4 entries"),
         ({"alpha": [1.0, 0.39, 2.0, 0.46, 0.49]}, "agent 3.*alpha \\+ beta = 2 is not below"),
         ({"x1_0": [-1.8, -1.4, -3.5, -0.6, -0.2]}, r"x1_0\[2\] \(agent 3 \(index 2\)\) = -3.5"),
         ({"x2_0": [2.4, 0, 0, 0, 0]}, r"x1_0\[0\].*h_r_plus\(0\) > 0"),
@@ -53,7 +53,8 @@ def test_replace_revalidates(fig3):
         ({"alpha": [1.0, np.nan, 0.7, 0.4, 0.4]}, r"alpha\[1\] \(agent 2 \(index 1\)\) is nan"),
         ({"k1": np.nan}, "k1 = nan"),
         ({"rho": (1, 1, 1)}, "rho has 3 entries"),
-        ({"leader": CosineLeader(np.nan, 0.2)}, "leader.*nan"),
+        ({"leader": lambda t: (np.full(np.shape(t), np.nan), np.zeros(np.shape(t)))},
+         "leader.*nan"),
         ({"true_mass": [1, 1, 0, 1, 1]}, r"true_mass\[2\].*expected > 0"),
     ],
 )

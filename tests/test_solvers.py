@@ -178,7 +178,7 @@ def mixed_team(fig3):
         p=[3.0, 3.5, 4.0, 2.8, 5.0], v=[2.5, 2.0, 3.0, 1.8, 2.2],
         alpha=[1.0, 0.3, 0.6, 0.2, 0.45], beta=[0.1, 0.2, 0.05, 0.3, 0.02],
         f_hat=[0.05, -0.2, 0.0, 0.3, -0.01], rho=(0.7, 1.3, 2.1, 0.9), lam=1.7,
-        slack_weight=3.0,
+        slack_weight=3.0, true_mass=None,  # the plant is the model: these alphas hold
     )
 
 
