@@ -406,6 +406,63 @@ def test_solve_step_uses_the_leader_and_its_velocity_only_when_known(team):
         close(sol.w, ref["w"], 1 + np.abs(ref["w"]), rtol=1e-11)
 
 
+def test_clarabel_reference_against_the_formulas(team):
+    """The cvxpy + Clarabel path: same rows (via local_info), same optimum with c != 1, same
+    verdicts, and the midpoint policy from the interval it reports."""
+    rng = np.random.default_rng(13)
+    for controller in ("qp1", "qp2"):
+        ctrl = StepController(team, controller, solver="clarabel")
+        x1s, x2s = random_states(rng, 12)
+        for x1, x2 in zip(x1s, x2s, strict=True):
+            x01, x02 = rng.uniform(-3, 3), rng.uniform(-0.8, 0.8)
+            ref = ref_step(controller, x1, x2, x01, x02)
+            sol = ctrl.solve(0.0, x1, x2, x01, x02)
+            check_rows(sol.qp, ref, controller)
+            ok = ref["feasible"]
+            np.testing.assert_array_equal(sol.status, np.where(ok, 0, 1))
+            assert np.all(np.abs(sol.w[ok] - ref["w"][ok]) <= 1e-6)
+            assert np.all(np.abs(sol.delta[ok] - ref["delta"][ok]) <= 1e-6)
+            mid = np.clip(0.5 * (ref["lower"] + ref["upper"]), -Q_G, Q_G)
+            close(sol.w[~ok], mid[~ok], 1 + np.abs(mid[~ok]), rtol=1e-11)
+
+
+@pytest.mark.parametrize("controller", ["qp1", "qp2"])
+def test_feasible_region_is_the_interval_verdict(team, controller):
+    from safecbf.analysis import feasible_region
+
+    rng = np.random.default_rng(14)
+    for i in range(N):
+        x1 = rng.uniform(-1.2, 1.2, 400) * TEAM["p"][i]
+        x2 = rng.uniform(-1.2, 1.2, 400) * TEAM["v"][i]
+        x2[:40] = 0.0
+        got = feasible_region(team, controller, i, x1, x2)
+        par = {k: np.full(400, np.asarray(TEAM[k])[i]) for k in ("p", "v", "alpha", "f_hat")}
+        st = state_info(x1, x2, np.zeros(400), np.zeros(400), w_max=np.full(400, Q_G[i]),
+                        gamma=np.full(400, GAMMA[i]), **par)
+        rows = ref_rows(st)
+        want = [ref_solve(0.0, 0.0, [rows[key][0][j] for key, _ in PAPER_ROWS[controller]],
+                          [sum(rows[key][1])[j] for key, _ in PAPER_ROWS[controller]],
+                          C_SLACK)[2] for j in range(400)]
+        np.testing.assert_array_equal(got, want)
+        assert 0 < got.sum() < 400
+
+
+def test_qp1_initial_condition_of_the_exponential_cbf():
+    """QP1 needs hdot_r(0) + rho2 h_r(0) > 0, hdot_r = -2 x1 x2, h_r = p^2 - x1^2."""
+    x1_0, x2_0 = TEAM["x1_0"].copy(), TEAM["x2_0"].copy()
+    x1_0[3] = 3.8
+    for x2, fails in [(0.6, True), (0.3, False)]:
+        x2_0[3] = x2
+        cond = -2 * 3.8 * x2 + RHO2 * (TEAM["p"][3] ** 2 - 3.8**2)
+        assert (cond <= 0) == fails and -2 * 3.8 * x2 + RHO3 * (TEAM["p"][3] ** 2 - 3.8**2) > 0
+        sc = make_team(x1_0=x1_0, x2_0=x2_0)
+        if fails:
+            with pytest.raises(ValueError, match=r"agent 4 \(index 3\): hdot_r\(0\) \+ rho2"):
+                simulate(sc, "qp1", steps=1)
+        else:
+            assert simulate(sc, "qp1", steps=1).w.shape == (1, N)
+
+
 # --------------------------------------------------------------------------- closed form
 def test_closed_form_optimum_with_slack_weight():
     c, ca, cb = 3.0, 0.8, 1.5
@@ -558,6 +615,8 @@ def test_plant_update_is_the_exact_zero_order_hold(true_mass, known):
         ref = ref_step("qp2", r.x1[k], r.x2[k], x01, v01 if known else 0.0)
         assert ref["feasible"].all()
         close(r.w[k], ref["w"], 1 + np.abs(ref["w"]), rtol=1e-11)
+        close(r.row_margins()[k], ref["a"] * r.w[k] + ref["b"],
+              ref["b_scale"] + np.abs(ref["a"] * r.w[k]), rtol=1e-11)
         np.testing.assert_allclose(r.u[k], r.w[k] / TEAM["g"], rtol=1e-15)
         if true_mass:  # m x1'' = u, u = w / g
             acc = r.w[k] / (TEAM["g"] * TEAM["true_mass"])
@@ -582,6 +641,7 @@ def test_violations_measure_the_excess_over_each_bound(team):
     p, v, q = TEAM["p"], TEAM["v"], TEAM["q"]
     x1 = np.zeros_like(r.x1)
     x1[1] = [p[0] + 0.3, -p[1] - 0.2, p[2], 0.0, -p[4] * (1 + 1e-14)]
+    x1[2, 3] = p[3] + 2e-12  # within the allowance 1e-12 * p: rounding, not a violation
     x2 = np.zeros_like(r.x2)
     x2[2] = [0.0, v[1] + 0.05, -v[2] - 0.4, v[3], 0.0]
     u = np.zeros_like(r.u)
@@ -590,6 +650,62 @@ def test_violations_measure_the_excess_over_each_bound(team):
     np.testing.assert_allclose(got["position"], [0.3, 0.2, 0, 0, 0], rtol=1e-12, atol=0)
     np.testing.assert_allclose(got["velocity"], [0, 0.05, 0.4, 0, 0], rtol=1e-12, atol=0)
     np.testing.assert_allclose(got["input"], [0.7, 0, 0.01, 0, 0], rtol=1e-12, atol=0)
+
+
+def test_paper_scenarios_follow_the_reconstructed_setup():
+    """Section 6's numbers: masses, alpha = q |1/m - 1/m_hat|, q = 1.5 m_hat, the ring."""
+    from safecbf.scenarios import paper, ring_adjacency
+
+    m_hat = np.array([4.0, 6.5, 6.0, 5.5, 9.0])
+    alpha = np.array([1.0, 0.39, 0.72, 0.46, 0.49])
+    ring = np.roll(np.eye(5), 1, axis=1) + np.roll(np.eye(5), -1, axis=1)
+    np.testing.assert_array_equal(ring_adjacency(5).toarray(), ring)
+    for name in ("fig1", "fig2", "fig3", "fig4", "fig5", "fig6"):
+        sc = paper(name)
+        m = sc.true_mass
+        np.testing.assert_allclose(sc.q, 1.5 * m_hat, rtol=1e-15)
+        np.testing.assert_allclose(alpha, sc.q * np.abs(1 / m - 1 / m_hat), rtol=1e-13)
+        np.testing.assert_allclose(m, [12.0, 8.78, 11.54, 7.93, 13.37], atol=0.01)
+        np.testing.assert_array_equal(sc.adjacency.toarray(), ring)
+        np.testing.assert_array_equal(sc.leader_weights, [1, 0, 0, 0, 0])
+        known = name == "fig4"
+        np.testing.assert_allclose(sc.g, 1 / (m if known else m_hat), rtol=1e-15)
+        np.testing.assert_array_equal(sc.alpha, 0.0 if known else alpha)
+        assert sc.leader_velocity_known == known
+        assert np.all(sc.beta == 0) and np.all(sc.f_hat == 0) and np.all(sc.v == 2.5)
+        assert (sc.k1, sc.k2, sc.eps, sc.lam, sc.rho, sc.slack_weight) == \
+            (2.0, 1.5, 0.01, 0.1, (1.0, 1.0, 1.0, 1.0), 1.0)
+        np.testing.assert_array_equal(sc.x1_0, [-1.8, -1.4, -1.0, -0.6, -0.2])
+        assert (sc.T, sc.dt, sc.n_steps) == (50.0, 1e-3, 50_000)
+        pos, vel = sc.leader(np.array([0.0, 2.0]))
+        np.testing.assert_allclose(pos, [4.0, 4 * math.cos(0.4)], rtol=1e-15)
+        np.testing.assert_allclose(vel, [0.0, -0.8 * math.sin(0.4)], rtol=1e-15, atol=0)
+    np.testing.assert_array_equal(paper("fig5").p, 5.0)
+    np.testing.assert_array_equal(paper("fig6").p, [2, 3, 2, 4, 2])
+    np.testing.assert_array_equal(paper("fig3").p, 3.0)
+
+
+def test_time_grid_and_input_total_variation(team):
+    assert team.n_steps == 100
+    np.testing.assert_allclose(team.time_grid, np.arange(101) * 0.01, rtol=1e-15, atol=0)
+    r = simulate(team, "qp2", steps=4)
+    u = np.array([[0.0, 1.0, 0, 0, 0], [1.5, -1.0, 0, 0, 0], [1.0, 0.5, 0, 0, 0],
+                  [1.0, 0.5, 0, 0, 0]])
+    np.testing.assert_allclose(dataclasses.replace(r, u=u).input_total_variation(),
+                               [2.0, 3.5, 0, 0, 0], rtol=1e-15)
+
+
+def test_gamma_must_be_positive():
+    """alpha + beta = q g exactly leaves no guaranteed deceleration (gamma = 0): rejected."""
+    q, g = TEAM["q"].copy(), TEAM["g"].copy()
+    q[2], g[2] = 4.0, 0.25  # q g = 1 exactly
+    alpha, beta, f_hat = TEAM["alpha"].copy(), TEAM["beta"].copy(), TEAM["f_hat"].copy()
+    alpha[2], beta[2], f_hat[2] = 0.75, 0.25, 0.0
+    with pytest.raises(ValueError, match=r"agent 3.*alpha \+ beta = 1 is not below"):
+        make_team(q=q, g=g, alpha=alpha, beta=beta, f_hat=f_hat, true_mass=None)
+    sc = make_team(q=q, g=g, alpha=alpha - [0, 0, 2**-20, 0, 0], beta=beta, f_hat=f_hat,
+                   true_mass=None)
+    assert sc.gamma[2] == 2**-20
 
 
 def test_desired_dynamics_simulation_is_forward_euler(team):
@@ -622,7 +738,7 @@ def test_emptiness_is_decided_with_the_rounding_allowance():
     lo = -b1 / a1
     sigma1 = allowance(a1, b1, lo) / a1
     sigma2 = allowance(a2, -lo * a2, lo) / abs(a2)
-    for factor, feasible in [(0.5, True), (2.0, False), (0.0, True), (-1.0, True)]:
+    for factor, feasible in [(0.9, True), (1.1, False), (0.0, True), (-1.0, True)]:
         up = lo - factor * (sigma1 + sigma2)
         b2 = -up * a2
         w, _, ok, lower, upper, _ = solve_agent_qp(0.3, 0.4, np.array([a1, a2]),
