@@ -9,7 +9,13 @@ Main entry points: :class:`Scenario`, :func:`scenarios.paper`, :func:`solve_step
 
 from . import constraints, scenarios
 from .control import StepController, solve_step
-from .errors import InfeasibleStepError, SafeCBFError, ScenarioError, SolverFailureError
+from .errors import (
+    InfeasibleStepError,
+    ResultFileError,
+    SafeCBFError,
+    ScenarioError,
+    SolverFailureError,
+)
 from .qp import CONTROLLERS, QPData, QPSolution, build_qp, solve_exact
 from .scenario import CosineLeader, Scenario
 from .simulate import SimulationResult, simulate, simulate_desired_dynamics
@@ -22,6 +28,7 @@ __all__ = [
     "InfeasibleStepError",
     "QPData",
     "QPSolution",
+    "ResultFileError",
     "SafeCBFError",
     "Scenario",
     "ScenarioError",

@@ -3,9 +3,47 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import traceback
 
 from .errors import SafeCBFError
+
+DESCRIPTION = """\
+Safe consensus tracking with CLF/CBF quadratic programs: a reproduction of
+Fu, Wen & Yu, IEEE TAC 68(12), 2023. Simulate one of the paper's scenarios,
+or build the reproduction report."""
+EPILOG = """examples:
+  python -m safecbf simulate fig3
+  python -m safecbf simulate fig2 --controller qp1 --on-infeasible raise --out runs/fig2
+  python -m safecbf simulate fig3 --solver clarabel --T 5 --out runs/fig3-clarabel
+  python -m safecbf report
+
+Errors are reported in one line (exit status 2 for bad input or a failed run, 1 for an
+unexpected error, 130 on Ctrl-C); --debug shows the traceback. A run that stops early
+(an error, Ctrl-C) is saved to --out with the steps it completed."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line."""
+
+    def error(self, message):
+        """Print one line and exit with status 2.
+
+        Parameters
+        ----------
+        message : str
+            What argparse found wrong.
+        """
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, handled like Ctrl-C so that a run in progress is saved."""
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated("terminated")
 
 
 def _fmt_summary(s: dict) -> str:
@@ -28,6 +66,107 @@ def _fmt_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+def _build_parser() -> argparse.ArgumentParser:
+    from .scenarios import FIGURES
+
+    parser = OneLineParser(prog="python -m safecbf", description=DESCRIPTION, epilog=EPILOG,
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    debug_help = "on an error, show the full traceback instead of one line"
+    parser.add_argument("--debug", action="store_true", help=debug_help)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser,
+                                metavar="{simulate,report}")
+    sim = sub.add_parser(
+        "simulate", help="simulate a paper scenario and print a summary",
+        description="Simulate one of the paper's scenarios and print a summary; with --out, "
+                    "save the result (or, if the run stops early, the steps it completed).")
+    sim.add_argument("scenario", choices=FIGURES)
+    sim.add_argument("--controller", choices=("clf", "qp1", "qp2"),
+                     help="default: the controller of the paper's figure")
+    sim.add_argument("--solver", choices=("exact", "clarabel"), default="exact",
+                     help="exact: the closed form (fast); clarabel: cvxpy + Clarabel reference")
+    sim.add_argument("--on-infeasible", choices=("midpoint", "brake", "raise"),
+                     default="midpoint", help="what to apply where a QP has no solution")
+    sim.add_argument("--T", type=float, help="horizon in seconds (default: the scenario's)")
+    sim.add_argument("--dt", type=float, help="sampling period (default: the scenario's)")
+    sim.add_argument("--steps", type=int, help="simulate only the first STEPS periods")
+    sim.add_argument("--out", metavar="FILE",
+                     help="save the result to FILE (.npz appended when missing); checked "
+                          "before the run starts")
+    sim.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                     help="report progress on stderr every few seconds (default: in a "
+                          "terminal)")
+    sim.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                     help=debug_help)
+    rep = sub.add_parser("report", help="execute the notebooks and build the HTML report")
+    rep.add_argument("--out", default="reports/build", help="report directory")
+    rep.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                     help=debug_help)
+    return parser
+
+
+def _save_partial(exc: BaseException, out) -> str:
+    """Save the run an exception carries to ``out``; return what happened, for the message."""
+    from .errors import ResultFileError
+
+    part = getattr(exc, "partial_result", None)
+    if part is None:
+        return "before the first step, nothing to save" if isinstance(
+            exc, KeyboardInterrupt) else ""
+    done = int(part.w.shape[0])
+    total = part.metadata.get("steps_requested", done)
+    ran = f"{done} of {total} steps completed (t = {part.t[-1]:g} s)"
+    if out is None:
+        return f"{ran}, not saved (give --out FILE to keep a partial run)"
+    if done == 0:
+        return f"{ran}, nothing saved to {out}"
+    try:
+        path = part.save(out)
+    except ResultFileError as err:
+        return f"{ran}; the partial run could not be saved: {err}"
+    except KeyboardInterrupt:
+        return f"{ran}; interrupted again while saving, {out} not written"
+    return f"{ran}, saved to {path}"
+
+
+def _simulate(args) -> int:
+    from .scenarios import PAPER_CONTROLLER, paper
+    from .simulate import check_writable, simulate
+
+    sc = paper(args.scenario)
+    changes = {k: getattr(args, k) for k in ("T", "dt") if getattr(args, k) is not None}
+    if changes:
+        sc = sc.replace(**changes)
+    controller = args.controller or PAPER_CONTROLLER[args.scenario]
+    out = check_writable(args.out) if args.out else None
+    try:
+        result = simulate(sc, controller, solver=args.solver,
+                          on_infeasible=args.on_infeasible, steps=args.steps,
+                          progress=args.progress)
+    except BaseException as exc:
+        if isinstance(exc, SystemExit):
+            raise
+        what = _save_partial(exc, out)
+        tail = f"; {what}" if what else ""
+        if args.debug:
+            if what:
+                print(f"({what})", file=sys.stderr)
+            raise
+        if isinstance(exc, KeyboardInterrupt):
+            word = "terminated" if isinstance(exc, _Terminated) else "interrupted"
+            print(f"{word}{tail}", file=sys.stderr)
+            return 143 if isinstance(exc, _Terminated) else 130
+        if isinstance(exc, SafeCBFError):
+            print(f"error: {exc}{tail}", file=sys.stderr)
+            return 2
+        print(f"error: {type(exc).__name__}: {exc} (--debug shows the traceback){tail}",
+              file=sys.stderr)
+        return 1
+    print(_fmt_summary(result.summary()))
+    if out is not None:
+        print(f"wrote {result.save(out)}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line.
 
@@ -39,49 +178,43 @@ def main(argv: list[str] | None = None) -> int:
     Returns
     -------
     int
-        Exit status.
+        Exit status: 0 success, 1 unexpected error, 2 bad input or a failed run, 130 on
+        Ctrl-C, 143 on SIGTERM.
     """
-    from .scenarios import FIGURES, PAPER_CONTROLLER
-
-    parser = argparse.ArgumentParser(prog="python -m safecbf", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
-    sim = sub.add_parser("simulate", help="simulate a paper scenario and print a summary")
-    sim.add_argument("scenario", choices=FIGURES)
-    sim.add_argument("--controller", choices=("clf", "qp1", "qp2"),
-                     help="default: the controller of the paper's figure")
-    sim.add_argument("--solver", choices=("exact", "clarabel"), default="exact")
-    sim.add_argument("--on-infeasible", choices=("midpoint", "brake", "raise"),
-                     default="midpoint")
-    sim.add_argument("--T", type=float, help="horizon in seconds (default: the scenario's)")
-    sim.add_argument("--dt", type=float, help="sampling period (default: the scenario's)")
-    sim.add_argument("--out", help="write the result here (.npz and .json)")
-    rep = sub.add_parser("report", help="execute the notebooks and build the HTML report")
-    rep.add_argument("--out", default="reports/build", help="report directory")
-    args = parser.parse_args(argv)
-
+    args = _build_parser().parse_args(argv)
+    try:
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread: leave signals alone
+        previous = None
     try:
         if args.command == "simulate":
-            from .scenarios import paper
-            from .simulate import simulate
-
-            sc = paper(args.scenario)
-            changes = {k: getattr(args, k) for k in ("T", "dt") if getattr(args, k) is not None}
-            if changes:
-                sc = sc.replace(**changes)
-            controller = args.controller or PAPER_CONTROLLER[args.scenario]
-            result = simulate(sc, controller, solver=args.solver,
-                              on_infeasible=args.on_infeasible)
-            print(_fmt_summary(result.summary()))
-            if args.out:
-                print(f"wrote {result.save(args.out)}")
-            return 0
+            return _simulate(args)
         from .report import build_report
 
         build_report(args.out)
         return 0
+    except KeyboardInterrupt as exc:
+        if args.debug:
+            raise
+        terminated = isinstance(exc, _Terminated)
+        print("terminated" if terminated else "interrupted", file=sys.stderr)
+        return 143 if terminated else 130
     except SafeCBFError as exc:
+        if args.debug:
+            raise
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except Exception as exc:  # unexpected: one line, the traceback on request
+        if args.debug:
+            raise
+        where = traceback.extract_tb(exc.__traceback__)[-1]
+        print(f"error: {type(exc).__name__}: {exc} (at {where.name}, line {where.lineno} of "
+              f"{where.filename.rsplit('/', 1)[-1]}; --debug shows the traceback)",
+              file=sys.stderr)
+        return 1
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

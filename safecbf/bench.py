@@ -12,12 +12,17 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import sys
 import time
+from collections.abc import Iterator
 
 import numpy as np
 
-from .scenarios import paper, ring
-from .simulate import simulate, versions
+from .errors import SafeCBFError
+from .qp import row_names
+from .scenario import check_memory
+from .scenarios import BYTES_PER_AGENT, paper, ring
+from .simulate import recording_bytes, simulate, versions
 
 SIZES = (5, 100, 1000, 10_000)
 EXACT_STEPS = {5: 5000, 100: 2000, 1000: 1000, 10_000: 200}
@@ -31,8 +36,79 @@ def _per_step(controller: str, n: int, solver: str, steps: int) -> tuple[float, 
     return step, step / n
 
 
+def check_sizes(sizes, controller: str = "qp2") -> list[int]:
+    """Check every size before anything is measured.
+
+    Parameters
+    ----------
+    sizes : sequence of int
+        Numbers of agents.
+    controller : str
+        Controller to time (its number of rows enters the memory estimate).
+
+    Returns
+    -------
+    list of int
+
+    Raises
+    ------
+    ScenarioError
+        If a size is not a whole number >= 1, or its runs would not fit in memory.
+    """
+    from .scenarios import _agent_count
+
+    out = []
+    n_rows = len(row_names(controller))
+    for n in sizes:
+        n = _agent_count(n)
+        steps = EXACT_STEPS.get(n, 100)
+        check_memory(BYTES_PER_AGENT * n + recording_bytes(n, steps, n_rows),
+                     f"the benchmark at N = {n} agents ({steps} steps)",
+                     "expected a smaller --sizes", "n")
+        out.append(n)
+    return out
+
+
+def iter_rows(sizes=SIZES, controller: str = "qp2",
+              clarabel_budget_s: float = 30.0) -> Iterator[dict]:
+    """Measure both solvers at each size, yielding each row as soon as it is measured.
+
+    Parameters
+    ----------
+    sizes : sequence of int
+        Numbers of agents (checked first, see :func:`check_sizes`).
+    controller : str
+        Controller to time.
+    clarabel_budget_s : float
+        Skip the Clarabel measurement when its predicted time exceeds this.
+
+    Yields
+    ------
+    dict
+        ``n``, per-step and per-QP times of each solver, their ratio.
+
+    Raises
+    ------
+    ScenarioError
+        If a size is invalid (before anything is measured).
+    """
+    sizes = check_sizes(sizes, controller)
+    clarabel_per_qp = None
+    for n in sizes:
+        ex_step, ex_qp = _per_step(controller, n, "exact", EXACT_STEPS.get(n, 100))
+        row = {"n": n, "exact_step_s": ex_step, "exact_qp_s": ex_qp,
+               "clarabel_step_s": None, "clarabel_qp_s": None, "ratio": None}
+        steps = CLARABEL_STEPS.get(n, 1)
+        predicted = None if clarabel_per_qp is None else clarabel_per_qp * n * steps
+        if predicted is None or predicted <= clarabel_budget_s:
+            cl_step, clarabel_per_qp = _per_step(controller, n, "clarabel", steps)
+            row.update(clarabel_step_s=cl_step, clarabel_qp_s=clarabel_per_qp,
+                       ratio=cl_step / ex_step)
+        yield row
+
+
 def run(sizes=SIZES, controller: str = "qp2", clarabel_budget_s: float = 30.0) -> list[dict]:
-    """Measure both solvers at each size.
+    """Measure both solvers at each size (all rows of :func:`iter_rows`).
 
     Parameters
     ----------
@@ -47,21 +123,13 @@ def run(sizes=SIZES, controller: str = "qp2", clarabel_budget_s: float = 30.0) -
     -------
     list of dict
         One row per size: ``n``, per-step and per-QP times of each solver, their ratio.
+
+    Raises
+    ------
+    ScenarioError
+        If a size is invalid (before anything is measured).
     """
-    rows = []
-    clarabel_per_qp = None
-    for n in sizes:
-        ex_step, ex_qp = _per_step(controller, n, "exact", EXACT_STEPS.get(n, 100))
-        row = {"n": n, "exact_step_s": ex_step, "exact_qp_s": ex_qp,
-               "clarabel_step_s": None, "clarabel_qp_s": None, "ratio": None}
-        steps = CLARABEL_STEPS.get(n, 1)
-        predicted = None if clarabel_per_qp is None else clarabel_per_qp * n * steps
-        if predicted is None or predicted <= clarabel_budget_s:
-            cl_step, clarabel_per_qp = _per_step(controller, n, "clarabel", steps)
-            row.update(clarabel_step_s=cl_step, clarabel_qp_s=clarabel_per_qp,
-                       ratio=cl_step / ex_step)
-        rows.append(row)
-    return rows
+    return list(iter_rows(sizes, controller, clarabel_budget_s))
 
 
 def paper_run() -> dict:
@@ -90,8 +158,18 @@ def _fmt(x, scale, unit):
     return "skipped" if x is None else f"{x * scale:10.2f} {unit}"
 
 
+def _size(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of agents") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{n} agents: a size must be at least 1")
+    return n
+
+
 def main(argv=None) -> int:
-    """Print the benchmark table.
+    """Print the benchmark table, each line as soon as it is measured.
 
     Parameters
     ----------
@@ -101,32 +179,55 @@ def main(argv=None) -> int:
     Returns
     -------
     int
-        Exit status.
+        Exit status: 0, 2 for an invalid size (refused before anything runs), 130 on Ctrl-C.
     """
-    parser = argparse.ArgumentParser(prog="python -m safecbf.bench", description=__doc__)
-    parser.add_argument("--sizes", type=int, nargs="+", default=list(SIZES))
+    from .__main__ import OneLineParser
+
+    parser = OneLineParser(prog="python -m safecbf.bench",
+                           description="Time the exact solver against the cvxpy + Clarabel "
+                                       "reference on rings of N agents, and the full fig3 run.")
+    parser.add_argument("--sizes", type=_size, nargs="+", default=list(SIZES),
+                        metavar="N", help=f"numbers of agents (default: {list(SIZES)})")
     parser.add_argument("--controller", default="qp2", choices=("clf", "qp1", "qp2"))
+    parser.add_argument("--paper-run", action=argparse.BooleanOptionalAction, default=True,
+                        help="time the full 5-agent, 50 000-step fig3 run first (default: on)")
     args = parser.parse_args(argv)
+    try:
+        check_sizes(args.sizes, args.controller)
+        _print_table(args)
+    except SafeCBFError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+def _print_table(args) -> None:
+    def out(line: str = "") -> None:
+        print(line, flush=True)
+
     v = versions()
-    print(f"safecbf benchmark  python {v['python']}  numpy {v['numpy']}  numba {v['numba']}  "
-          f"cvxpy {v['cvxpy']}  clarabel {v['clarabel']}  {platform.machine()}  "
-          f"{os.cpu_count()} cores")
-    pr = paper_run()
-    print(f"\npaper scenario fig3 (QP2, N = 5, {pr['steps']} steps), exact solver: "
-          f"{pr['wall_s']:.2f} s  ({pr['per_step_us']:.1f} us per simulated step, recording "
-          f"included); first run with compilation {pr['first_s']:.2f} s\n")
-    print(f"controller {args.controller}; median over the steps of each run")
+    out(f"safecbf benchmark  python {v['python']}  numpy {v['numpy']}  numba {v['numba']}  "
+        f"cvxpy {v['cvxpy']}  clarabel {v['clarabel']}  {platform.machine()}  "
+        f"{os.cpu_count()} cores")
+    if args.paper_run:
+        pr = paper_run()
+        out(f"\npaper scenario fig3 (QP2, N = 5, {pr['steps']} steps), exact solver: "
+            f"{pr['wall_s']:.2f} s  ({pr['per_step_us']:.1f} us per simulated step, recording "
+            f"included); first run with compilation {pr['first_s']:.2f} s\n")
+    out(f"controller {args.controller}; median over the steps of each run")
     head = (f"{'N':>6} | {'exact / step':>14} | {'exact / QP':>13} | {'clarabel / step':>16} | "
             f"{'clarabel / QP':>14} | {'ratio':>8}")
-    print(head)
-    print("-" * len(head))
-    for r in run(args.sizes, args.controller):
+    out(head)
+    out("-" * len(head))
+    for r in iter_rows(args.sizes, args.controller):
         ratio = "" if r["ratio"] is None else f"{r['ratio']:7.0f}x"
-        print(f"{r['n']:>6} | {_fmt(r['exact_step_s'], 1e6, 'us'):>14} | "
-              f"{_fmt(r['exact_qp_s'], 1e6, 'us'):>13} | "
-              f"{_fmt(r['clarabel_step_s'], 1e3, 'ms'):>16} | "
-              f"{_fmt(r['clarabel_qp_s'], 1e6, 'us'):>14} | {ratio:>8}")
-    return 0
+        out(f"{r['n']:>6} | {_fmt(r['exact_step_s'], 1e6, 'us'):>14} | "
+            f"{_fmt(r['exact_qp_s'], 1e6, 'us'):>13} | "
+            f"{_fmt(r['clarabel_step_s'], 1e3, 'ms'):>16} | "
+            f"{_fmt(r['clarabel_qp_s'], 1e6, 'us'):>14} | {ratio:>8}")
 
 
 if __name__ == "__main__":

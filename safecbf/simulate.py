@@ -9,11 +9,17 @@ constant over the period.
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import os
 import platform
+import secrets
 import sys
 import time
+import warnings
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,11 +27,14 @@ import numpy as np
 
 from . import constraints as C
 from .control import StepController
-from .errors import InfeasibleStepError, ScenarioError, SolverFailureError
+from .errors import ResultFileError, ScenarioError
 from .qp import INFEASIBLE, SOLVER_FAILURE, active_rows, row_names
-from .scenario import Scenario
+from .scenario import LEADER_CHECK_POINTS, Scenario, _positive_scalar, check_eps, check_memory
 
-__all__ = ["SimulationResult", "simulate", "simulate_desired_dynamics", "versions"]
+__all__ = [
+    "FORMAT_VERSION", "SimulationResult", "arrays_checksum", "check_writable", "is_result_file",
+    "recording_bytes", "result_path", "simulate", "simulate_desired_dynamics", "versions",
+]
 
 
 def versions() -> dict:
@@ -310,28 +319,85 @@ class SimulationResult:
 
     # ----------------------------------------------------------------- persistence
     def save(self, path) -> Path:
-        """Write the arrays to ``path`` (``.npz``) and the metadata beside it (``.json``).
+        """Write the result to one self-describing ``.npz`` file, atomically.
+
+        The file is a zip archive: ``safecbf.json`` (the format, its version, the checksum,
+        the name, dtype and shape of every array, how the run was made, its metadata and
+        summary) and one ``.npy`` member per array. The checksum is the sha256 of, for each
+        array in name order, ``name``, ``dtype.str``, ``shape`` and the array's bytes (see
+        :func:`arrays_checksum`). The file is written under a temporary name in the same
+        directory and renamed into place, so a save that fails (a full disk, Ctrl-C) leaves
+        the previous file, if any, as it was.
 
         Parameters
         ----------
         path : str or Path
-            Target file; ``.npz`` is appended when missing.
+            Target file. ``"x"`` and ``"x.npz"`` both write ``x.npz``; any other suffix gets
+            ``.npz`` appended, except ``.json``, which is refused (the metadata lives inside
+            the ``.npz``). Missing parent directories are created.
 
         Returns
         -------
         Path
             The ``.npz`` written.
+
+        Raises
+        ------
+        ResultFileError
+            If the target is a directory, an existing file that is not a safecbf result (it
+            is never overwritten), cannot be written, or the metadata holds something JSON
+            cannot store (checked before anything is written).
         """
-        path = Path(path)
-        if path.suffix != ".npz":
-            path = path.with_name(path.name + ".npz")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(path, **{k: getattr(self, k) for k in self._ARRAYS})
-        meta = {"controller": self.controller, "solver": self.solver,
-                "on_infeasible": self.on_infeasible, "row_names": list(self.row_names),
-                "metadata": self.metadata, "summary": self.summary()}
-        path.with_suffix(".json").write_text(json.dumps(meta, indent=1))
+        path = result_path(path)
+        _check_replaceable(path)
+        arrays = {k: np.ascontiguousarray(getattr(self, k)) for k in self._ARRAYS}
+        header = self._header(arrays, path)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ResultFileError(f"cannot write {path}: {exc.strerror or exc} "
+                                  f"({exc.filename or path.parent})", path) from exc
+        tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            with os.fdopen(fd, "wb") as f:
+                with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED,
+                                     compresslevel=COMPRESS_LEVEL, allowZip64=True) as zf:
+                    zf.writestr(HEADER, header)
+                    for name, arr in arrays.items():
+                        _write_array(zf, f"{name}.npy", arr)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException as exc:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            if isinstance(exc, OSError):
+                raise ResultFileError(
+                    f"cannot write {path}: {exc.strerror or exc}; "
+                    f"{'the previous file is unchanged' if path.exists() else 'nothing written'}",
+                    path) from exc
+            raise
+        _fsync_directory(path.parent)
         return path
+
+    def _header(self, arrays: dict, path: Path) -> str:
+        header = {
+            "format": FORMAT, "format_version": FORMAT_VERSION,
+            "checksum": arrays_checksum(arrays),
+            "arrays": {k: {"dtype": a.dtype.str, "shape": list(a.shape)}
+                       for k, a in arrays.items()},
+            "controller": self.controller, "solver": self.solver,
+            "on_infeasible": self.on_infeasible, "row_names": list(self.row_names),
+            "metadata": self.metadata, "summary": self.summary(),
+        }
+        try:
+            return json.dumps(header, indent=1, default=_json_default)
+        except (TypeError, ValueError) as exc:
+            raise ResultFileError(
+                f"cannot save {path}: the result's metadata holds data JSON cannot store "
+                f"({exc}); keep only str, numbers, bools, None, lists and dicts in metadata "
+                "(nothing was written)", path) from None
 
     @classmethod
     def load(cls, path) -> SimulationResult:
@@ -340,43 +406,370 @@ class SimulationResult:
         Parameters
         ----------
         path : str or Path
-            The ``.npz`` file (its ``.json`` must lie beside it).
+            The file, with or without its ``.npz`` suffix.
 
         Returns
         -------
         SimulationResult
+
+        Raises
+        ------
+        ResultFileError
+            Naming the file and what is wrong: not found, a directory, not a safecbf result
+            (a text file, a foreign ``.npz``), truncated or corrupted (a bad zip, a bad
+            CRC), written by a newer safecbf (format version above
+            :data:`FORMAT_VERSION`), missing arrays or keys, or arrays whose checksum does
+            not match the one recorded at save time.
         """
-        path = Path(path)
-        meta = json.loads(path.with_suffix(".json").read_text())
-        with np.load(path) as data:
-            arrays = {k: data[k] for k in cls._ARRAYS}
-        return cls(**arrays, controller=meta["controller"], solver=meta["solver"],
-                   on_infeasible=meta["on_infeasible"], row_names=tuple(meta["row_names"]),
-                   metadata=meta["metadata"])
+        path = _find_result(path)
+        try:
+            zf = zipfile.ZipFile(path)
+        except zipfile.BadZipFile:
+            with open(path, "rb") as f:
+                start = f.read(4)
+            if start.startswith(b"PK"):
+                raise ResultFileError(f"{path} is truncated or corrupted: its zip archive "
+                                      "cannot be opened", path) from None
+            raise ResultFileError(f"{path} is not a safecbf result: not an .npz (zip) "
+                                  f"archive (it starts with {start!r})", path) from None
+        except OSError as exc:
+            raise ResultFileError(f"cannot read {path}: {exc.strerror or exc}", path) from exc
+        with zf:
+            names = set(zf.namelist())
+            if HEADER not in names:
+                return cls._load_legacy(path, zf, names)
+            try:
+                header = json.loads(zf.read(HEADER).decode("utf-8"))
+            except _CORRUPT as exc:
+                raise ResultFileError(f"{path} is corrupted: its {HEADER} cannot be read "
+                                      f"({exc})", path) from None
+            cls._check_header(path, header)
+            arrays = {}
+            for name in cls._ARRAYS:
+                member = f"{name}.npy"
+                entry = header["arrays"].get(name)
+                if member not in names or not isinstance(entry, dict):
+                    raise ResultFileError(f"{path} is incomplete: the array {name!r} is "
+                                          "missing", path)
+                arr = _read_array(path, zf, member)
+                if arr.dtype.str != entry.get("dtype") or list(arr.shape) != entry.get("shape"):
+                    raise ResultFileError(
+                        f"{path} is inconsistent: {name} is {arr.dtype.str} {arr.shape} but the "
+                        f"header says {entry.get('dtype')} {entry.get('shape')}", path)
+                arrays[name] = arr
+        checksum = arrays_checksum(arrays)
+        if checksum != header["checksum"]:
+            raise ResultFileError(
+                f"{path}: checksum mismatch (the arrays hash to {checksum[:19]}..., the file "
+                f"records {str(header['checksum'])[:19]}...): the arrays are not the ones "
+                "saved with this metadata", path)
+        return cls(**arrays, controller=header["controller"], solver=header["solver"],
+                   on_infeasible=header["on_infeasible"],
+                   row_names=tuple(header["row_names"]), metadata=header["metadata"])
+
+    @staticmethod
+    def _check_header(path: Path, header) -> None:
+        if not isinstance(header, dict) or header.get("format") != FORMAT:
+            raise ResultFileError(f"{path} is not a safecbf result: its {HEADER} does not "
+                                  f"declare format {FORMAT!r}", path)
+        version = header.get("format_version")
+        if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+            raise ResultFileError(f"{path}: format_version = {version!r} in {HEADER}, expected "
+                                  "a positive integer", path)
+        if version > FORMAT_VERSION:
+            raise ResultFileError(
+                f"{path} was written in result format version {version} by a newer safecbf; "
+                f"this one reads up to version {FORMAT_VERSION}: upgrade safecbf to load it",
+                path)
+        missing = [k for k in HEADER_KEYS if k not in header]
+        if missing:
+            raise ResultFileError(f"{path} is incomplete: {HEADER} lacks {missing}", path)
+        if not isinstance(header["arrays"], dict):
+            raise ResultFileError(f"{path}: 'arrays' in {HEADER} is not a mapping", path)
+
+    @classmethod
+    def _load_legacy(cls, path: Path, zf: zipfile.ZipFile, names: set) -> SimulationResult:
+        """Read the first format: arrays in the ``.npz``, metadata in a ``.json`` beside it."""
+        sidecar = path.with_suffix(".json")
+        wanted = {f"{k}.npy" for k in cls._ARRAYS}
+        if not wanted <= names or not sidecar.is_file():
+            shown = ", ".join(sorted(names)[:6]) + (", ..." if len(names) > 6 else "")
+            raise ResultFileError(f"{path} is not a safecbf result: a zip archive without "
+                                  f"{HEADER} (it holds {shown or 'nothing'})", path)
+        try:
+            meta = json.loads(sidecar.read_text())
+            fields = {k: meta[k] for k in ("controller", "solver", "on_infeasible",
+                                           "row_names", "metadata")}
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ResultFileError(f"{path}: its metadata file {sidecar} (first format) cannot "
+                                  f"be read: {type(exc).__name__}: {exc}", path) from None
+        arrays = {k: _read_array(path, zf, f"{k}.npy") for k in cls._ARRAYS}
+        warnings.warn(f"{path} is in safecbf's first result format (metadata in {sidecar.name}, "
+                      "no checksum); save it again to get one self-checking file",
+                      stacklevel=3)
+        fields["row_names"] = tuple(fields["row_names"])
+        return cls(**arrays, **fields)
+
+
+#: The ``format`` a result file's header declares, and the newest version this code reads.
+FORMAT = "safecbf.SimulationResult"
+FORMAT_VERSION = 1
+#: The archive member that holds the header (JSON).
+HEADER = "safecbf.json"
+HEADER_KEYS = ("checksum", "arrays", "controller", "solver", "on_infeasible", "row_names",
+               "metadata")
+#: zlib level of the archive members: 1 is several times faster than 6 on these arrays and
+#: compresses them almost as well.
+COMPRESS_LEVEL = 1
+_CORRUPT = (zipfile.BadZipFile, zlib.error, EOFError, ValueError, UnicodeDecodeError,
+            OSError, KeyError)
+
+
+def arrays_checksum(arrays: dict) -> str:
+    """Return the checksum a result file records: sha256 over its arrays, in name order.
+
+    Parameters
+    ----------
+    arrays : dict of str to ndarray
+        Name -> array.
+
+    Returns
+    -------
+    str
+        ``"sha256:"`` and the hex digest of, for each array, its name, ``dtype.str``, shape
+        and C-order bytes.
+    """
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        arr = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}\0{arr.dtype.str}\0{arr.shape}\0".encode())
+        h.update(memoryview(arr).cast("B") if arr.size else b"")
+    return "sha256:" + h.hexdigest()
+
+
+def _json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray) and obj.dtype.kind in "biuf":
+        return obj.tolist()
+    raise TypeError(f"{type(obj).__name__} {obj!r:.60}")
+
+
+def _write_array(zf: zipfile.ZipFile, member: str, arr: np.ndarray) -> None:
+    """Write one array as an ``.npy`` member (the writer a failing-save test replaces)."""
+    with zf.open(member, "w", force_zip64=True) as f:
+        np.lib.format.write_array(f, arr, allow_pickle=False)
+
+
+def _read_array(path: Path, zf: zipfile.ZipFile, member: str) -> np.ndarray:
+    try:
+        with zf.open(member) as f:
+            return np.lib.format.read_array(f, allow_pickle=False)
+    except _CORRUPT as exc:
+        raise ResultFileError(f"{path} is truncated or corrupted: member {member} cannot be "
+                              f"read ({type(exc).__name__}: {exc})", path) from None
+
+
+def _fsync_directory(directory: Path) -> None:
+    """Make a rename durable (best effort: not every system can open a directory)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def result_path(path) -> Path:
+    """Return the file :meth:`SimulationResult.save` writes for ``path``.
+
+    Parameters
+    ----------
+    path : str or Path
+        ``"x"``, ``"x.npz"`` (both give ``x.npz``) or another suffix (``.npz`` appended).
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    ResultFileError
+        If ``path`` is not a str or Path, names no file, or ends in ``.json``.
+    """
+    if not isinstance(path, str | os.PathLike):
+        raise ResultFileError(f"path = {path!r}, expected a file name (str or Path)", path)
+    p = Path(path)
+    if p.name in ("", ".", ".."):
+        raise ResultFileError(f"{str(path)!r} names no file, expected a file name such as "
+                              "run.npz", path)
+    if p.suffix.lower() == ".json":
+        raise ResultFileError(
+            f"{p}: a result is saved as one .npz file (its metadata is inside it); save to "
+            f"{p.with_suffix('.npz')} or give the name without a suffix", p)
+    if p.suffix.lower() != ".npz":
+        p = p.with_name(p.name + ".npz")
+    return p
+
+
+def _find_result(path) -> Path:
+    if not isinstance(path, str | os.PathLike):
+        raise ResultFileError(f"path = {path!r}, expected a file name (str or Path)", path)
+    p = Path(path)
+    tried = [p] if p.suffix.lower() == ".npz" else [p, p.with_name(p.name + ".npz")]
+    for candidate in tried:
+        if candidate.is_file():
+            return candidate
+    if p.is_dir():
+        raise ResultFileError(f"{p} is a directory, expected a result file (.npz)", p)
+    raise ResultFileError(f"no result file {' or '.join(str(c) for c in tried)}: not found", p)
+
+
+def is_result_file(path) -> bool:
+    """Whether ``path`` is a file :meth:`SimulationResult.save` may replace.
+
+    Parameters
+    ----------
+    path : str or Path
+        An existing file.
+
+    Returns
+    -------
+    bool
+        True for a safecbf result (either format), False for anything else.
+    """
+    try:
+        with zipfile.ZipFile(path) as zf:
+            names = set(zf.namelist())
+    except (zipfile.BadZipFile, OSError):
+        return False
+    if HEADER in names:
+        return True
+    legacy = {f"{k}.npy" for k in SimulationResult._ARRAYS}
+    return legacy <= names and Path(path).with_suffix(".json").is_file()
+
+
+def _check_replaceable(path: Path) -> None:
+    if path.is_dir():
+        raise ResultFileError(f"{path} is a directory; give a file name such as "
+                              f"{path / 'run.npz'}", path)
+    if path.exists() and not is_result_file(path):
+        raise ResultFileError(
+            f"{path} exists and is not a safecbf result; not overwriting it: choose another "
+            "name or move that file away", path)
+
+
+def check_writable(path) -> Path:
+    """Check, before a run, that :meth:`SimulationResult.save` can write ``path``.
+
+    Creates nothing but a probe file, removed at once, in the nearest existing directory.
+
+    Parameters
+    ----------
+    path : str or Path
+        Where the result will be saved (as for :meth:`SimulationResult.save`).
+
+    Returns
+    -------
+    Path
+        The ``.npz`` file that will be written.
+
+    Raises
+    ------
+    ResultFileError
+        If the name is refused, names a directory or a file that is not a safecbf result,
+        or no file can be created there.
+    """
+    p = result_path(path)
+    _check_replaceable(p)
+    ancestor = p.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise ResultFileError(f"cannot write {p}: {ancestor} is not a directory", p)
+    probe = ancestor / f".safecbf-probe-{os.getpid()}-{secrets.token_hex(4)}"
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+        os.unlink(probe)
+    except OSError as exc:
+        raise ResultFileError(f"cannot write {p}: {exc.strerror or exc} in {ancestor}",
+                              p) from None
+    return p
 
 
 class _Progress:
-    """A one-line progress report on stderr, every 10 %, when enabled."""
+    """Progress on stderr, by time: first after :attr:`FIRST` s, then every :attr:`EVERY` s.
+
+    In a terminal the line is rewritten in place; otherwise (``progress=True`` with stderr
+    redirected) each report is a line of its own.
+    """
+
+    FIRST, EVERY = 1.0, 2.0
 
     def __init__(self, total: int, label: str, enabled: bool | None):
+        tty = sys.stderr.isatty()
         if enabled is None:
-            enabled = (sys.stderr.isatty() and not os.environ.get("CI")
-                       and "PYTEST_CURRENT_TEST" not in os.environ and total >= 20000)
-        self.enabled, self.total, self.label = enabled, total, label
-        self.next = total // 10
+            enabled = tty and not os.environ.get("CI") and "PYTEST_CURRENT_TEST" not in os.environ
+        self.enabled, self.total, self.label, self.tty = bool(enabled) and total > 0, total, \
+            label, tty
+        self.shown = False
         self.start = time.perf_counter()
+        self.next = self.start + self.FIRST
 
     def update(self, k: int) -> None:
-        if self.enabled and k >= self.next:
-            self.next += self.total // 10
-            elapsed = time.perf_counter() - self.start
-            print(f"\r{self.label}: {100 * k // self.total:3d}% ({elapsed:.1f} s)", end="",
-                  file=sys.stderr, flush=True)
+        """Report ``k`` completed steps if the time has come (cheap otherwise)."""
+        if not self.enabled or k & 15:
+            return
+        now = time.perf_counter()
+        if now < self.next:
+            return
+        self.next = now + self.EVERY
+        elapsed = now - self.start
+        left = elapsed * (self.total - k) / k if k else float("nan")
+        self._print(f"{self.label}: step {k} of {self.total} ({100 * k / self.total:.0f}%), "
+                    f"{elapsed:.0f} s, about {left:.0f} s left")
 
-    def close(self) -> None:
-        if self.enabled:
-            print(f"\r{self.label}: done in {time.perf_counter() - self.start:.1f} s",
-                  file=sys.stderr)
+    def _print(self, msg: str, final: bool = False) -> None:
+        if self.tty:
+            print(f"\r{msg:<78}", end="\n" if final else "", file=sys.stderr, flush=True)
+        else:
+            print(msg, file=sys.stderr, flush=True)
+        self.shown = not final
+
+    def close(self, completed: bool = True) -> None:
+        """End the progress line: "done" after a complete run, just a newline otherwise."""
+        if not (self.enabled and self.shown):
+            return
+        if completed:
+            self._print(f"{self.label}: done in {time.perf_counter() - self.start:.1f} s",
+                        final=True)
+        elif self.tty:
+            print(file=sys.stderr, flush=True)
+        self.shown = False
+
+
+def recording_bytes(n_agents: int, n_steps: int, n_rows: int) -> int:
+    """Memory a simulation of ``n_steps`` steps records (and briefly needs), in bytes.
+
+    Per step: positions and velocities, ``w``, ``delta``, the interval, the per-agent QP
+    times, ``u`` (``8 (7 + 2 R) N`` bytes with ``R`` rows), the rows themselves, the status,
+    and the time grid, leader and step-time columns with their temporaries.
+
+    Parameters
+    ----------
+    n_agents, n_steps, n_rows : int
+        N, the number of steps and the controller's number of rows.
+
+    Returns
+    -------
+    int
+    """
+    per_step = 8 * (n_agents * (8 + 2 * n_rows) + 12) + n_agents
+    return (n_steps + 1) * per_step
 
 
 def simulate(
@@ -391,42 +784,68 @@ def simulate(
     scenario : Scenario
         What to simulate.
     controller : {"clf", "qp1", "qp2"}
-        Which QP each agent solves.
+        Which QP each agent solves (or a controller registered in ``qp.CONTROLLERS``).
     solver : {"exact", "clarabel"}
         Closed-form solver (fast) or cvxpy + Clarabel (reference).
     on_infeasible : {"midpoint", "brake", "raise"}
-        Policy where a QP has no solution (:class:`~safecbf.control.StepController`). With
-        ``"raise"`` the exception carries the run so far in ``partial_result``.
+        Policy where a QP has no solution (:class:`~safecbf.control.StepController`).
     steps : int, optional
         Simulate only the first ``steps`` sampling periods (default: all of ``[0, T]``).
     progress : bool, optional
-        Print progress on stderr; default: on for long runs in a terminal, off under CI
-        and pytest.
+        Print progress on stderr (first after a second, then every two seconds); default:
+        on in a terminal, off under CI and pytest.
     clarabel_tolerances : dict, optional
         Clarabel settings for ``solver="clarabel"``.
 
     Returns
     -------
     SimulationResult
+
+    Raises
+    ------
+    ScenarioError
+        If an argument is invalid, or the run would record more than fits in memory (the
+        message gives the estimate, the memory available and the number of steps that fit).
+    InfeasibleStepError, SolverFailureError
+        With ``on_infeasible="raise"``.
+    BaseException
+        Whatever stops the run midway (these errors, a user controller's own error,
+        ``KeyboardInterrupt``, ``MemoryError``) is re-raised with the run so far attached as
+        ``exc.partial_result``: a :class:`SimulationResult` of exactly the steps completed,
+        whose ``metadata["stopped_by"]`` names the exception.
     """
+    if progress is not None and not isinstance(progress, bool | np.bool_):
+        raise ScenarioError(f"progress = {progress!r}, expected True, False or None",
+                            parameter="progress")
     setup_start = time.perf_counter()
     ctrl = StepController(scenario, controller, solver, on_infeasible, clarabel_tolerances)
     setup_time = time.perf_counter() - setup_start  # compilation, not counted in step_time
-    n_total = scenario.n_steps
+    sc = scenario
+    n_total = sc.n_steps
     if steps is not None:
-        if not (isinstance(steps, int | np.integer) and 0 <= steps <= n_total):
-            raise ScenarioError(f"steps = {steps!r}, expected an integer in [0, {n_total}]",
-                                parameter="steps")
+        if not (isinstance(steps, int | np.integer) and not isinstance(steps, bool | np.bool_)
+                and 0 <= steps <= n_total):
+            raise ScenarioError(f"steps = {steps!r}, expected an integer in [0, {n_total}] "
+                                f"(T / dt = {n_total} sampling periods)", parameter="steps")
         n_total = int(steps)
     if controller == "qp1":
         _check_qp1_initial(scenario)
-    sc = scenario
     n = sc.n_agents
-    t_grid = sc.time_grid[: n_total + 1]
-    lead_pos, lead_vel = (np.broadcast_to(np.asarray(a, dtype=float), t_grid.shape)
-                          for a in sc.leader(t_grid))
-    used_vel = lead_vel if sc.leader_velocity_known else np.zeros_like(t_grid)
     n_rows = len(row_names(controller))
+    per_step = recording_bytes(n, 1, n_rows) // 2
+    check_memory(
+        recording_bytes(n, n_total, n_rows),
+        f"simulating {sc.name} with T = {sc.T:g} s at dt = {sc.dt:g} s, {n_total:,} steps "
+        f"for N = {n} agents,",
+        "simulate fewer steps (steps= in Python, --steps on the command line; at most "
+        "about {fit} fit), a shorter T or a larger dt",
+        "T", unit_bytes=per_step,
+    )
+    t_grid = np.arange(n_total + 1) * sc.dt  # the first n_total + 1 instants of time_grid
+    lead_pos, lead_vel = sc.leader_state(t_grid)
+    if sc.n_steps + 1 > LEADER_CHECK_POINTS:  # the scenario checked only a sample
+        sc._check_leader_speed(t_grid, lead_vel)
+    used_vel = lead_vel if sc.leader_velocity_known else np.zeros_like(t_grid)
 
     x1 = np.empty((n_total + 1, n))
     x2 = np.empty((n_total + 1, n))
@@ -450,28 +869,32 @@ def simulate(
     half_dt2 = 0.5 * dt * dt
     bar = _Progress(n_total, f"{sc.name} {controller}", progress)
 
-    def result(k_done: int, wall: float) -> SimulationResult:
+    def result(k_done: int, wall: float, stopped_by: BaseException | None = None):
         m = k_done
+        metadata = {"scenario": sc.to_dict(), "provenance": dict(sc.provenance),
+                    "versions": versions(), "wall_time_s": wall, "setup_time_s": setup_time,
+                    "steps_completed": m, "steps_requested": n_total,
+                    "complete": stopped_by is None}
+        if stopped_by is not None:
+            text = str(stopped_by)
+            metadata["stopped_by"] = (type(stopped_by).__name__ + (f": {text}" if text else "")
+                                      )[:500]
         return SimulationResult(
             t=t_grid[: m + 1].copy(), x1=x1[: m + 1], x2=x2[: m + 1],
-            leader=lead_pos[: m + 1].copy(), leader_velocity=lead_vel[: m + 1].copy(),
+            leader=np.array(lead_pos[: m + 1]), leader_velocity=np.array(lead_vel[: m + 1]),
             w=w[:m], u=w[:m] / sc.g, delta=delta[:m], status=status[:m],
             rows_a=rows_a[:m], rows_b=rows_b[:m],
             lower=lower[:m], upper=upper[:m], step_time=step_time[:m], qp_time=qp_time[:m],
             p=np.array(sc.p), v=np.array(sc.v), q=np.array(sc.q), gamma=np.array(sc.gamma),
             controller=controller, solver=solver, on_infeasible=on_infeasible,
-            row_names=row_names(controller),
-            metadata={"scenario": sc.to_dict(), "provenance": dict(sc.provenance),
-                      "versions": versions(), "wall_time_s": wall, "setup_time_s": setup_time,
-                      "steps_completed": m,
-                      "steps_requested": n_total},
+            row_names=row_names(controller), metadata=metadata,
         )
 
     start = time.perf_counter()
     perf = time.perf_counter
     solve = ctrl.solve
     xa, xb = x1[0], x2[0]
-    k = 0
+    done = 0
     try:
         for k in range(n_total):
             t0 = perf()
@@ -484,17 +907,23 @@ def simulate(
             acc = gain * wk + drift
             xa = x1[k + 1] = xa + xb * dt + acc * half_dt2
             xb = x2[k + 1] = xb + acc * dt
-            bar.update(k)
-    except (InfeasibleStepError, SolverFailureError) as exc:
-        bar.close()
-        exc.partial_result = result(k, perf() - start)
+            done = k + 1
+            bar.update(done)
+    except BaseException as exc:  # anything, Ctrl-C included: keep the run so far
+        bar.close(completed=False)
+        try:
+            partial = result(done, perf() - start, stopped_by=exc)
+        except Exception:  # e.g. no memory left even for the summary copies
+            partial = None
+        with contextlib.suppress(AttributeError, TypeError):
+            exc.partial_result = partial
         raise
     bar.close()
     return result(n_total, perf() - start)
 
 
 def _check_qp1_initial(sc: Scenario) -> None:
-    r"""QP1 needs :math:`\dot h_r(0) + \rho_2 h_r(0) > 0` (spec §4)."""
+    r"""QP1 needs :math:`\dot h_r(0) + \rho_2 h_r(0) > 0` (the exponential CBF's precondition)."""
     hdot = -2 * sc.x1_0 * sc.x2_0
     cond = hdot + sc.rho[1] * C.position_barrier(sc.x1_0, sc.p)
     bad = np.flatnonzero(cond <= 0)
@@ -502,7 +931,7 @@ def _check_qp1_initial(sc: Scenario) -> None:
         i = int(bad[0])
         raise ScenarioError(
             f"agent {i + 1} (index {i}): hdot_r(0) + rho2*h_r(0) = {cond[i]:g}, expected > 0 "
-            "for the exponential CBF of QP1 (spec §4)", parameter="x1_0", agent=i,
+            "for the exponential CBF of QP1", parameter="x1_0", agent=i,
         )
 
 
@@ -527,16 +956,29 @@ def simulate_desired_dynamics(scenario: Scenario, eps: float | None = None,
     dict
         ``t`` (n + 1,), ``x1`` (n + 1, N), ``leader`` (n + 1,), ``error_norm`` (n + 1,)
         (the 2-norm of the tracking errors) and ``bound`` (Theorem 1's ultimate bound).
+
+    Raises
+    ------
+    ScenarioError
+        If ``eps`` is below :data:`~safecbf.scenario.EPS_MIN` or not a number, ``dt`` is not
+        in ``(0, T]``, or the run would not fit in memory.
     """
-    eps = scenario.eps if eps is None else float(eps)
-    dt = scenario.dt if dt is None else float(dt)
-    if not (eps > 0 and 0 < dt <= scenario.T):
-        raise ScenarioError(f"eps = {eps:g}, dt = {dt:g}; expected eps > 0 and 0 < dt <= T",
-                            parameter="eps" if eps <= 0 else "dt")
+    if not isinstance(scenario, Scenario):
+        raise ScenarioError(f"scenario is {type(scenario).__name__}, expected a Scenario",
+                            parameter="scenario")
+    eps = scenario.eps if eps is None else check_eps(eps)
+    dt = scenario.dt if dt is None else _positive_scalar("dt", dt)
+    if dt > scenario.T:
+        raise ScenarioError(f"dt = {dt:g} is larger than T = {scenario.T:g}, expected "
+                            "0 < dt <= T", parameter="dt")
     n_steps = int(np.floor(scenario.T / dt + 1e-9))
+    check_memory(8 * (n_steps + 1) * (scenario.n_agents + 6),
+                 f"integrating the desired dynamics over T = {scenario.T:g} s at dt = {dt:g} s "
+                 f"({n_steps:,} steps, N = {scenario.n_agents})",
+                 "use a larger dt (at most about {fit} steps fit) or a shorter T", "dt",
+                 unit_bytes=8 * (scenario.n_agents + 6))
     t = np.arange(n_steps + 1) * dt
-    lead, _ = scenario.leader(t)
-    lead = np.broadcast_to(np.asarray(lead, dtype=float), t.shape)
+    lead, _ = scenario.leader_state(t)
     x = np.empty((n_steps + 1, scenario.n_agents))
     x[0] = scenario.x1_0
     zero = np.zeros(scenario.n_agents)

@@ -1,7 +1,6 @@
 """The simulator, its result object, and the paper's checkable claims C2, C3, C5, C8."""
 
 import dataclasses
-import json
 import subprocess
 import sys
 
@@ -57,9 +56,10 @@ def test_save_load_roundtrip(tmp_path, runs):
     back = SimulationResult.load(path)
     assert np.array_equal(back.x1, r.x1) and np.array_equal(back.status, r.status)
     assert back.summary()["infeasible"] == r.summary()["infeasible"]
-    meta = json.loads(path.with_suffix(".json").read_text())
-    assert meta["metadata"]["provenance"]["alpha"] == "paper"
-    assert meta["metadata"]["versions"]["cvxpy"]
+    assert path == tmp_path / "fig2.npz" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "fig2.npz"]  # one file: the metadata is inside it
+    assert back.metadata["provenance"]["alpha"] == "paper"
+    assert back.metadata["versions"]["cvxpy"]
     assert np.array_equal(back.active, r.active)
     assert back.metadata["setup_time_s"] > 0
 
@@ -105,7 +105,7 @@ def test_cli_prints_summary(tmp_path):
         [sys.executable, "-m", "safecbf", "simulate", "fig2", "--T", "13", "--out",
          str(tmp_path / "r.npz")], capture_output=True, text=True, check=True).stdout
     assert "infeasible agent-steps" in out and "first at t = 11.6" in out
-    assert (tmp_path / "r.json").exists()
+    assert (tmp_path / "r.npz").exists() and not (tmp_path / "r.json").exists()
     bad = subprocess.run([sys.executable, "-m", "safecbf", "simulate", "fig3", "--dt", "-1"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "dt = -1" in bad.stderr
