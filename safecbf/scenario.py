@@ -51,9 +51,11 @@ _REPR.maxstring, _REPR.maxother, _REPR.maxlist, _REPR.maxtuple = 40, 60, 6, 6
 def _show(value) -> str:
     """Return a short repr of a user's value, for error messages."""
     if isinstance(value, np.ndarray):
-        text = np.array2string(value, threshold=6, edgeitems=3, separator=", ")
+        text = " ".join(np.array2string(value, threshold=6, edgeitems=3, separator=", ").split())
         return text if len(text) <= 80 else text[:77] + "..."
-    return _REPR.repr(value)
+    if isinstance(value, np.generic):
+        value = value.item()
+    return " ".join(_REPR.repr(value).split())
 
 
 def available_memory() -> int | None:
@@ -358,14 +360,14 @@ def check_eps(value) -> float:
 
 def _json_data(where: str, value):
     """Return ``value`` as JSON data (numpy scalars and arrays converted), or refuse it."""
-    if value is None or isinstance(value, str | bool):
-        return value
-    if isinstance(value, int | float):
-        return value
-    if isinstance(value, np.generic):
+    if isinstance(value, np.generic):  # before float: np.float64 is a float subclass
         item = value.item()
         if not isinstance(item, np.generic):
             return _json_data(where, item)
+    elif value is None or isinstance(value, str | bool):
+        return str(value) if isinstance(value, str) else value
+    elif isinstance(value, int | float):
+        return float(value) if isinstance(value, float) else int(value)
     elif isinstance(value, np.ndarray) and value.dtype.kind in "biuf":
         return value.tolist()
     elif isinstance(value, list | tuple):

@@ -620,7 +620,8 @@ def _find_result(path) -> Path:
     if not isinstance(path, str | os.PathLike):
         raise ResultFileError(f"path = {path!r}, expected a file name (str or Path)", path)
     p = Path(path)
-    tried = [p] if p.suffix.lower() == ".npz" else [p, p.with_name(p.name + ".npz")]
+    tried = [p] if p.suffix.lower() == ".npz" or not p.name else [
+        p, p.with_name(p.name + ".npz")]
     for candidate in tried:
         if candidate.is_file():
             return candidate
@@ -722,7 +723,7 @@ class _Progress:
 
     def update(self, k: int) -> None:
         """Report ``k`` completed steps if the time has come (cheap otherwise)."""
-        if not self.enabled or k & 15:
+        if not self.enabled:
             return
         now = time.perf_counter()
         if now < self.next:

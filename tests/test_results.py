@@ -339,14 +339,14 @@ def test_progress_is_reported_by_time_not_by_share(monkeypatch, capsys):
     clock = iter(np.arange(0.0, 1000.0, 0.25))
     monkeypatch.setattr(S.time, "perf_counter", lambda: float(next(clock)))
     bar = S._Progress(10_000, "run", True)
-    for k in range(1, 200):
+    for k in range(1, 14):
         bar.update(k)
     bar.close()
     lines = capsys.readouterr().err.splitlines()
-    # the clock is read every 16 steps and advances 0.25 s a read: 1 s at step 64, 3 s at 192
+    # the clock advances 0.25 s a step: 1 s at step 4, then 2 s later at step 12
     assert [ln.split(" (")[0] for ln in lines] == [
-        "run: step 64 of 10000", "run: step 192 of 10000", "run: done in 3.2 s"]
-    assert "about 155 s left" in lines[0]
+        "run: step 4 of 10000", "run: step 12 of 10000", "run: done in 3.5 s"]
+    assert "about 2499 s left" in lines[0]
 
 
 # ----------------------------------------------------------------------------- CLI
