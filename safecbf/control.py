@@ -239,6 +239,13 @@ class StepController:
         Returns
         -------
         QPSolution
+
+        Raises
+        ------
+        InfeasibleStepError
+            With ``on_infeasible="raise"``, when an agent's QP has no solution.
+        SolverFailureError
+            With ``on_infeasible="raise"``, when Clarabel fails for an agent.
         """
         start = time.perf_counter()
         if self._clarabel is None:

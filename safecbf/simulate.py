@@ -248,6 +248,11 @@ class SimulationResult:
         Returns
         -------
         float
+
+        Raises
+        ------
+        ScenarioError
+            If ``relative_to`` is not one of the two choices.
         """
         errors = {"leader": "tracking_error", "reachable": "reachable_tracking_error"}
         if relative_to not in errors:
