@@ -461,6 +461,36 @@ def test_qp1_initial_condition_of_the_exponential_cbf():
                 simulate(sc, "qp1", steps=1)
         else:
             assert simulate(sc, "qp1", steps=1).w.shape == (1, N)
+    # exactly 0 is not enough: -2 * 2 * 0.625 + 0.5 * (9 - 4) = 0
+    x1_0, x2_0 = TEAM["x1_0"].copy(), TEAM["x2_0"].copy()
+    x1_0[0], x2_0[0] = 2.0, 0.625
+    sc = make_team(x1_0=x1_0, x2_0=x2_0, rho=(0.6, 0.5, 2.3, 0.85))
+    with pytest.raises(ValueError, match=r"agent 1 \(index 0\): hdot_r\(0\) \+ rho2"):
+        simulate(sc, "qp1", steps=1)
+
+
+def test_initial_state_strictly_inside_every_barrier():
+    """Theorem 2 asks h+(0) > 0, h-(0) > 0 and h_s(0) > 0: a state on a boundary is rejected."""
+    q, g = TEAM["q"].copy(), TEAM["g"].copy()
+    alpha, beta, f_hat = TEAM["alpha"].copy(), TEAM["beta"].copy(), TEAM["f_hat"].copy()
+    q[0], g[0], alpha[0], beta[0], f_hat[0] = 4.0, 0.25, 0.25, 0.25, 0.0  # gamma = 0.5
+    base = dict(q=q, g=g, alpha=alpha, beta=beta, f_hat=f_hat, true_mass=None)
+    x1_0, x2_0 = TEAM["x1_0"].copy(), TEAM["x2_0"].copy()
+    for x1, x2, v0, bad in [(2.75, 0.5, 2.5, "x1_0"),    # h+ = 3 - 2.75 - 0.25 / 1 = 0
+                            (2.75, 0.499, 2.5, None),
+                            (-2.75, -0.5, 2.5, "x1_0"),  # h- = 0
+                            (-2.75, -0.499, 2.5, None),
+                            (0.0, 0.5, 0.5, "x2_0"),     # |x2| = v, both h > 0
+                            (0.0, -0.5, 0.5, "x2_0"),
+                            (0.0, 0.4999, 0.5, None)]:
+        x1_0[0], x2_0[0] = x1, x2
+        v = np.r_[v0, TEAM["v"][1:]]
+        if bad is None:
+            assert make_team(x1_0=x1_0, x2_0=x2_0, v=v, **base).gamma[0] == 0.5
+        else:
+            with pytest.raises(ValueError, match=rf"{bad}\[0\]") as info:
+                make_team(x1_0=x1_0, x2_0=x2_0, v=v, **base)
+            assert info.value.parameter == bad
 
 
 # --------------------------------------------------------------------------- closed form
