@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 export MPLBACKEND := Agg
 
-.PHONY: venv test lint report bench freeze clean
+.PHONY: venv test lint report report-teacher lab bench freeze clean
 
 venv: $(VENV)/.installed
 
@@ -24,6 +24,14 @@ test: lint
 report: venv
 	$(PY) -m safecbf report
 
+# The same report with the exercises' answers shown, in its own directory.
+report-teacher: venv
+	$(PY) -m safecbf report --teacher --out reports/build-teacher
+
+# The notebooks in JupyterLab, with the project's kernel (the one in .venv).
+lab: venv
+	$(VENV)/bin/jupyter lab notebooks
+
 bench: venv
 	$(PY) -m safecbf.bench
 
@@ -34,4 +42,4 @@ freeze: venv
 	rm -f .freeze.tmp
 
 clean:
-	rm -rf reports/build .pytest_cache
+	rm -rf reports/build reports/build-teacher .pytest_cache

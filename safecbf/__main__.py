@@ -98,7 +98,11 @@ def _build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                      help=debug_help)
     rep = sub.add_parser("report", help="execute the notebooks and build the HTML report")
-    rep.add_argument("--out", default="reports/build", help="report directory")
+    rep.add_argument("--out", default="reports/build",
+                     help="report directory: new, empty, or an earlier report (anything else "
+                          "is refused); default reports/build")
+    rep.add_argument("--teacher", action="store_true",
+                     help="the teacher's edition: exercise answers shown (default: hidden)")
     rep.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                      help=debug_help)
     return parser
@@ -167,6 +171,18 @@ def _simulate(args) -> int:
     return 0
 
 
+def _report(args) -> int:
+    from .report import build_report
+
+    try:
+        build_report(args.out, edition="teacher" if args.teacher else "student")
+    except KeyboardInterrupt:
+        if args.debug:
+            raise
+        return 130  # build_report said "interrupted" and that the previous report is kept
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line.
 
@@ -189,10 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "simulate":
             return _simulate(args)
-        from .report import build_report
-
-        build_report(args.out)
-        return 0
+        return _report(args)
     except KeyboardInterrupt as exc:
         if args.debug:
             raise

@@ -1,4 +1,4 @@
-r"""The paper's conditions, each written once (spec §2–§4).
+r"""The paper's conditions, each written once (reports/mathematics.md, §2–§4).
 
 Every constraint family is a plain function ``family(w, s)`` of the transformed input ``w``
 and the agent's local information ``s`` (a :class:`LocalInfo`). It returns the left-hand

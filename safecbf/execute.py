@@ -10,10 +10,13 @@ shows a failing figure formatter that way), and any text on stderr all stop the 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
+import signal
 import tempfile
+import threading
 from pathlib import Path
 
 from .analysis import RECORD_DIR_ENV
@@ -149,17 +152,43 @@ def run_notebook(path, record_dir=None, timeout: int = 600):
         where = f"cell {cell}" if cell is not None else "before its first cell"
         return NotebookError(f"notebook {path.name} failed in {where}: {what}", path.name, cell)
 
+    # Ctrl-C: re-raise it as itself, not as whatever nbclient's teardown of the interrupted
+    # kernel raises next (DeadKernelError, AssertionError); this handler serves the moments
+    # before and after nbclient's own.
+    interrupted = []
+
+    def on_sigint(signum, frame):
+        interrupted.append(signum)
+        raise KeyboardInterrupt
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
+    # The kernel's own stderr (its log) goes to a file: a dying kernel's last words are
+    # quoted in the error, and nothing else of it reaches the console.
+    log = open(sockets / "kernel.log", "w+b")  # noqa: SIM115  (closed in finally)
     try:
-        client.execute()
-    except CellTimeoutError:
-        raise fail(f"the cell ran longer than {timeout} s") from None
-    except CellExecutionError as exc:
-        ename = getattr(exc, "ename", "") or "Error"
-        evalue = _one_line(getattr(exc, "evalue", "") or _last_line(str(exc)))
-        raise fail(f"{ename}: {evalue}") from None
-    except DeadKernelError:
-        raise fail("the kernel died") from None
+        client.execute(stdout=log, stderr=log)
+    except BaseException as exc:
+        # nbclient replaces SIGINT's handler while it runs: on Ctrl-C (or SIGTERM) it tears
+        # the kernel down and leaves this future behind, then fails on the dead kernel.
+        if interrupted or getattr(client, "_async_cleanup_kernel_future", None) is not None:
+            raise KeyboardInterrupt from None
+        if isinstance(exc, CellTimeoutError):
+            raise fail(f"the cell ran longer than {timeout} s") from None
+        if isinstance(exc, CellExecutionError):
+            ename = getattr(exc, "ename", "") or "Error"
+            evalue = _one_line(getattr(exc, "evalue", "") or _last_line(str(exc)))
+            raise fail(f"{ename}: {evalue}") from None
+        if isinstance(exc, DeadKernelError):
+            log.seek(0)
+            said = _last_line(log.read().decode(errors="replace"))
+            raise fail("the kernel died" + (f" ({said})" if said else "")) from None
+        raise
     finally:
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
+        _stop_kernel(client)
+        log.close()
         for key, value in saved.items():
             _set_env(key, value)
         shutil.rmtree(sockets, ignore_errors=True)
@@ -169,6 +198,18 @@ def run_notebook(path, record_dir=None, timeout: int = 600):
         raise NotebookError(f"notebook {path.name} failed in cell {cell}: {what}", path.name,
                             cell)
     return nb
+
+
+def _stop_kernel(client) -> None:
+    """Make sure the kernel process is gone (nbclient may leave it after an interruption)."""
+    km = getattr(client, "km", None)
+    if km is None:
+        return
+    with contextlib.suppress(Exception):
+        if km.has_kernel:
+            from jupyter_core.utils import run_sync
+
+            run_sync(km.shutdown_kernel)(now=True)
 
 
 def _set_env(key: str, value: str | None) -> None:

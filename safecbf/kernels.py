@@ -2,10 +2,10 @@ r"""The exact solver's fast path: one compiled call per control step.
 
 At every step :class:`~safecbf.control.StepController` needs, for all N agents, the desired
 velocity (3), the CLF row (7), the controller's CBF and input rows and the closed-form
-solution of spec §5. Done with numpy on arrays of shape (N,) that is about a hundred small
-array operations, and for a team of five robots their fixed cost (about half a microsecond
-each) dominates. The step kernel does the same work in one call compiled by Numba, looping
-over the agents in machine code.
+solution of mathematics §5 (``reports/mathematics.md``). Done with numpy on arrays of shape
+(N,) that is about a hundred small array operations, and for a team of five robots their
+fixed cost (about half a microsecond each) dominates. The step kernel does the same work in
+one call compiled by Numba, looping over the agents in machine code.
 
 It computes nothing of its own: every number comes from the functions a reader finds in the
 paper's order, compiled from the same source,

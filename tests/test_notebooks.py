@@ -1,11 +1,13 @@
-"""Every classroom notebook runs top to bottom in a fresh kernel, and is stored clean."""
+"""Every classroom notebook runs as Jupyter runs it, cleanly, and records what it measured."""
 
 import json
 from pathlib import Path
 
 import nbformat
 import pytest
-from nbclient import NotebookClient
+
+from safecbf.claims import CLAIMS, judge
+from safecbf.execute import NotebookError, run_notebook
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
@@ -16,15 +18,50 @@ def test_there_are_notebooks():
 
 @pytest.mark.notebook
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_executes(path, tmp_path, monkeypatch):
-    monkeypatch.setenv("MPLBACKEND", "Agg")
-    monkeypatch.setenv("SAFECBF_RECORD_DIR", str(tmp_path))
-    nb = nbformat.read(path, as_version=4)
-    NotebookClient(nb, timeout=300, kernel_name="python3",
-                   resources={"metadata": {"path": str(path.parent)}}).execute()
-    if path.stem != "00_overview":  # every other notebook's checks record what they measured
-        assert any(tmp_path.glob("claim-*.json")), "the checks recorded no claim"
-    assert "checks passed" in "".join(o.get("text", "") for o in nb.cells[-1].outputs)
+def test_notebook_executes_cleanly_and_records_its_claims(path, tmp_path):
+    """Figures rendered by the inline backend; no error output, no stderr, anywhere."""
+    nb = run_notebook(path, record_dir=tmp_path, timeout=300)
+    mine = [c for c in CLAIMS.values() if c.notebook == path.stem]
+    for claim in mine:
+        rec = json.loads((tmp_path / f"claim-{claim.key}.json").read_text())
+        assert rec["verdict"] == judge(claim.key, rec["values"])  # judged, not asserted
+        assert rec["criterion"] == claim.criterion and rec["measured"]
+        assert f'id="{claim.section}"' in "".join(c.source for c in nb.cells), claim.section
+    printed = "".join(o.get("text", "") for o in nb.cells[-1].outputs)
+    if mine:
+        assert all(f"{c.key}: " in printed for c in mine), printed
+    else:
+        assert "checks passed" in printed
+    images = [o for c in nb.cells for o in c.get("outputs", [])
+              if "image/png" in o.get("data", {})]
+    assert images, "the inline backend rendered no figure"
+
+
+@pytest.mark.notebook
+def test_a_mathtext_error_in_a_figure_fails_the_notebook(tmp_path):
+    """A legend that matplotlib cannot typeset shows up as an error output, and fails."""
+    nb = nbformat.read(NOTEBOOKS[0], as_version=4)
+    cell = next(i for i, c in enumerate(nb.cells) if "axhspan" in c.source)
+    nb.cells[cell].source = nb.cells[cell].source.replace(r"\\leq", r"\\nosuchsymbol")
+    assert r"\\nosuchsymbol" in nb.cells[cell].source
+    broken = tmp_path / "broken_overview.ipynb"
+    nbformat.write(nb, broken)
+    with pytest.raises(NotebookError, match=rf"broken_overview.ipynb failed in cell {cell + 1}: "
+                                            r".*nosuchsymbol") as info:
+        run_notebook(broken)
+    assert info.value.cell == cell + 1
+
+
+@pytest.mark.notebook
+def test_stderr_output_fails_the_notebook(tmp_path):
+    nb = nbformat.v4.new_notebook(cells=[
+        nbformat.v4.new_code_cell("x = 1"),
+        nbformat.v4.new_code_cell("import sys; print('careful', file=sys.stderr)")])
+    path = tmp_path / "noisy.ipynb"
+    nbformat.write(nb, path)
+    with pytest.raises(NotebookError, match=r"noisy.ipynb failed in cell 2: wrote to stderr: "
+                                            r"careful"):
+        run_notebook(path)
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
@@ -45,3 +82,18 @@ def test_notebook_has_checks_and_an_answer(path):
     assert any(c.cell_type == "markdown" and c.source.strip() == "## Checks" for c in nb.cells)
     assert any("answer" in c.metadata.get("tags", []) for c in nb.cells)
     assert not any("pip install" in c.source for c in nb.cells)
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_never_asserts_a_claim_and_points_nowhere_outside(path):
+    nb = nbformat.read(path, as_version=4)
+    text = "\n".join(c.source for c in nb.cells)
+    checks = next(i for i, c in enumerate(nb.cells) if c.source.strip() == "## Checks")
+    for cell in nb.cells[checks:]:
+        if cell.cell_type == "code" and "claims.record" in cell.source:
+            assert "assert " not in cell.source, "a verdict is the criterion's, not an assert's"
+    assert "../shared" not in text and "spec.md" not in text and "the spec" not in text.lower()
+    for cell in nb.cells:  # an anchor glued to a heading renders the heading as "## ..."
+        if cell.cell_type == "markdown":
+            assert "</a>#" not in cell.source, cell.source[:60]
+

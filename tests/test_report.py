@@ -1,13 +1,31 @@
-"""The report: built into a temporary directory, complete, and rendered by a real browser."""
+"""The report: built from this build's records, never destructive, rendered by a real browser."""
 
+import json
 import re
 import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
 
+import nbformat
 import pytest
+from markupsafe import escape
 
-from safecbf.report import CLAIMS, ReportError, build_report
+from safecbf.claims import CLAIMS
+from safecbf.report import MARKER, ROOT, ReportError, build_report, render_index
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+#: Today's verdicts. A change of verdict fails here, naming the claim and both values; an
+#: intended change is a one-line edit of this table.
+EXPECTED_VERDICTS = {
+    "C1": "reproduced", "C2": "reproduced", "C3": "reproduced", "C4": "reproduced",
+    "C5": "reproduced", "C6": "not reproduced", "C7": "reproduced", "C8": "reproduced",
+    "C9": "reproduced",
+}
 
 
 @pytest.fixture(scope="module")
@@ -16,27 +34,112 @@ def report(tmp_path_factory):
     return build_report(out)
 
 
-def test_index_has_every_claim_with_value_and_verdict(report):
+def pages(report):
+    return sorted(report.parent.glob("*.html"))
+
+
+def record_copying_notebook(path: Path, records: Path, fail_claim: str | None = None):
+    """A notebook that replays a finished build's records (optionally failing one claim)."""
+    src = textwrap.dedent(f"""
+        import json, os, shutil
+        from pathlib import Path
+        from safecbf import claims
+        src, dst = Path({str(records)!r}), Path(os.environ["SAFECBF_RECORD_DIR"])
+        for f in src.iterdir():
+            shutil.copy(f, dst / f.name)
+        fail = {fail_claim!r}
+        if fail:
+            values = json.loads((src / f"claim-{{fail}}.json").read_text())["values"]
+            values["safety"]["position_excess"] = 0.25   # a run that left the box
+            print(claims.format_record(claims.record(fail, values)))
+        """)
+    nbformat.write(nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(src)]), path)
+    return path
+
+
+def test_verdicts_are_the_expected_ones(report):
+    records = report.parent / "records"
+    got = {c: json.loads((records / f"claim-{c}.json").read_text())["verdict"] for c in CLAIMS}
+    changed = {c: f"expected {EXPECTED_VERDICTS[c]!r}, this build measured {got[c]!r}"
+               for c in CLAIMS if got[c] != EXPECTED_VERDICTS[c]}
+    assert not changed, changed
+
+
+def test_ledger_prints_criterion_measurement_and_verdict_of_each_record(report):
     text = report.read_text()
+    records = report.parent / "records"
     for c in CLAIMS:
-        row = re.search(rf"<tr id='{c}'>(.*?)</tr>", text, re.S)
+        rec = json.loads((records / f"claim-{c}.json").read_text())
+        row = re.search(rf'<tr id="{c}">(.*?)</tr>', text, re.S)
         assert row, c
-        assert re.search(r"class='measured'>[^<]*\d", row.group(1)), c  # a measured number
-        assert re.search(r"class='verdict [a-z-]+'>(reproduced|partly|not reproduced)<",
-                         row.group(1)), c
-    assert "reconstructed" in text and "paper" in text
+        cells = row.group(1)
+        assert re.search(r'class="measured">[^<]*\d', cells), c  # a measured number
+        assert "{" not in re.search(r'class="measured">([^<]*)<', cells).group(1), c
+        assert escape(CLAIMS[c].criterion) in cells, c
+        assert f'>{rec["verdict"]}</td>' in cells, c
+
+
+def test_every_summary_number_comes_from_a_record(report):
+    text = report.read_text()
+    records = report.parent / "records"
+    agreement = json.loads((records / "measurement-solver-agreement.json").read_text())
+    assert agreement["values"]["qps"] >= 1000
+    summary = text[text.index('id="summary"'):text.index('id="claims"')]
+    assert escape(agreement["text"]) in summary
+    c3 = json.loads((records / "claim-C3.json").read_text())["values"]
+    assert f"t = {c3['first_time']:.2f} s" in summary
+    assert "continuous time" in summary
+    safety = text[text.index('id="safety"'):text.index('id="solvers"')]
+    assert "continuous-time closed loop" in safety
+    for f in sorted(records.glob("safety-*.json")):
+        rec = json.loads(f.read_text())
+        assert f'id="safety-{rec["scenario"]}"' in safety
+
+
+def test_no_page_shows_an_error_stderr_or_a_machine_path(report):
+    for page in pages(report):
+        html = page.read_text()
+        # error outputs and stderr streams are both rendered with this MIME type
+        assert 'data-mime-type="application/vnd.jupyter.stderr"' not in html, page.name
+        assert "Traceback" not in html, page.name
+        assert "site-packages" not in html and str(ROOT) not in html, page.name
+        assert not re.search(r">\s*## ", html), page.name  # a heading rendered as text
+        assert "../shared" not in html and "spec.md" not in html, page.name
+
+
+def test_every_page_can_be_navigated(report):
+    names = [p.name for p in pages(report)]
+    notebooks = sorted(n for n in names if n[:2].isdigit())
+    assert len(notebooks) == 7 and "mathematics.html" in names
+    for k, name in enumerate(notebooks):
+        html = (report.parent / name).read_text()
+        nav = re.search(r'<nav class="report-nav".*?</nav>', html, re.S).group(0)
+        assert 'href="index.html"' in nav
+        if k > 0:
+            assert f'href="{notebooks[k - 1]}" rel="prev"' in nav
+        if k + 1 < len(notebooks):
+            assert f'href="{notebooks[k + 1]}" rel="next"' in nav
+    index = report.read_text()
+    assert 'id="contents"' in index and all(f'href="{n}"' in index for n in notebooks)
+
+
+def test_provenance_marks_fig4_reconstructions(report):
+    text = report.read_text()
+    table = text[text.index('id="parameters"'):text.index('id="figures"')]
+    row = table[table.index("<code>alpha</code>"):table.index("<code>beta</code>")]
+    assert "fig4: 0" in row and 'class="reconstructed"' in row and 'class="paper"' in row
 
 
 def test_links_and_images_are_present(report):
     text = report.read_text()
     build = report.parent
-    for href in set(re.findall(r"href='([^'#]+)(?:#[^']*)?'", text)):
+    for href in set(re.findall(r'href="([^"#:]+)(?:#[^"]*)?"', text)):
         assert (build / href).exists(), href
-    for stem in re.findall(r"href='([^'#]+)\.html#([^']+)'", text):
-        page = (build / f"{stem[0]}.html").read_text()
-        assert f'id="{stem[1]}"' in page, stem
+    for stem, anchor in re.findall(r'href="([^"#:]+)\.html#([^"]+)"', text):
+        page = (build / f"{stem}.html").read_text()
+        assert f'id="{anchor}"' in page, (stem, anchor)
     assert text.count("data:image/png;base64,") >= 6
-    assert (build / "mathjax" / "MathJax.js").exists()
+    assert (build / "mathjax" / "MathJax.js").exists() and (build / MARKER).exists()
 
 
 def test_student_answers_are_hidden(report):
@@ -44,19 +147,118 @@ def test_student_answers_are_hidden(report):
     assert "sc.replace(rho=" not in page and "Exercise" in page
 
 
-def test_failing_notebook_keeps_previous_report(report, tmp_path):
-    import nbformat
+def test_a_failing_claim_is_shown_and_the_report_still_builds(report, tmp_path):
+    """The judging function gets a failing measurement: the ledger says so, the build works."""
+    nb = record_copying_notebook(tmp_path / "replay.ipynb", report.parent / "records", "C5")
+    index = build_report(tmp_path / "out", notebooks=[nb])
+    row = re.search(r'<tr id="C5">(.*?)</tr>', index.read_text(), re.S).group(1)
+    assert ">not reproduced</td>" in row and "position 0.25" in row
+    # and the index alone renders it from the records too
+    html = render_index(index.parent / "records")
+    assert ">not reproduced</td>" in re.search(r'<tr id="C5">(.*?)</tr>', html, re.S).group(1)
 
+
+def test_failing_notebook_keeps_previous_report(report, tmp_path):
     bad = tmp_path / "bad.ipynb"
     nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell("x = 1"),
                                          nbformat.v4.new_code_cell("assert x == 2, 'x is 1'")])
     nbformat.write(nb, bad)
     out = report.parent
     before = report.read_text()
-    with pytest.raises(ReportError, match=r"notebook bad.ipynb failed in cell 1: .*x is 1"):
+    with pytest.raises(ReportError, match=r"notebook bad.ipynb failed in cell 2: "
+                                          r"AssertionError: x is 1$") as info:
         build_report(out, notebooks=[bad])
+    assert info.value.notebook == "bad.ipynb" and info.value.cell == 2
     assert report.read_text() == before
-    assert not list(out.parent.glob("build.tmp-*"))
+    assert sorted(p.name for p in out.parent.iterdir()) == ["build"]  # nothing left behind
+
+
+def test_error_output_in_a_notebook_stops_the_build(report, tmp_path):
+    """A figure matplotlib cannot typeset does not raise in the cell: it still stops."""
+    nb = nbformat.read(ROOT / "notebooks" / "00_overview.ipynb", as_version=4)
+    cell = next(i for i, c in enumerate(nb.cells) if "axhspan" in c.source)
+    nb.cells[cell].source = nb.cells[cell].source.replace(r"\\leq", r"\\nosuchsymbol")
+    broken = tmp_path / "00_broken.ipynb"
+    nbformat.write(nb, broken)
+    before = report.read_text()
+    with pytest.raises(ReportError, match=rf"00_broken.ipynb failed in cell {cell + 1}: "):
+        build_report(report.parent, notebooks=[broken])
+    assert report.read_text() == before
+
+
+def test_a_dying_kernel_is_named(tmp_path):
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell("x = 1"),
+                                         nbformat.v4.new_code_cell("import os; os._exit(1)")])
+    nbformat.write(nb, tmp_path / "dies.ipynb")
+    with pytest.raises(ReportError, match=r"notebook dies.ipynb failed in cell 2: the kernel "
+                                          r"died"):
+        build_report(tmp_path / "out", notebooks=[tmp_path / "dies.ipynb"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dies.ipynb"]
+
+
+def test_a_foreign_directory_or_a_file_is_refused_untouched(tmp_path):
+    thesis = tmp_path / "mine" / "thesis.tex"
+    thesis.parent.mkdir()
+    thesis.write_text("my work")
+    with pytest.raises(ReportError, match=r"holds files that safecbf did not write "
+                                          r"\(thesis.tex\); nothing was touched"):
+        build_report(thesis.parent, notebooks=[])
+    assert thesis.read_text() == "my work" and sorted(thesis.parent.iterdir()) == [thesis]
+    with pytest.raises(ReportError, match="is a file, not a directory"):
+        build_report(thesis, notebooks=[])
+    assert thesis.read_text() == "my work"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine"]
+
+
+def test_console_output_is_one_line_per_notebook(report, tmp_path, capfd):
+    nb = record_copying_notebook(tmp_path / "replay.ipynb", report.parent / "records")
+    build_report(tmp_path / "out", notebooks=[nb])
+    out, err = capfd.readouterr()
+    lines = out.splitlines()
+    assert len(lines) == 2 and re.fullmatch(r"\[1/1\] replay +\d+\.\d s", lines[0]), lines
+    assert lines[1].startswith("report: ") and err == "", (out, err)
+
+
+def _build_script(out: Path, notebook: Path) -> list[str]:
+    code = ("import sys\nfrom safecbf.report import build_report\n"
+            f"try:\n    build_report({str(out)!r}, notebooks=[{str(notebook)!r}])\n"
+            "except KeyboardInterrupt:\n    sys.exit(130)\n")
+    return [sys.executable, "-c", code]
+
+
+def test_two_concurrent_builds_of_one_target(report, tmp_path):
+    nb = record_copying_notebook(tmp_path / "replay.ipynb", report.parent / "records")
+    out = tmp_path / "reports" / "build"
+    procs = [subprocess.Popen(_build_script(out, nb), stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    results = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], results
+    assert sum("waiting: the report" in err for _, err in results) <= 1
+    assert (out / "index.html").exists() and (out / MARKER).exists()
+    assert sorted(p.name for p in out.parent.iterdir()) == ["build"]  # no lock, tmp or old
+
+
+def test_ctrl_c_keeps_the_previous_report(report, tmp_path):
+    started = tmp_path / "started"
+    slow = tmp_path / "slow.ipynb"
+    nbformat.write(nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(
+        f"import time, pathlib\npathlib.Path({str(started)!r}).touch()\ntime.sleep(120)")]),
+        slow)
+    out = tmp_path / "build"
+    shutil.copytree(report.parent, out)
+    before = (out / "index.html").read_text()
+    proc = subprocess.Popen(_build_script(out, slow), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not started.exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    assert started.exists(), proc.communicate()
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, (stdout, stderr)
+    assert stderr.strip().splitlines() == [f"interrupted: the report in {out} was not changed"]
+    assert (out / "index.html").read_text() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["build", "slow.ipynb", "started"]
 
 
 @pytest.mark.browser
@@ -75,7 +277,7 @@ def test_report_renders_in_headless_chromium(report):
         page.on("pageerror", lambda e: errors.append(str(e)))
         failed = []
         page.on("requestfailed", lambda r: failed.append(r.url))
-        for name in ("index.html", "05_qp2_safe_tracking.html"):
+        for name in ("index.html", "05_qp2_safe_tracking.html", "mathematics.html"):
             page.goto((report.parent / name).as_uri())
             page.wait_for_function(
                 "() => window.MathJax && MathJax.Hub && MathJax.Hub.queue.pending === 0 "
@@ -85,7 +287,9 @@ def test_report_renders_in_headless_chromium(report):
             images = page.evaluate(
                 "Array.from(document.images).map(i => [i.complete, i.naturalWidth])")
             assert n_math > 0, name
-            assert images and all(ok and w > 0 for ok, w in images), (name, images)
+            assert all(ok and w > 0 for ok, w in images), (name, images)
+            if name != "mathematics.html":
+                assert images, name
             assert "Math Processing Error" not in page.content()
         browser.close()
     assert not errors, (errors, failed)

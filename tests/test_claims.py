@@ -1,0 +1,151 @@
+"""Each claim's criterion judges what it says it judges: it can say every verdict it names."""
+
+import copy
+import doctest
+import json
+
+import pytest
+
+from safecbf import claims
+from safecbf.claims import CLAIMS, VERDICTS, ClaimError, judge, record
+
+SAFE = {"position_excess": 0.0, "position_excess_between_samples": 0.0, "velocity_excess": 0.0,
+        "input_excess": 0.0, "infeasible_steps": 0, "min_h_plus": 0.07, "min_h_minus": 0.09,
+        "min_h_s": 5.1}
+
+#: A measurement per claim that meets its criterion (today's numbers, rounded).
+PASSING = {
+    "C1": {"eps": [1, 0.3, 0.1], "error": [3.4, 1.8, 0.8], "bound": [108, 52, 29]},
+    "C2": {"max_abs_x1": 6.01, "p": 3.0, "max_agent": 4, "rms": 0.389,
+           "rms_standing_still": 3.03},
+    "C3": {"count": 1176, "solver_failures": 0, "first_time": 11.627, "first_agent": 1,
+           "agent_steps": 250000, "max_gap": 0.19, "fallback_excess": 0.0},
+    "C4": {"grid_states": 2514995, "qp2_infeasible_grid": 0, "random_states": 130530,
+           "qp2_infeasible_random": 0, "qp1_infeasible_in_safe_set": 240697,
+           "qp1_infeasible_in_box": 861071},
+    "C5": {"safety": SAFE, "rms_reachable": 0.702, "rms_clf": 0.389, "rms_inside": 0.93,
+           "rms_outside": 0.43},
+    "C6": {"T": 50.0, "reversals_fig3": 1023, "reversals_fig4": 26, "tv_u_fig3": 137.3,
+           "tv_u_fig4": 83.5, "tv_w_fig3": 13.0, "tv_w_fig4": 12.0},
+    "C7": {"safety": SAFE, "rms": 0.426, "rms_clf": 0.389, "clf_max_abs_x1": 6.01},
+    "C8": {"safety": SAFE, "reach": [1.97, 1.97, 1.97, 1.97, 1.97], "p": [2, 3, 2, 4, 2],
+           "leader_peak": 4.0},
+    "C9": {"machine": "test", "exact_median_s": 2.5e-6, "exact_p99_s": 4e-6,
+           "exact_max_s": 1.6e-3, "exact_count": 250000, "clarabel_median_s": 1e-3,
+           "clarabel_p99_s": 2.1e-3, "clarabel_max_s": 0.3, "clarabel_count": 2500,
+           "longest_gc_s": 0.2},
+}
+
+
+def changed(key, path, value, *more):
+    """PASSING[key] with the entry at ``path`` (a tuple of keys) replaced (and more pairs)."""
+    v = copy.deepcopy(PASSING[key])
+    pairs = [(path, value), *zip(more[::2], more[1::2], strict=True)]
+    for p, x in pairs:
+        target = v
+        for k in p[:-1]:
+            target = target[k]
+        target[p[-1]] = x
+    return v
+
+
+#: (claim, the change, the verdict the criterion must give)
+CASES = [
+    ("C1", (("error",), [3.4, 1.8, 30.0]), "not reproduced"),   # above the bound
+    ("C1", (("error",), [3.4, 3.5, 0.8]), "partly"),            # within, not shrinking
+    ("C1", (("bound",), [108, 110, 29]), "partly"),             # the bound does not shrink
+    ("C2", (("max_abs_x1",), 2.9), "partly"),                   # tracks, stays in the box
+    ("C2", (("rms",), 0.8), "partly"),                          # leaves, does not track
+    ("C2", (("rms",), 0.8, ("max_abs_x1",), 2.9), "not reproduced"),
+    ("C3", (("count",), 0), "not reproduced"),
+    ("C4", (("qp1_infeasible_in_safe_set",), 0), "partly"),
+    ("C4", (("qp2_infeasible_grid",), 1), "not reproduced"),
+    ("C4", (("qp2_infeasible_random",), 3), "not reproduced"),
+    ("C5", (("rms_reachable",), 0.79), "partly"),               # 0.79 > 2 x 0.389
+    ("C5", (("safety", "position_excess"), 1e-3), "not reproduced"),
+    ("C5", (("safety", "position_excess_between_samples"), 1e-9), "not reproduced"),
+    ("C5", (("safety", "velocity_excess"), 1e-3), "not reproduced"),
+    ("C5", (("safety", "input_excess"), 1e-3), "not reproduced"),
+    ("C5", (("safety", "infeasible_steps"), 1), "not reproduced"),
+    ("C6", (("reversals_fig4",), 2000), "partly"),
+    ("C6", (("tv_u_fig4",), 200.0), "partly"),
+    ("C7", (("rms",), 0.49), "partly"),                         # 0.49 > 1.25 x 0.389
+    ("C7", (("safety", "position_excess"), 0.2), "not reproduced"),
+    ("C8", (("reach",), [3.9, 3.9, 3.9, 3.9, 3.9]), "partly"),  # every agent follows
+    ("C8", (("safety", "infeasible_steps"), 4), "not reproduced"),
+    ("C9", (("clarabel_p99_s",), 0.06), "partly"),
+    ("C9", (("exact_p99_s",), 0.06), "partly"),
+    ("C9", (("clarabel_median_s",), 0.051, ("clarabel_p99_s",), 0.07), "not reproduced"),
+]
+
+
+@pytest.mark.parametrize("key", sorted(CLAIMS))
+def test_passing_measurement_is_reproduced(key):
+    assert judge(key, PASSING[key]) == "reproduced"
+    assert CLAIMS[key].describe(PASSING[key])  # a sentence with the numbers
+
+
+@pytest.mark.parametrize(("key", "change", "verdict"), CASES,
+                         ids=[f"{k}-{'.'.join(c[0])}" for k, c, _ in CASES])
+def test_criterion_discriminates(key, change, verdict):
+    assert judge(key, changed(key, *change)) == verdict
+
+
+def test_every_claim_can_fail():
+    """No criterion that can only say 'reproduced': each claim has a case that is not."""
+    assert {k for k, _, v in CASES if v != "reproduced"} == set(CLAIMS)
+    # C6's "not reproduced" is today's measurement, tested on its own below
+    assert {k for k, _, v in CASES if v == "not reproduced"} == set(CLAIMS) - {"C6"}
+
+
+def test_c6_not_reproduced_when_fig4_is_no_smoother():
+    v = dict(PASSING["C6"], reversals_fig4=1023, reversals_fig3=26, tv_u_fig4=137.3,
+             tv_u_fig3=83.5)
+    assert judge("C6", v) == "not reproduced"
+
+
+def test_boundaries_of_the_stated_tolerances():
+    assert judge("C5", changed("C5", ("rms_reachable",), 2 * 0.389)) == "reproduced"
+    assert judge("C7", changed("C7", ("rms",), 1.25 * 0.389)) == "reproduced"
+    assert judge("C9", changed("C9", ("clarabel_p99_s",), 0.05)) == "partly"  # "below"
+    assert judge("C2", changed("C2", ("max_abs_x1",), 3.0)) == "partly"       # "> p"
+
+
+def test_unknown_claim_and_missing_value_are_named():
+    with pytest.raises(ClaimError, match="claim 'C10' does not exist"):
+        judge("C10", {})
+    with pytest.raises(ClaimError, match="claim C3: the measurement lacks 'count'"):
+        judge("C3", {"solver_failures": 0})
+    assert isinstance(ClaimError("x"), ValueError)
+
+
+def test_record_writes_only_during_a_build(tmp_path, monkeypatch):
+    monkeypatch.delenv("SAFECBF_RECORD_DIR", raising=False)
+    rec = record("C3", PASSING["C3"])
+    assert rec["verdict"] == "reproduced" and not list(tmp_path.iterdir())
+    monkeypatch.setenv("SAFECBF_RECORD_DIR", str(tmp_path))
+    record("C3", changed("C3", ("count",), 0))
+    written = json.loads((tmp_path / "claim-C3.json").read_text())
+    assert written["verdict"] == "not reproduced"
+    assert written["criterion"] == CLAIMS["C3"].criterion
+    assert "no infeasible QP1 step" in written["measured"]
+    assert [p.name for p in tmp_path.iterdir()] == ["claim-C3.json"]  # no temporary left
+
+
+def test_record_converts_numpy_values():
+    np = pytest.importorskip("numpy")
+    v = changed("C8", ("reach",), np.array([1.97, 1.97, 1.97, 1.97, 1.97]))
+    v["leader_peak"] = np.float64(4.0)
+    rec = record("C8", v)
+    assert rec["values"]["reach"] == [1.97] * 5 and json.dumps(rec)
+
+
+def test_verdicts_and_format():
+    assert VERDICTS == ("reproduced", "partly", "not reproduced")
+    text = claims.format_record(record("C1", PASSING["C1"]))
+    assert text.startswith("C1: REPRODUCED") and "criterion: " in text
+
+
+def test_module_examples_run():
+    failures, tried = doctest.testmod(claims)
+    assert tried >= 2 and failures == 0
