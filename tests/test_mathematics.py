@@ -424,6 +424,17 @@ def test_clarabel_reference_against_the_formulas(team):
             assert np.all(np.abs(sol.delta[ok] - ref["delta"][ok]) <= 1e-6)
             mid = np.clip(0.5 * (ref["lower"] + ref["upper"]), -Q_G, Q_G)
             close(sol.w[~ok], mid[~ok], 1 + np.abs(mid[~ok]), rtol=1e-11)
+    # a solver failure (iteration limit) gets the policy's input too, not the solver's NaN
+    for policy in ("midpoint", "brake"):
+        ctrl = StepController(team, "qp2", solver="clarabel", on_infeasible=policy,
+                              clarabel_tolerances={"max_iter": 1})
+        x1, x2 = TEAM["x1_0"], TEAM["x2_0"]
+        ref = ref_step("qp2", x1, x2, 1.0, 0.0)
+        sol = ctrl.solve(0.0, x1, x2, 1.0, 0.0)
+        assert np.all(sol.status == 2)
+        want = (np.clip(0.5 * (ref["lower"] + ref["upper"]), -Q_G, Q_G) if policy == "midpoint"
+                else -Q_G * np.sign(x2))
+        close(sol.w, want, 1 + np.abs(want), rtol=1e-11)
 
 
 @pytest.mark.parametrize("controller", ["qp1", "qp2"])
