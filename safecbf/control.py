@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import time
 from collections.abc import Mapping
 from functools import lru_cache
@@ -28,7 +29,8 @@ from .scenario import Scenario, _real_array, _real_scalar
 __all__ = [
     "CLARABEL_TOLERANCES", "INFEASIBLE", "OPTIMAL", "POLICIES", "SOLVERS", "SOLVER_FAILURE",
     "STATUS_NAMES", "StepController", "check_arguments", "check_clarabel_tolerances",
-    "clarabel_setting_names", "solve_step",
+    "clarabel_setting_names", "fallback_input", "implied_slack", "infeasible_message",
+    "solve_step", "time_qps",
 ]
 
 SOLVERS = ("exact", "clarabel")
@@ -44,6 +46,76 @@ CLARABEL_TOLERANCES = {
 
 
 DENSE_LIMIT = 256
+
+
+@C.jittable
+def fallback_input(policy, lower, upper, x2, w_max):
+    r"""Input applied where the QP has no solution (policy 0 ``"midpoint"``, 1 ``"brake"``).
+
+    .. math::
+
+        w^{\rm mid} = \operatorname{clip}\big(\tfrac{l + u}{2}, -q g, q g\big), \qquad
+        w^{\rm brake} = -q g\,\operatorname{sgn}(x_2)
+
+    Parameters
+    ----------
+    policy : int
+        Index in :data:`POLICIES` (0 midpoint, 1 brake).
+    lower, upper : float or ndarray
+        The (empty) interval of ``w``.
+    x2 : float or ndarray
+        Velocity.
+    w_max : float or ndarray
+        The input bound :math:`q g`.
+
+    Returns
+    -------
+    float or ndarray
+    """
+    if policy == 0:
+        return np.minimum(np.maximum(0.5 * (lower + upper), -w_max), w_max)
+    return -w_max * np.sign(x2)
+
+
+@C.jittable
+def implied_slack(clf_a, clf_b, w):
+    r"""Return the CLF slack an input implies, :math:`\max(0, a^{\rm clf} w + b^{\rm clf})`.
+
+    Parameters
+    ----------
+    clf_a, clf_b : float or ndarray
+        CLF row.
+    w : float or ndarray
+        Input.
+
+    Returns
+    -------
+    float or ndarray
+    """
+    return np.maximum(0.0, clf_a * w + clf_b)
+
+
+def infeasible_message(controller: str, t: float, agents: list, lower, upper) -> str:
+    """Return the message of :class:`~safecbf.errors.InfeasibleStepError` (both paths).
+
+    Parameters
+    ----------
+    controller : str
+        Controller name.
+    t : float
+        Time of the step.
+    agents : list of int
+        Zero-based indices of the infeasible agents.
+    lower, upper : ndarray, shape (N,)
+        The intervals.
+
+    Returns
+    -------
+    str
+    """
+    return (f"t = {t:g} s: {controller} is infeasible for agent(s) "
+            f"{[i + 1 for i in agents]} (indices {agents}): the rows allow "
+            f"w in [{lower[agents[0]]:.6g}, {upper[agents[0]]:.6g}] for the first")
 
 
 def _choice(name: str, value, choices) -> None:
@@ -165,6 +237,9 @@ class StepController:
     clarabel_tolerances : dict, optional
         Clarabel settings (names of ``clarabel.DefaultSettings``) overriding
         :data:`CLARABEL_TOLERANCES`; checked for every solver, used by ``"clarabel"``.
+    compile_step : bool
+        Compile the exact solver's step now (default), so that no timed step includes it;
+        :func:`~safecbf.simulate` passes False when the compiled run does the work.
 
     Raises
     ------
@@ -177,6 +252,7 @@ class StepController:
     def __init__(
         self, scenario: Scenario, controller: str, solver: str = "exact",
         on_infeasible: str = "midpoint", clarabel_tolerances: dict | None = None,
+        compile_step: bool = True,
     ):
         check_arguments(scenario, controller, solver, on_infeasible)
         tolerances = check_clarabel_tolerances(clarabel_tolerances)
@@ -198,12 +274,21 @@ class StepController:
         scalars = dict(self._const, k1=sc.k1, k2=sc.k2, eps=sc.eps, slack_weight=sc.slack_weight)
         self._scalars = np.array([scalars[k] for k in kernels.SCALARS], dtype=float)
         self._row_names = row_names(self.controller)
-        self._kernel = kernels.step_kernel(self.controller) if solver == "exact" else None
+        self._step = None
+        if solver == "exact" and compile_step:
+            self._step = kernels.step_kernel(self.controller)
         self._clarabel = None
         if solver == "clarabel":
             tol = dict(CLARABEL_TOLERANCES)
             tol.update(tolerances)
             self._clarabel = ClarabelQP(self.controller, sc.slack_weight, tol)
+
+    @property
+    def _kernel(self):
+        """The compiled step (compiled on first use when the controller was built without)."""
+        if self._step is None and self.solver == "exact":
+            self._step = kernels.step_kernel(self.controller)
+        return self._step
 
     def local_info(self, x1, x2, x01, x02) -> C.LocalInfo:
         """Local information of every agent at state ``(x1, x2)``.
@@ -249,16 +334,10 @@ class StepController:
         """
         start = time.perf_counter()
         if self._clarabel is None:
-            x1, x2 = np.ascontiguousarray(x1, dtype=float), np.ascontiguousarray(x2, dtype=float)
-            xi, xi_dot = C.consensus_errors(self._L, self._a0, x1, x2, x01, x02)
-            clf_a, clf_b, a, b, w, delta, status, lower, upper = self._kernel(
-                xi, xi_dot, x1, x2, self._per_agent, self._scalars)
-            qp = QPData(clf_a=clf_a, clf_b=clf_b, a=a, b=b,
-                        slack_weight=self.scenario.slack_weight, row_names=self._row_names)
+            qp, w, delta, status, lower, upper = self._exact(x1, x2, x01, x02)
             qp_time = np.full(w.shape, (time.perf_counter() - start) / w.shape[0])
         else:
-            qp = build_qp(self.controller, self.local_info(x1, x2, x01, x02),
-                          self.scenario.slack_weight)
+            qp = self._build(x1, x2, x01, x02)
             w, delta, status, texts, qp_time = self._clarabel.solve(qp)
             lower, upper, _ = qp.interval()
         if status.any():
@@ -266,6 +345,42 @@ class StepController:
                                       texts if self._clarabel is not None else None)
         return QPSolution(w=w, delta=delta, status=status, lower=lower, upper=upper, qp=qp,
                           qp_time=qp_time)
+
+    def _exact(self, x1, x2, x01, x02):
+        x1, x2 = np.ascontiguousarray(x1, dtype=float), np.ascontiguousarray(x2, dtype=float)
+        xi, xi_dot = C.consensus_errors(self._L, self._a0, x1, x2, x01, x02)
+        clf_a, clf_b, a, b, w, delta, status, lower, upper = self._kernel(
+            xi, xi_dot, x1, x2, self._per_agent, self._scalars)
+        qp = QPData(clf_a=clf_a, clf_b=clf_b, a=a, b=b,
+                    slack_weight=self.scenario.slack_weight, row_names=self._row_names)
+        return qp, w, delta, status, lower, upper
+
+    def _build(self, x1, x2, x01, x02) -> QPData:
+        return build_qp(self.controller, self.local_info(x1, x2, x01, x02),
+                        self.scenario.slack_weight)
+
+    def qp_data(self, x1, x2, x01: float, x02: float):
+        """Every agent's QP rows and interval at a state, computed as :meth:`solve` does.
+
+        Parameters
+        ----------
+        x1, x2 : ndarray, shape (N,)
+            Follower state.
+        x01, x02 : float
+            Leader position and the leader velocity the followers use.
+
+        Returns
+        -------
+        qp : QPData
+        lower, upper : ndarray, shape (N,)
+            The interval of ``w`` the rows allow.
+        """
+        if self._clarabel is None:
+            qp, _, _, _, lower, upper = self._exact(x1, x2, x01, x02)
+            return qp, lower, upper
+        qp = self._build(x1, x2, x01, x02)
+        lower, upper, _ = qp.interval()
+        return qp, lower, upper
 
     def _fallback(self, t, qp, w, delta, status, lower, upper, x2, texts):
         bad = status != OPTIMAL
@@ -279,18 +394,13 @@ class StepController:
                     agents=failed, statuses=[texts[i] for i in failed], time=t,
                 )
             raise InfeasibleStepError(
-                f"t = {t:g} s: {self.controller} is infeasible for agent(s) "
-                f"{[i + 1 for i in agents]} (indices {agents}): the rows allow "
-                f"w in [{lower[agents[0]]:.6g}, {upper[agents[0]]:.6g}] for the first",
+                infeasible_message(self.controller, t, agents, lower, upper),
                 agents=agents, time=t,
             )
-        w_max = self.scenario.w_max
-        if self.on_infeasible == "midpoint":
-            fallback = np.clip(0.5 * (lower + upper), -w_max, w_max)
-        else:  # brake
-            fallback = -w_max * np.sign(x2)
+        fallback = fallback_input(POLICIES.index(self.on_infeasible), lower, upper, x2,
+                                  self.scenario.w_max)
         w = np.where(bad, fallback, w)
-        delta = np.where(bad, np.maximum(0.0, qp.clf_a * w + qp.clf_b), delta)
+        delta = np.where(bad, implied_slack(qp.clf_a, qp.clf_b, w), delta)
         return w, delta
 
 
@@ -365,3 +475,83 @@ def solve_step(
     x02 = v01 if scenario.leader_velocity_known else 0.0
     return ctrl.solve(t, x1, x2, x01, x02)
 
+
+
+def time_qps(scenario: Scenario, controller: str, solver: str = "exact",
+             steps: int | None = None, on_infeasible: str = "midpoint") -> dict:
+    """Time every agent's QP of a run, step by step, with the garbage collector running.
+
+    The compiled run of :func:`~safecbf.simulate` solves thousands of steps in one call and
+    cannot time a QP; this is the honest measurement. It runs the closed loop with
+    :meth:`StepController.solve`, one call per step (the zero-order hold as in the run),
+    and records, for the exact solver, the step's wall time divided by N (the compiled step
+    solves all agents in one call), for Clarabel the wall time of each agent's solve. The
+    garbage collector is left running, as a user would; its pauses are recorded.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        What to run.
+    controller : str
+        Controller name.
+    solver : {"exact", "clarabel"}
+        Which solver to time.
+    steps : int, optional
+        Number of steps (default: the whole scenario).
+    on_infeasible : {"midpoint", "brake", "raise"}
+        Policy (see :class:`StepController`).
+
+    Returns
+    -------
+    dict
+        ``qp_time`` (ndarray, shape (steps, N), seconds per agent-QP), ``step_time``
+        (shape (steps,)), ``gc_pauses`` (list of (generation, seconds)) and ``setup_time_s``
+        (building the controller: compiling, or loading the compiled step).
+
+    Raises
+    ------
+    ScenarioError
+        If an argument is invalid.
+    InfeasibleStepError, SolverFailureError
+        With ``on_infeasible="raise"``.
+    """
+    start = time.perf_counter()
+    ctrl = StepController(scenario, controller, solver, on_infeasible)
+    setup = time.perf_counter() - start
+    sc = scenario
+    n_steps = sc.n_steps if steps is None else int(steps)
+    if not 0 <= n_steps <= sc.n_steps:
+        raise ScenarioError(f"steps = {steps!r}, expected an integer in [0, {sc.n_steps}]",
+                            parameter="steps")
+    from .simulate import plant_step
+
+    t = np.arange(n_steps + 1) * sc.dt
+    lead_pos, lead_vel = sc.leader_state(t)
+    used = lead_vel if sc.leader_velocity_known else np.zeros_like(t)
+    gain, drift = (np.ones(sc.n_agents), sc.f_hat) if sc.true_mass is None else (
+        1.0 / (sc.g * sc.true_mass), np.zeros(sc.n_agents))
+    qp_time = np.empty((n_steps, sc.n_agents))
+    step_time = np.empty(n_steps)
+    pauses: list = []
+    began = {}
+
+    def on_gc(phase, info):
+        if phase == "start":
+            began["t"] = time.perf_counter()
+        elif "t" in began:
+            pauses.append((info.get("generation"), time.perf_counter() - began.pop("t")))
+
+    x1, x2 = np.array(sc.x1_0, dtype=float), np.array(sc.x2_0, dtype=float)
+    half_dt2 = 0.5 * sc.dt * sc.dt
+    gc.callbacks.append(on_gc)
+    try:
+        for k in range(n_steps):
+            t0 = time.perf_counter()
+            sol = ctrl.solve(t[k], x1, x2, lead_pos[k], used[k])
+            step_time[k] = time.perf_counter() - t0
+            qp_time[k] = sol.qp_time
+            x1, x2 = plant_step(x1, x2, gain * sol.w + drift, sc.dt, half_dt2)
+    finally:
+        gc.callbacks.remove(on_gc)
+    return {"qp_time": qp_time, "step_time": step_time, "gc_pauses": pauses,
+            "setup_time_s": setup}

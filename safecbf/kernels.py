@@ -1,96 +1,477 @@
-r"""The exact solver's fast path: one compiled call per control step.
+r"""The exact solver's fast path: one compiled step, and the whole run in one compiled call.
 
 At every step :class:`~safecbf.control.StepController` needs, for all N agents, the desired
 velocity (3), the CLF row (7), the controller's CBF and input rows and the closed-form
 solution of mathematics §5 (``reports/mathematics.md``). Done with numpy on arrays of shape
 (N,) that is about a hundred small array operations, and for a team of five robots their
-fixed cost (about half a microsecond each) dominates. The step kernel does the same work in
-one call compiled by Numba, looping over the agents in machine code.
+fixed cost dominates. This module compiles the same work with Numba, looping over the agents
+in machine code: the *step* (one control step, for :class:`~safecbf.control.StepController`)
+and the *run* (many steps: consensus errors over the sparse graph, every agent's QP, the
+infeasibility policy and the zero-order-hold plant update, written into preallocated arrays;
+:func:`safecbf.simulate` calls it once per chunk of steps).
 
 It computes nothing of its own: every number comes from the functions a reader finds in the
 paper's order, compiled from the same source,
 
-* :func:`safecbf.constraints.desired_velocity` (3),
+* :func:`safecbf.constraints.consensus_errors` (§2, through a sparse matrix product defined
+  here for compiled code, :class:`CSR`), :func:`~safecbf.constraints.desired_velocity` (3),
 * :func:`safecbf.constraints.clf_condition` (7) and the controller's rows
   (:func:`safecbf.qp.qp2_rows` and so on), evaluated at ``w = 0`` and ``w = 1`` to get the
   affine coefficients, as :func:`safecbf.qp.build_qp` does with arrays,
-* :func:`safecbf.qp.solve_agent_qp`, the closed-form solution that
-  :func:`safecbf.qp.solve_exact` also applies.
+* :func:`safecbf.qp.solve_agent_qp`, the closed form that :func:`safecbf.qp.solve_exact`
+  also applies, :func:`safecbf.control.fallback_input` and
+  :func:`safecbf.control.implied_slack` (the infeasibility policies),
+* :func:`safecbf.simulate.plant_step` (the exact zero-order-hold update) and the metric
+  accumulators of :mod:`safecbf.simulate`.
 
-The tests hold this path to :func:`~safecbf.qp.build_qp` + :func:`~safecbf.qp.solve_exact`
-(and those to cvxpy + Clarabel). A kernel compiles when first asked for (about a second for
-the first controller in a process, half that for the others), before any step is timed.
+**Compiled once per machine.** The compiled functions live in a module generated from
+:data:`TEMPLATE` into a cache directory (:func:`cache_dir`: ``$SAFECBF_CACHE_DIR``, else
+``$XDG_CACHE_HOME/safecbf`` or ``~/.cache/safecbf``) and compiled there with Numba's
+``cache=True``. Numba's own cache only notices edits to the file of the function it caches,
+not to the functions it calls in other modules (numba/numba#1833), so the generated module's
+*name* carries a hash of the source of every function it compiles (:func:`source_key`: the
+template, this module, the controller's rows function and, recursively, every function and
+constant they reach). An edited family or controller therefore gets a new module and is
+compiled afresh; an unchanged one is loaded from disk in a new process. A cache directory
+that cannot be written is not an error: the module is then compiled in memory only.
 """
 
 from __future__ import annotations
 
-from functools import cache
+import builtins
+import hashlib
+import importlib.util
+import inspect
+import operator
+import os
+import sys
+import tempfile
+import types as pytypes
+import warnings
+from pathlib import Path
+from typing import NamedTuple
 
+import numba
 import numpy as np
-from numba import njit, types
+from numba import types
 from numba.core.errors import NumbaError
+from numba.extending import overload, register_jitable
 
 from . import constraints as C
 from .errors import ScenarioError
-from .qp import CONTROLLERS, INFEASIBLE, OPTIMAL, check_controller, solve_agent_qp
+from .qp import CONTROLLERS, check_controller
 
-__all__ = ["PER_AGENT", "SCALARS", "step_kernel"]
+__all__ = ["CSR", "PER_AGENT", "SCALARS", "TEMPLATE", "cache_dir", "run_kernels",
+           "source_key", "step_kernel"]
 
 #: Rows of the ``per_agent`` argument of a step kernel, shape (6, N).
 PER_AGENT = ("p", "v", "w_max", "alpha", "f_hat", "gamma")
 #: Entries of the ``scalars`` argument of a step kernel, shape (9,).
 SCALARS = ("k1", "k2", "eps", "lam", "rho1", "rho2", "rho3", "rho4", "slack_weight")
+#: Environment variable that overrides :func:`cache_dir`.
+CACHE_ENV = "SAFECBF_CACHE_DIR"
 
 
-# Arguments are typed read-only so that one compiled version serves every caller, including
-# the frozen arrays of a Scenario; compiling for this signature happens at definition.
-_VECTOR = types.Array(types.float64, 1, "C", readonly=True)
-_MATRIX = types.Array(types.float64, 2, "C", readonly=True)
-_STEP_SIGNATURE = (_VECTOR, _VECTOR, _VECTOR, _VECTOR, _MATRIX, _VECTOR)
+class CSR(NamedTuple):
+    """A sparse matrix in compressed-row form that compiled code can multiply by a vector.
+
+    ``csr @ x`` inside compiled code sums each row's entries in stored order, as scipy's
+    ``csr_array @ x`` does, so :func:`safecbf.constraints.consensus_errors` gives the same
+    bits with a :class:`CSR` in compiled code as with the scenario's Laplacian in Python.
+
+    Attributes
+    ----------
+    indptr, indices, data : ndarray
+        scipy's ``csr_array`` fields.
+    """
+
+    indptr: np.ndarray
+    indices: np.ndarray
+    data: np.ndarray
 
 
-def _make_step_kernel(rows, n_rows):
-    @njit(_STEP_SIGNATURE)
-    def step(xi, xi_dot, x1, x2, per_agent, scalars):
-        k1, k2, eps, lam, rho1, rho2, rho3, rho4, c = (
-            scalars[0], scalars[1], scalars[2], scalars[3], scalars[4], scalars[5],
-            scalars[6], scalars[7], scalars[8])
-        n = x1.shape[0]
-        clf_a, clf_b = np.empty(n), np.empty(n)
-        a, b = np.empty((n_rows, n)), np.empty((n_rows, n))
-        w, delta, lower, upper = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-        status = np.empty(n, dtype=np.int8)
+@overload(operator.matmul)
+def _csr_matmul(m, x):
+    if isinstance(m, types.BaseNamedTuple) and m.instance_class is CSR:
+        def impl(m, x):
+            n = m.indptr.shape[0] - 1
+            out = np.empty(n)
+            for i in range(n):
+                total = 0.0
+                for jj in range(m.indptr[i], m.indptr[i + 1]):
+                    total += m.data[jj] * x[m.indices[jj]]
+                out[i] = total
+            return out
+        return impl
+    return None
+
+
+# The consensus errors of constraints.py, callable from compiled code (Python callers are
+# unaffected: register_jitable returns the function itself).
+register_jitable(C.consensus_errors)
+
+
+# --------------------------------------------------------------------------- the template
+#: Source of the generated kernel module. ``ROWS`` (the controller's rows function), ``N_ROWS``
+#: and ``CACHE`` are looked up when the module is imported; ``RANGE`` is replaced by
+#: ``range`` (one thread) and ``prange`` (threads over blocks of agents) to make the two
+#: versions of the run.
+TEMPLATE = '''\
+# Generated by safecbf.kernels; its name carries the hash of every source it compiles.
+import numpy as np
+from numba import njit, prange, types  # noqa: F401
+from numba.extending import register_jitable
+
+from safecbf import constraints as C
+from safecbf import kernels as _kernels
+from safecbf.control import fallback_input, implied_slack
+from safecbf.qp import INFEASIBLE, OPTIMAL, solve_agent_qp
+from safecbf.simulate import (accumulate_input, accumulate_state, note_first_infeasible,
+                              plant_step)
+
+_SPEC = _kernels._PENDING[__name__]
+ROWS, N_ROWS, CACHE = _SPEC.rows, _SPEC.n_rows, _SPEC.cache
+RAISE = 2
+
+
+@register_jitable(inline="always")
+def agent_qp(i, xi, xi_dot, x1, x2, per_agent, scalars, a, b):
+    x_d2, xdot_d2 = C.desired_velocity(xi[i], xi_dot[i], scalars[0], scalars[1], scalars[2])
+    s = C.LocalInfo(x1[i], x2[i], x_d2, xdot_d2, per_agent[0, i], per_agent[1, i],
+                    per_agent[2, i], per_agent[3, i], per_agent[4, i], per_agent[5, i],
+                    scalars[3], scalars[4], scalars[5], scalars[6], scalars[7])
+    clf_b = C.clf_condition(0.0, s)
+    clf_a = C.clf_condition(1.0, s) - clf_b
+    at0, at1 = ROWS(0.0, s), ROWS(1.0, s)
+    for r in range(N_ROWS):
+        b[r] = at0[r]
+        a[r] = at1[r] - at0[r]
+    w, delta, ok, lower, upper, _ = solve_agent_qp(clf_a, clf_b, a, b, scalars[8])
+    return clf_a, clf_b, w, delta, ok, lower, upper
+
+
+_V = types.Array(types.float64, 1, "C", readonly=True)
+_M = types.Array(types.float64, 2, "C", readonly=True)
+
+
+STEP_SIGNATURE = (_V, _V, _V, _V, _M, _V)
+
+
+def _step(xi, xi_dot, x1, x2, per_agent, scalars):
+    n = x1.shape[0]
+    clf_a, clf_b = np.empty(n), np.empty(n)
+    a, b = np.empty((N_ROWS, n)), np.empty((N_ROWS, n))
+    w, delta, lower, upper = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    status = np.empty(n, dtype=np.int8)
+    col_a, col_b = np.empty(N_ROWS), np.empty(N_ROWS)
+    for i in range(n):
+        clf_a[i], clf_b[i], w[i], delta[i], ok, lower[i], upper[i] = agent_qp(
+            i, xi, xi_dot, x1, x2, per_agent, scalars, col_a, col_b)
+        for r in range(N_ROWS):
+            a[r, i], b[r, i] = col_a[r], col_b[r]
+        status[i] = OPTIMAL if ok else INFEASIBLE
+    return clf_a, clf_b, a, b, w, delta, status, lower, upper
+
+
+step = njit(cache=CACHE)(_step)
+
+
+@njit(cache=CACHE)
+def rows_at(x1s, x2s, lead, lead_vel, csr, a0, per_agent, scalars):
+    """Rows and intervals at recorded samples (the run's own computation, bit for bit)."""
+    m, n = x1s.shape[0], x1s.shape[1]
+    a_out, b_out = np.empty((m, N_ROWS, n)), np.empty((m, N_ROWS, n))
+    lower, upper = np.empty((m, n)), np.empty((m, n))
+    col_a, col_b = np.empty(N_ROWS), np.empty(N_ROWS)
+    for k in range(m):
+        xi, xi_dot = C.consensus_errors(csr, a0, x1s[k], x2s[k], lead[k], lead_vel[k])
         for i in range(n):
-            x_d2, xdot_d2 = C.desired_velocity(xi[i], xi_dot[i], k1, k2, eps)
-            s = C.LocalInfo(x1[i], x2[i], x_d2, xdot_d2, per_agent[0, i], per_agent[1, i],
-                            per_agent[2, i], per_agent[3, i], per_agent[4, i],
-                            per_agent[5, i], lam, rho1, rho2, rho3, rho4)
-            clf_b[i] = C.clf_condition(0.0, s)
-            clf_a[i] = C.clf_condition(1.0, s) - clf_b[i]
-            at0, at1 = rows(0.0, s), rows(1.0, s)
-            for k in range(n_rows):
-                b[k, i] = at0[k]
-                a[k, i] = at1[k] - at0[k]
-            w[i], delta[i], ok, lower[i], upper[i], _ = solve_agent_qp(
-                clf_a[i], clf_b[i], a[:, i], b[:, i], c)
-            status[i] = OPTIMAL if ok else INFEASIBLE
-        return clf_a, clf_b, a, b, w, delta, status, lower, upper
-
-    return step
+            _, _, _, _, _, lower[k, i], upper[k, i] = agent_qp(
+                i, xi, xi_dot, x1s[k], x2s[k], per_agent, scalars, col_a, col_b)
+            for r in range(N_ROWS):
+                a_out[k, r, i], b_out[k, r, i] = col_a[r], col_b[r]
+    return a_out, b_out, lower, upper
 
 
-@cache
-def _compiled(rows, n_rows, controller):
+def _run(k0, k1, every, policy, n_blocks, xa, xb, lead_pos, used_vel, csr, a0, per_agent,
+         scalars, gain, drift, g, q, dt, half_dt2, rec_x1, rec_x2, rec_w, rec_delta,
+         rec_status, full, rec_lower, rec_upper, rec_a, rec_b, w, delta, status, lower,
+         upper, clf, acc, first, series, progress):
+    n = xa.shape[0]
+    p, v, w_max, gamma = per_agent[0], per_agent[1], per_agent[2], per_agent[5]
+    cols = np.empty((n_blocks, 2, N_ROWS))
+    keep = rec_x1.shape[0] > 0  # record="summary" passes empty records
+    for k in range(k0, k1):
+        x01 = lead_pos[k]
+        xi, xi_dot = C.consensus_errors(csr, a0, xa, xb, x01, used_vel[k])
+        for blk in RANGE(n_blocks):
+            col_a, col_b = cols[blk, 0], cols[blk, 1]
+            for i in range(blk * n // n_blocks, (blk + 1) * n // n_blocks):
+                accumulate_state(i, k, xa, xb, x01, p, v, gamma, acc, series)
+                clf_a, clf_b, wi, di, ok, lower[i], upper[i] = agent_qp(
+                    i, xi, xi_dot, xa, xb, per_agent, scalars, col_a, col_b)
+                status[i] = OPTIMAL if ok else INFEASIBLE
+                if not ok and policy != RAISE:
+                    wi = fallback_input(policy, lower[i], upper[i], xb[i], w_max[i])
+                    di = implied_slack(clf_a, clf_b, wi)
+                w[i], delta[i], clf[0, i], clf[1, i] = wi, di, clf_a, clf_b
+                if full and k % every == 0:
+                    for r in range(N_ROWS):
+                        rec_a[k // every, r, i] = col_a[r]
+                        rec_b[k // every, r, i] = col_b[r]
+        total_leader, total_reach = 0.0, 0.0
+        for i in range(n):
+            total_leader += acc[18, i]
+            total_reach += acc[19, i]
+        series[0, k], series[1, k] = total_leader, total_reach
+        progress[1] = k
+        if policy == RAISE:
+            for i in range(n):
+                if status[i] != OPTIMAL:
+                    progress[0] = k
+                    return k
+        for blk in RANGE(n_blocks):
+            for i in range(blk * n // n_blocks, (blk + 1) * n // n_blocks):
+                if keep and k % every == 0:
+                    j = k // every
+                    rec_w[j, i], rec_delta[j, i], rec_status[j, i] = w[i], delta[i], status[i]
+                    if full:
+                        rec_lower[j, i], rec_upper[j, i] = lower[i], upper[i]
+                x1_old, x2_old = xa[i], xb[i]
+                accel = gain[i] * w[i] + drift[i]
+                xa[i], xb[i] = plant_step(x1_old, x2_old, accel, dt, half_dt2)
+                accumulate_input(i, w[i], status[i], g[i], q[i], x1_old, x2_old, xb[i],
+                                 accel, p[i], acc)
+                if keep and (k + 1) % every == 0:
+                    rec_x1[(k + 1) // every, i], rec_x2[(k + 1) // every, i] = xa[i], xb[i]
+        note_first_infeasible(k, status, acc, first)
+        progress[0] = k + 1
+    return k1
+
+
+run_serial = njit(cache=CACHE)(_run)
+
+
+@njit(cache=CACHE)
+def sample_metrics(k, xa, xb, x01, p, v, gamma, acc, series):
+    """Accumulate sample ``k``'s state into ``acc`` and ``series`` (the step-by-step path)."""
+    total_leader, total_reach = 0.0, 0.0
+    for i in range(xa.shape[0]):
+        accumulate_state(i, k, xa, xb, x01, p, v, gamma, acc, series)
+        total_leader += acc[18, i]
+        total_reach += acc[19, i]
+    series[0, k], series[1, k] = total_leader, total_reach
+
+
+@njit(cache=CACHE)
+def input_metrics(k, w, status, g, q, x1_old, x2_old, x2_new, accel, p, acc, first):
+    """Accumulate step ``k``'s inputs into ``acc`` and ``first`` (the step-by-step path)."""
+    n = w.shape[0]
+    for i in range(n):
+        accumulate_input(i, w[i], status[i], g[i], q[i], x1_old[i], x2_old[i], x2_new[i],
+                         accel[i], p[i], acc)
+    note_first_infeasible(k, status, acc, first)
+'''
+
+class _Spec(NamedTuple):
+    rows: object
+    n_rows: int
+    cache: bool
+
+
+#: Generated modules being imported: module name -> what they compile.
+_PENDING: dict[str, _Spec] = {}
+_LOADED: dict[tuple, pytypes.ModuleType] = {}
+
+
+def cache_dir() -> Path:
+    r"""Directory of the generated kernel modules and Numba's cache of their compiled code.
+
+    Returns
+    -------
+    Path
+        ``$SAFECBF_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/safecbf`` (``~/.cache/safecbf``
+        when that is unset; ``%LOCALAPPDATA%\\safecbf`` on Windows).
+    """
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV]).expanduser()
+    if sys.platform == "win32" and os.environ.get("LOCALAPPDATA"):
+        return Path(os.environ["LOCALAPPDATA"]) / "safecbf"
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base).expanduser() / "safecbf"
+
+
+# --------------------------------------------------------------------------- source key
+def _code_names(code, out: set) -> None:
+    out.update(code.co_names)
+    for const in code.co_consts:
+        if isinstance(const, pytypes.CodeType):
+            _code_names(const, out)
+
+
+def _code_text(code) -> str:
+    parts = [code.co_code.hex(), repr(code.co_names)]
+    for const in code.co_consts:
+        parts.append(_code_text(const) if isinstance(const, pytypes.CodeType) else repr(const))
+    return "|".join(parts)
+
+
+def _collect(obj, seen: set, out: list) -> None:
+    """Append the source of ``obj`` and of every function and constant it reaches."""
+    fn = getattr(obj, "py_func", obj)  # a Numba dispatcher: its Python function
+    if isinstance(fn, type):
+        if id(fn) not in seen:
+            seen.add(id(fn))
+            try:
+                out.append(f"class {fn.__module__}.{fn.__qualname__}\n{inspect.getsource(fn)}")
+            except (OSError, TypeError):
+                out.append(f"class {fn.__module__}.{fn.__qualname__} {getattr(fn, '_fields', '')}")
+        return
+    if not isinstance(fn, pytypes.FunctionType) or id(fn) in seen:
+        return
+    seen.add(id(fn))
     try:
-        return _make_step_kernel(rows, n_rows)
+        src = inspect.getsource(fn)
+    except (OSError, TypeError):  # defined where no source survives: its bytecode
+        src = _code_text(fn.__code__)
+    out.append(f"def {fn.__module__}.{fn.__qualname__}\n{src}")
+    names: set = set()
+    _code_names(fn.__code__, names)
+    env = fn.__globals__
+    for cell in fn.__closure__ or ():
+        try:
+            _reach(cell.cell_contents, "<closure>", names, seen, out)
+        except ValueError:  # an empty cell
+            pass
+    for name in sorted(names):
+        if name in env:
+            _reach(env[name], name, names, seen, out)
+        elif not hasattr(builtins, name):
+            out.append(f"unresolved {name}")
+
+
+def _reach(value, name, names, seen, out) -> None:
+    if isinstance(value, pytypes.ModuleType):
+        for attr in sorted(names):
+            if hasattr(value, attr):
+                _reach(getattr(value, attr), f"{value.__name__}.{attr}", (), seen, out)
+    elif isinstance(value, bool | int | float | complex | str | tuple | np.generic):
+        out.append(f"{name} = {value!r}")
+    elif callable(value):
+        _collect(value, seen, out)
+
+
+def source_key(rows) -> str:
+    """Hash of the source of every function the kernel module for ``rows`` compiles.
+
+    The template, this module's source, and, recursively from the controller's rows function
+    and the shared functions the template calls, every function, class and constant reached
+    through their globals (a function without source counts by its bytecode), together with
+    the versions of Python, numpy and Numba.
+
+    Parameters
+    ----------
+    rows : callable
+        The controller's rows function.
+
+    Returns
+    -------
+    str
+        24 hexadecimal digits.
+    """
+    import importlib
+
+    control, qp, simulate = (importlib.import_module(f"safecbf.{m}")
+                             for m in ("control", "qp", "simulate"))
+    out = [TEMPLATE, Path(__file__).read_text(), sys.version, np.__version__, numba.__version__]
+    seen: set = set()
+    roots = (rows, C.consensus_errors, C.desired_velocity, C.clf_condition, C.LocalInfo,
+             qp.solve_agent_qp, control.fallback_input, control.implied_slack,
+             simulate.plant_step, simulate.accumulate_state, simulate.accumulate_input,
+             simulate.note_first_infeasible)
+    for fn in roots:
+        _collect(fn, seen, out)
+    return hashlib.sha256("\n\0".join(out).encode()).hexdigest()[:24]
+
+
+# --------------------------------------------------------------------------- generation
+def _module_source() -> str:
+    parallel = TEMPLATE.split("def _run(", 1)[1].split("\nrun_serial", 1)[0]
+    parallel = "def _run_threads(" + parallel.replace("RANGE(", "prange(")
+    text = TEMPLATE.replace("RANGE(", "range(")
+    return (text + "\n\n" + parallel + "\nrun_parallel = njit(cache=CACHE, parallel=True)"
+            "(_run_threads)\n")
+
+
+def _write(directory: Path, name: str, text: str) -> Path:
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / f"{name}.py"
+    if path.is_file() and path.read_text() == text:
+        return path
+    tmp = directory / f".{name}.{os.getpid()}.tmp"
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
+
+
+def _import(path: Path, name: str, spec: _Spec) -> pytypes.ModuleType:
+    _PENDING[name] = spec
+    try:
+        module_spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(module_spec)
+        sys.modules[name] = module
+        try:
+            module_spec.loader.exec_module(module)
+        except BaseException:
+            sys.modules.pop(name, None)
+            raise
+        return module
+    finally:
+        _PENDING.pop(name, None)
+
+
+def _load(rows, n_rows: int, controller: str) -> pytypes.ModuleType:
+    key = source_key(rows)
+    safe = "".join(ch if ch.isalnum() else "_" for ch in controller)[:32]
+    name = f"safecbf_kernel_{safe}_{key}"
+    if name in sys.modules:
+        return sys.modules[name]
+    text = _module_source()
+    try:
+        path = _write(cache_dir(), name, text)
+        return _import(path, name, _Spec(rows, n_rows, True))
+    except NumbaError:
+        raise
+    except (OSError, RuntimeError) as exc:  # cache not writable: compile in memory only
+        warnings.warn(f"safecbf: cannot use the kernel cache in {cache_dir()} ({exc}); "
+                      f"compiling without a disk cache (set {CACHE_ENV} to a writable "
+                      "directory to keep compiled code between processes)", stacklevel=4)
+        path = _write(Path(tempfile.mkdtemp(prefix="safecbf-kernel-")), name, text)
+        return _import(path, name, _Spec(rows, n_rows, False))
+
+
+def _module(controller: str) -> pytypes.ModuleType:
+    ctrl = CONTROLLERS[check_controller(controller)]
+    cache_key = (ctrl.rows, len(ctrl.row_names))
+    mod = _LOADED.get(cache_key)
+    if mod is not None:
+        return mod
+    try:
+        mod = _load(ctrl.rows, len(ctrl.row_names), controller)
     except NumbaError as exc:
-        said = str(exc).strip().splitlines()
-        raise ScenarioError(
-            f"controller {controller!r}: its rows function {rows.__name__!r} cannot be compiled "
-            "for the exact solver; decorate it, and every function it calls, with "
-            "safecbf.constraints.jittable and use only operations Numba supports, or use "
-            f"solver='clarabel' (Numba: {' '.join(said[:2])})", parameter="controller",
-        ) from exc
+        raise _cannot_compile(controller, exc) from exc
+    _LOADED[cache_key] = mod
+    return mod
+
+
+def _cannot_compile(controller: str, exc: Exception) -> ScenarioError:
+    rows = CONTROLLERS[controller].rows
+    said = str(exc).strip().splitlines()
+    return ScenarioError(
+        f"controller {controller!r}: its rows function {rows.__name__!r} cannot be "
+        "compiled for the exact solver; decorate it, and every function it calls, with "
+        "safecbf.constraints.jittable and use only operations Numba supports, or use "
+        f"solver='clarabel' (Numba: {' '.join(said[:2])})", parameter="controller")
 
 
 def step_kernel(controller: str):
@@ -122,7 +503,35 @@ def step_kernel(controller: str):
         If the controller's rows function cannot be compiled (not marked
         :func:`~safecbf.constraints.jittable`, or using what Numba does not support).
     """
-    ctrl = CONTROLLERS[check_controller(controller)]
-    # cached by the rows function itself, so that a controller registered again under the
-    # same name gets its own kernel
-    return _compiled(ctrl.rows, len(ctrl.row_names), controller)
+    mod = _module(controller)
+    if not mod.step.signatures:
+        try:  # compile now (or load from the disk cache), before any step is timed
+            mod.step.compile(mod.STEP_SIGNATURE)
+        except NumbaError as exc:
+            raise _cannot_compile(controller, exc) from exc
+        mod.step.disable_compile()  # one compiled version serves every caller
+    return mod.step
+
+
+def run_kernels(controller: str) -> pytypes.ModuleType:
+    """Return the generated module of ``controller``'s compiled run.
+
+    Parameters
+    ----------
+    controller : str
+        A key of :data:`~safecbf.qp.CONTROLLERS`.
+
+    Returns
+    -------
+    module
+        With ``run_serial`` and ``run_parallel`` (the time loop, one thread or threads over
+        blocks of agents; compiled on first call, or loaded from the disk cache),
+        ``rows_at`` (rows and intervals at given states, bit for bit the run's) and
+        ``step`` (see :func:`step_kernel`).
+
+    Raises
+    ------
+    ScenarioError
+        If the controller's rows function cannot be compiled.
+    """
+    return _module(controller)

@@ -24,12 +24,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numba.extending import register_jitable
 
 from . import constraints as C
-from .control import StepController
-from .errors import ResultFileError, ScenarioError
+from .control import POLICIES, StepController, check_arguments, infeasible_message
+from .errors import InfeasibleStepError, ResultFileError, ScenarioError
 from .qp import INFEASIBLE, SOLVER_FAILURE, active_rows, row_names
-from .scenario import LEADER_CHECK_POINTS, Scenario, _positive_scalar, check_eps, check_memory
+from .scenario import (
+    LEADER_CHECK_POINTS,
+    MEMORY_SHARE,
+    Scenario,
+    _positive_scalar,
+    available_memory,
+    check_eps,
+    check_memory,
+)
 
 __all__ = [
     "FORMAT_VERSION", "SimulationResult", "arrays_checksum", "check_writable", "is_result_file",
@@ -56,12 +65,243 @@ def versions() -> dict:
     return out
 
 
+# --------------------------------------------------------------------------- shared pieces
+@C.jittable
+def plant_step(x1, x2, acc, dt, half_dt2):
+    r"""Return the exact zero-order-hold update over one period with constant acceleration ``acc``.
+
+    .. math::
+
+        x_1^+ = x_1 + x_2\,\Delta t + a\,\tfrac{1}{2}\Delta t^2, \qquad
+        x_2^+ = x_2 + a\,\Delta t
+
+    Parameters
+    ----------
+    x1, x2 : float or ndarray
+        State at :math:`t_k`.
+    acc : float or ndarray
+        Acceleration held over the period, ``gain * w + drift``.
+    dt, half_dt2 : float
+        The period and :math:`\Delta t^2/2` (computed once per run).
+
+    Returns
+    -------
+    x1, x2 : float or ndarray
+        State at :math:`t_{k+1}`.
+    """
+    return x1 + x2 * dt + acc * half_dt2, x2 + acc * dt
+
+
+@C.jittable
+def reachable_position(x01, p):
+    r"""Return the nearest position to the leader an agent may take, :math:`\mathrm{clip}`.
+
+    Parameters
+    ----------
+    x01 : float or ndarray
+        Leader position(s).
+    p : float or ndarray
+        Position bound(s).
+
+    Returns
+    -------
+    float or ndarray
+    """
+    return np.minimum(np.maximum(x01, -p), p)
+
+
+#: Rows of the per-agent metric accumulators (``SimulationResult.accumulators["acc"]``).
+ACC_ROWS = ("position_excess", "velocity_excess", "input_excess", "min_h_plus", "min_h_minus",
+            "min_h_s", "min_h_r", "max_abs_x1", "infeasible", "solver_failures",
+            "input_total_variation", "input_reversals", "previous_u", "last_sign",
+            "has_previous", "position_excess_between_samples", "first_infeasible_agents",
+            "unused", "sample_sq_error", "sample_sq_reachable_error")
+#: Increments of ``u`` at most this large do not count as reversals (as
+#: :meth:`SimulationResult.input_reversals`' default).
+REVERSAL_ATOL = 1e-9
+
+
+def new_accumulators(n_agents: int, n_samples: int) -> dict:
+    """Fresh metric accumulators for a run of ``n_samples`` samples.
+
+    Parameters
+    ----------
+    n_agents, n_samples : int
+        N and the number of samples (steps + 1).
+
+    Returns
+    -------
+    dict
+        ``acc`` (len(ACC_ROWS), N), ``series`` (2, n_samples), ``first`` (1,) int64.
+    """
+    acc = np.zeros((len(ACC_ROWS), n_agents))
+    acc[[0, 1, 2, 7, 15]] = -np.inf
+    acc[[3, 4, 5, 6]] = np.inf
+    return {"acc": acc, "series": np.zeros((2, n_samples)),
+            "first": np.full(1, -1, dtype=np.int64)}
+
+
+@register_jitable(inline="always")
+def accumulate_state(i, k, x1, x2, x01, p, v, gamma, acc, series):
+    """Fold agent ``i``'s state at sample ``k`` into the accumulators (maxima, minima, errors).
+
+    Parameters
+    ----------
+    i, k : int
+        Agent and sample.
+    x1, x2 : ndarray, shape (N,)
+        State at the sample.
+    x01 : float
+        Leader position.
+    p, v, gamma : ndarray, shape (N,)
+        Bounds and guaranteed decelerations.
+    acc : ndarray, shape (len(ACC_ROWS), N)
+        Accumulators, updated in place.
+    series : ndarray, shape (2, n + 1)
+        Per-sample squared tracking errors (filled by the caller from rows 18, 19).
+    """
+    a, b = x1[i], x2[i]
+    acc[0, i] = max(acc[0, i], abs(a) - p[i])
+    acc[1, i] = max(acc[1, i], abs(b) - v[i])
+    acc[3, i] = min(acc[3, i], C.h_r_plus(a, b, p[i], gamma[i]))
+    acc[4, i] = min(acc[4, i], C.h_r_minus(a, b, p[i], gamma[i]))
+    acc[5, i] = min(acc[5, i], C.velocity_barrier(b, v[i]))
+    acc[6, i] = min(acc[6, i], C.position_barrier(a, p[i]))
+    acc[7, i] = max(acc[7, i], abs(a))
+    e = a - x01
+    r = a - reachable_position(x01, p[i])
+    acc[18, i] = e * e
+    acc[19, i] = r * r
+
+
+@register_jitable(inline="always")
+def accumulate_input(i, w, status, g, q, x1_old, x2_old, x2_new, accel, p, acc):
+    """Fold agent ``i``'s input of one step into the accumulators.
+
+    Input excess, infeasible counts, total variation and reversals of ``u = w / g``, and
+    the position's extremum between the samples: over a held period the velocity is
+    monotone, so the position's only interior extremum is where it crosses zero, at
+    :math:`x_1 - x_2^2/(2a)`.
+
+    Parameters
+    ----------
+    i : int
+        Agent.
+    w : float
+        Applied transformed input.
+    status : int
+        Its QP's status.
+    g, q : float
+        Gain and input bound.
+    x1_old, x2_old, x2_new : float
+        State at the start of the period, velocity at its end.
+    accel : float
+        Acceleration held over the period.
+    p : float
+        Position bound.
+    acc : ndarray, shape (len(ACC_ROWS), N)
+        Accumulators, updated in place.
+    """
+    u = w / g
+    acc[2, i] = max(acc[2, i], abs(u) - q)
+    if status != 0:
+        acc[8, i] += 1.0
+        if status == 2:
+            acc[9, i] += 1.0
+    if acc[14, i] > 0.0:
+        du = u - acc[12, i]
+        acc[10, i] += abs(du)
+        if abs(du) > REVERSAL_ATOL:
+            sign = 1.0 if du > 0.0 else -1.0
+            if acc[13, i] != 0.0 and sign != acc[13, i]:
+                acc[11, i] += 1.0
+            acc[13, i] = sign
+    acc[12, i] = u
+    acc[14, i] = 1.0
+    if x2_old * x2_new < 0.0 and accel != 0.0:
+        acc[15, i] = max(acc[15, i], abs(x1_old - x2_old * x2_old / (2.0 * accel)) - p)
+
+
+@C.jittable
+def note_first_infeasible(k, status, acc, first):
+    """Remember the first step with an infeasible agent, and which agents.
+
+    Parameters
+    ----------
+    k : int
+        Step.
+    status : ndarray, shape (N,)
+        The step's statuses.
+    acc : ndarray
+        Accumulators (row 16 receives the mask of agents).
+    first : ndarray, shape (1,)
+        First infeasible step, -1 until one occurs.
+    """
+    if first[0] >= 0:
+        return
+    for i in range(status.shape[0]):
+        if status[i] != 0:
+            first[0] = k
+            break
+    if first[0] >= 0:
+        for i in range(status.shape[0]):
+            acc[16, i] = 1.0 if status[i] != 0 else 0.0
+
+
+RECORDS = ("states", "full", "summary")
+
+
+class _Recorded:
+    """A result array: as recorded, or recomputed from the states on first use."""
+
+    def __set_name__(self, owner, name):
+        self.name = name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return None  # the dataclass default
+        value = obj.__dict__.get("_" + self.name)
+        if value is None:
+            value = obj._derive(self.name)
+        return value
+
+    def __set__(self, obj, value):
+        obj.__dict__["_" + self.name] = value
+
+
 @dataclass
 class SimulationResult:
-    """Everything one simulation recorded.
+    """Everything one simulation recorded, and what can be recomputed from it.
 
     Arrays indexed by sample have ``n + 1`` rows (states at :math:`t_0..t_n`); arrays
-    indexed by step have ``n`` rows (inputs applied over :math:`[t_k, t_{k+1})`).
+    indexed by step have ``n`` rows (inputs applied over :math:`[t_k, t_{k+1})`). With
+    ``record_every = k`` only every k-th sample and step is kept.
+
+    **What is stored per record mode** (:func:`simulate`'s ``record``):
+
+    * ``"states"`` (default): ``x1, x2, w, delta, status`` (and the time grid, leader and
+      step times, and Clarabel's per-agent QP times). ``u``, ``rows_a, rows_b, lower,
+      upper``, :attr:`active` and :meth:`row_margins` are recomputed on first use from the
+      states and the scenario, by the same compiled code as the run, bit for bit what
+      ``"full"`` records.
+    * ``"full"``: every array recorded during the run.
+    * ``"summary"``: no trajectory (reading ``x1`` and the like raises
+      :class:`~safecbf.errors.ScenarioError`). :meth:`violations`,
+      :meth:`infeasible_steps`, :meth:`tracking_rms` (any window, either reference),
+      :meth:`input_total_variation`, :meth:`input_reversals` (default ``atol``),
+      :meth:`barrier_minima`, :meth:`safety_margins` and :meth:`summary` come from
+      accumulators the run updates at every step and sample (:data:`ACC_ROWS`).
+
+    Every mode collects the accumulators; the metrics use the trajectory when it is complete
+    (``"states"`` or ``"full"`` with ``record_every = 1``, exactly as before) and the
+    accumulators otherwise (equal maxima, minima and counts; sums to rounding).
+
+    **Timing.** ``step_time`` is the wall time of each control step. The compiled run
+    (``metadata["engine"] == "compiled"``) solves a chunk of steps in one call, so each step
+    of a chunk gets the chunk's time divided by its steps; ``qp_time`` is then ``step_time /
+    N`` for every agent (a read-only broadcast view), as it is for the exact solver step by
+    step. Only ``solver="clarabel"`` times each agent's QP. To time the exact solver's QPs
+    one step at a time, use :func:`safecbf.control.time_qps`.
 
     Attributes
     ----------
@@ -81,9 +321,9 @@ class SimulationResult:
     lower, upper : ndarray, shape (n, N)
         The interval of ``w`` the rows allowed.
     step_time : ndarray, shape (n,)
-        Wall time of each control step (all agents).
+        Wall time of each control step (all agents; see Timing).
     qp_time : ndarray, shape (n, N)
-        Wall time per agent-QP.
+        Wall time per agent-QP (see Timing).
     p, v, q, gamma : ndarray, shape (N,)
         Bounds used to compute barrier values and violations.
     controller, solver, on_infeasible : str
@@ -91,44 +331,148 @@ class SimulationResult:
     row_names : tuple of str
         Names of the rows of ``active``.
     metadata : dict
-        Scenario description, provenance, versions, wall time of the run, and
-        ``setup_time_s``: building the controller (compiling the exact step or the cvxpy
-        problem), which no step time includes.
+        Scenario description, provenance, versions, wall time of the run, ``setup_time_s``
+        (building the controller: compiling or loading the compiled code, which no step
+        time includes), ``engine`` (``"compiled"`` or ``"step"``) and ``threads``.
+    record : {"states", "full", "summary"}
+        What the run kept.
+    record_every : int
+        Every how many samples and steps it kept one.
+    accumulators : dict
+        ``acc`` (rows :data:`ACC_ROWS`, per agent), ``series`` (per-sample sums over agents
+        of the squared tracking errors from the leader and from the reachable position) and
+        ``first`` (first infeasible step, -1 if none).
     """
 
-    t: np.ndarray
-    x1: np.ndarray
-    x2: np.ndarray
-    leader: np.ndarray
-    leader_velocity: np.ndarray
-    w: np.ndarray
-    u: np.ndarray
-    delta: np.ndarray
-    status: np.ndarray
-    rows_a: np.ndarray
-    rows_b: np.ndarray
-    lower: np.ndarray
-    upper: np.ndarray
-    step_time: np.ndarray
-    qp_time: np.ndarray
-    p: np.ndarray
-    v: np.ndarray
-    q: np.ndarray
-    gamma: np.ndarray
-    controller: str
-    solver: str
-    on_infeasible: str
-    row_names: tuple
+    t: np.ndarray = _Recorded()
+    x1: np.ndarray = _Recorded()
+    x2: np.ndarray = _Recorded()
+    leader: np.ndarray = _Recorded()
+    leader_velocity: np.ndarray = _Recorded()
+    w: np.ndarray = _Recorded()
+    u: np.ndarray = _Recorded()
+    delta: np.ndarray = _Recorded()
+    status: np.ndarray = _Recorded()
+    rows_a: np.ndarray = _Recorded()
+    rows_b: np.ndarray = _Recorded()
+    lower: np.ndarray = _Recorded()
+    upper: np.ndarray = _Recorded()
+    step_time: np.ndarray = _Recorded()
+    qp_time: np.ndarray = _Recorded()
+    p: np.ndarray = _Recorded()
+    v: np.ndarray = _Recorded()
+    q: np.ndarray = _Recorded()
+    gamma: np.ndarray = _Recorded()
+    controller: str = ""
+    solver: str = ""
+    on_infeasible: str = ""
+    row_names: tuple = ()
     metadata: dict = field(default_factory=dict)
+    record: str = "full"
+    record_every: int = 1
+    accumulators: dict | None = None
 
     _ARRAYS = ("t", "x1", "x2", "leader", "leader_velocity", "w", "u", "delta", "status",
                "rows_a", "rows_b", "lower", "upper", "step_time", "qp_time", "p", "v", "q", "gamma")
+    #: Arrays recomputed on demand (not stored) with ``record="states"``.
+    RECOMPUTED = ("u", "rows_a", "rows_b", "lower", "upper")
+    _TRAJECTORY = ("t", "x1", "x2", "leader", "leader_velocity", "w", "u", "delta", "status",
+                   "rows_a", "rows_b", "lower", "upper", "step_time", "qp_time")
+
+    # ----------------------------------------------------------------- recomputation
+    def stored(self, name: str):
+        """Return array ``name`` as stored (None when it is recomputed or not kept).
+
+        Parameters
+        ----------
+        name : str
+            One of the array names.
+
+        Returns
+        -------
+        ndarray or None
+        """
+        if name in self.__dict__.get("_derived_names", ()):
+            return None
+        return self.__dict__.get("_" + name)
+
+    def _derive(self, name: str):
+        if self.record == "summary" and name in self._TRAJECTORY:
+            raise ScenarioError(
+                f"{name}: a run with record='summary' keeps no trajectory; its metrics are "
+                "violations(), infeasible_steps(), tracking_rms(), input_total_variation(), "
+                "input_reversals(), barrier_minima(), safety_margins() and summary(); "
+                "simulate with record='states' for the trajectory", parameter="record")
+        if name == "u":
+            value = self.w / np.asarray(self.metadata["scenario"]["g"], dtype=float)
+        elif name in ("rows_a", "rows_b", "lower", "upper"):
+            self._recompute_rows()
+            return self.__dict__["_" + name]
+        elif name == "qp_time":
+            st = self.step_time
+            value = np.broadcast_to((st / self.n_agents)[:, None], (st.shape[0], self.n_agents))
+        else:
+            raise ScenarioError(f"{name} was not recorded in this result", parameter="record")
+        self._keep_derived(name, value)
+        return value
+
+    def _keep_derived(self, name: str, value) -> None:
+        self.__dict__["_" + name] = value
+        self.__dict__.setdefault("_derived_names", set()).add(name)
+
+    def _recompute_rows(self) -> None:
+        """Rows and intervals at the recorded steps, by the code that made the run."""
+        m = self.w.shape[0]
+        sc = _scenario_from_dict(self.metadata["scenario"])
+        used = self.leader_velocity if sc.leader_velocity_known else np.zeros_like(self.leader)
+        if self.metadata.get("engine") == "compiled":
+            from .kernels import CSR, run_kernels
+
+            args = _kernel_constants(sc)
+            a, b, lower, upper = run_kernels(self.controller).rows_at(
+                np.ascontiguousarray(self.x1[:m]), np.ascontiguousarray(self.x2[:m]),
+                np.ascontiguousarray(self.leader[:m]), np.ascontiguousarray(used[:m]),
+                CSR(*args["csr"]), args["a0"], args["per_agent"], args["scalars"])
+        else:
+            ctrl = StepController(sc, self.controller, self.solver)
+            n_rows = len(self.row_names)
+            a, b = np.empty((m, n_rows, self.n_agents)), np.empty((m, n_rows, self.n_agents))
+            lower, upper = np.empty((m, self.n_agents)), np.empty((m, self.n_agents))
+            for k in range(m):
+                qp, lower[k], upper[k] = ctrl.qp_data(self.x1[k], self.x2[k], self.leader[k],
+                                                      used[k])
+                a[k], b[k] = qp.a, qp.b
+        for name, value in (("rows_a", a), ("rows_b", b), ("lower", lower), ("upper", upper)):
+            self._keep_derived(name, value)
+
+    @property
+    def complete(self) -> bool:
+        """Whether the whole trajectory is kept (``"states"``/``"full"``, every sample)."""
+        return self.record != "summary" and self.record_every == 1
+
+    def _acc(self, row: str) -> np.ndarray:
+        if self.accumulators is None:
+            raise ScenarioError("this result has no metric accumulators (a result of an older "
+                                "safecbf): simulate again", parameter="record")
+        return self.accumulators["acc"][ACC_ROWS.index(row)]
+
+    @property
+    def dt(self) -> float:
+        """Sampling period of the run."""
+        return float(self.metadata["scenario"]["dt"])
+
+    @property
+    def steps_completed(self) -> int:
+        """Number of steps simulated (all of them, whatever was recorded)."""
+        if "steps_completed" in self.metadata:
+            return int(self.metadata["steps_completed"])
+        return int(self.w.shape[0])
 
     # ----------------------------------------------------------------- derived quantities
     @property
     def n_agents(self) -> int:
         """Number of agents N."""
-        return self.x1.shape[1]
+        return int(np.shape(self.p)[0])
 
     @property
     def feasible(self) -> np.ndarray:
@@ -187,8 +531,7 @@ class SimulationResult:
         (0.55 RMS for the paper's leader :math:`4\cos(0.2t)` and :math:`p = 3`). This error
         is zero when the agent waits at the bound nearest the leader.
         """
-        reachable = np.clip(self.leader[:, None], -self.p, self.p)
-        return self.x1 - reachable
+        return self.x1 - reachable_position(self.leader[:, None], self.p)
 
     def violations(self, rtol: float = 1e-12) -> dict:
         """Largest excess over each bound, per agent (0 where the bound always held).
@@ -204,14 +547,21 @@ class SimulationResult:
         dict
             ``"position"``, ``"velocity"``, ``"input"`` -> ndarray, shape (N,).
         """
-        def excess(x, bound):
-            if x.shape[0] == 0:
-                return np.zeros(bound.shape)
-            over = np.max(np.abs(x) - bound, axis=0)
+        def excess(over, bound):
             return np.where(over > rtol * bound, over, 0.0)
 
-        return {"position": excess(self.x1, self.p), "velocity": excess(self.x2, self.v),
-                "input": excess(self.u, self.q)}
+        if not self.complete:
+            return {"position": excess(self._acc("position_excess"), self.p),
+                    "velocity": excess(self._acc("velocity_excess"), self.v),
+                    "input": excess(self._acc("input_excess"), self.q)}
+
+        def maxima(x, bound):
+            if x.shape[0] == 0:
+                return np.zeros(bound.shape)
+            return excess(np.max(np.abs(x) - bound, axis=0), bound)
+
+        return {"position": maxima(self.x1, self.p), "velocity": maxima(self.x2, self.v),
+                "input": maxima(self.u, self.q)}
 
     def infeasible_steps(self) -> dict:
         """Count and first occurrence of steps without a QP solution.
@@ -222,6 +572,17 @@ class SimulationResult:
             ``count`` (agent-steps), ``per_agent`` (list), ``first_time`` (s or None),
             ``first_agents`` (zero-based indices at the first time), ``solver_failures``.
         """
+        if not self.complete:
+            per_agent = self._acc("infeasible").astype(int)
+            failures = int(self._acc("solver_failures").sum())
+            first = int(self.accumulators["first"][0])
+            return {
+                "count": int(per_agent.sum()), "per_agent": per_agent.tolist(),
+                "first_time": None if first < 0 else float(first * self.dt),
+                "first_agents": [] if first < 0 else np.flatnonzero(
+                    self._acc("first_infeasible_agents")).tolist(),
+                "solver_failures": failures, "infeasible": int(per_agent.sum()) - failures,
+            }
         bad = self.status != 0
         steps = np.flatnonzero(bad.any(axis=1))
         first = int(steps[0]) if steps.size else None
@@ -258,6 +619,13 @@ class SimulationResult:
         if relative_to not in errors:
             raise ScenarioError(f"relative_to = {relative_to!r}, expected one of "
                                 f"{sorted(errors)}", parameter="relative_to")
+        if not self.complete:
+            series = self.accumulators["series"][0 if relative_to == "leader" else 1]
+            t = np.arange(series.shape[0]) * self.dt
+            after = t[-1] / 2 if after is None else after
+            window = t >= after
+            count = int(window.sum()) * self.n_agents
+            return float(np.sqrt(series[window].sum() / count)) if count else float("nan")
         after = self.t[-1] / 2 if after is None else after
         err = getattr(self, errors[relative_to])[self.t >= after]
         return float(np.sqrt(np.mean(err**2))) if err.size else float("nan")
@@ -269,9 +637,11 @@ class SimulationResult:
         -------
         ndarray
         """
+        if not self.complete:
+            return self._acc("input_total_variation").copy()
         return np.abs(np.diff(self.u, axis=0)).sum(axis=0)
 
-    def input_reversals(self, atol: float = 1e-9) -> np.ndarray:
+    def input_reversals(self, atol: float = REVERSAL_ATOL) -> np.ndarray:
         r"""How often each agent's input changes direction, shape (N,): a chattering count.
 
         The number of sign changes in the sequence of input increments
@@ -287,13 +657,68 @@ class SimulationResult:
         Returns
         -------
         ndarray of int, shape (N,)
+
+        Raises
+        ------
+        ScenarioError
+            Without the complete trajectory, for an ``atol`` other than the default (the
+            run counted with :data:`REVERSAL_ATOL`).
         """
+        if not self.complete:
+            if atol != REVERSAL_ATOL:
+                raise ScenarioError(f"atol = {atol!r}: without the complete trajectory only "
+                                    f"the reversals counted during the run (atol = "
+                                    f"{REVERSAL_ATOL:g}) are known", parameter="atol")
+            return self._acc("input_reversals").astype(int)
         du = np.diff(self.u, axis=0)
         counts = []
         for column in du.T:  # post-processing, once per agent
             signs = np.sign(column[np.abs(column) > atol])
             counts.append(int(np.count_nonzero(signs[1:] != signs[:-1])))
         return np.array(counts, dtype=int)
+
+    def barrier_minima(self) -> dict:
+        """Smallest value of each barrier over the samples, per agent.
+
+        Returns
+        -------
+        dict
+            ``h_r_plus``, ``h_r_minus``, ``h_s``, ``h_r`` -> ndarray, shape (N,).
+        """
+        if not self.complete:
+            return {"h_r_plus": self._acc("min_h_plus").copy(),
+                    "h_r_minus": self._acc("min_h_minus").copy(),
+                    "h_s": self._acc("min_h_s").copy(), "h_r": self._acc("min_h_r").copy()}
+        return {name: getattr(self, name).min(axis=0)
+                for name in ("h_r_plus", "h_r_minus", "h_s", "h_r")}
+
+    def safety_margins(self) -> dict:
+        """Return the margins of :func:`safecbf.analysis.safety_margins`, from accumulators.
+
+        Available in every record mode (the position between samples is checked at every
+        step of the run, with the acceleration the run applied).
+
+        Returns
+        -------
+        dict
+            ``min_h_plus``, ``min_h_minus``, ``min_h_s``, ``position_excess``,
+            ``position_excess_between_samples``, ``velocity_excess``, ``input_excess``,
+            ``infeasible_steps``.
+        """
+        viol = self.violations()
+        minima = self.barrier_minima()
+        between = self._acc("position_excess_between_samples")
+        between = np.where(between > 1e-12 * self.p, between, 0.0)
+        return {
+            "min_h_plus": float(minima["h_r_plus"].min()),
+            "min_h_minus": float(minima["h_r_minus"].min()),
+            "min_h_s": float(minima["h_s"].min()),
+            "position_excess": float(viol["position"].max()),
+            "position_excess_between_samples": float(between.max(initial=0.0)),
+            "velocity_excess": float(viol["velocity"].max()),
+            "input_excess": float(viol["input"].max()),
+            "infeasible_steps": int(self.infeasible_steps()["count"]),
+        }
 
     def summary(self) -> dict:
         """Headline numbers of the run (JSON-serialisable).
@@ -303,12 +728,26 @@ class SimulationResult:
         dict
         """
         viol = self.violations()
-        qp = self.qp_time[self.qp_time > 0] if self.qp_time.size else self.qp_time
+        steps = self.steps_completed
+        if self.record == "summary":
+            wall = float(self.metadata.get("wall_time_s") or 0.0)
+            step_mean = wall / steps if steps else 0.0
+            qp_mean = qp_max = step_mean / self.n_agents
+            max_abs = self._acc("max_abs_x1")
+            horizon = steps * self.dt
+        else:
+            qp = self.qp_time[self.qp_time > 0] if self.qp_time.size else self.qp_time
+            step_mean = float(self.step_time.mean()) if self.step_time.size else 0.0
+            qp_mean = float(qp.mean()) if qp.size else 0.0
+            qp_max = float(qp.max()) if qp.size else 0.0
+            max_abs = self._acc("max_abs_x1") if not self.complete else np.abs(self.x1).max(
+                axis=0)
+            horizon = float(self.t[-1]) if self.complete else steps * self.dt
         return {
             "scenario": self.metadata.get("scenario", {}).get("name"),
             "controller": self.controller, "solver": self.solver,
-            "steps": int(self.w.shape[0]), "T": float(self.t[-1]),
-            "max_abs_x1": np.abs(self.x1).max(axis=0).tolist(),
+            "steps": int(steps), "T": float(horizon),
+            "max_abs_x1": np.asarray(max_abs).tolist(),
             "violations": {k: v.tolist() for k, v in viol.items()},
             "max_violation": {k: float(v.max()) for k, v in viol.items()},
             "infeasible": self.infeasible_steps(),
@@ -316,9 +755,9 @@ class SimulationResult:
             "reachable_tracking_rms_second_half": self.tracking_rms(relative_to="reachable"),
             "input_total_variation": self.input_total_variation().tolist(),
             "input_reversals": self.input_reversals().tolist(),
-            "step_time_mean_s": float(self.step_time.mean()) if self.step_time.size else 0.0,
-            "qp_time_mean_s": float(qp.mean()) if qp.size else 0.0,
-            "qp_time_max_s": float(qp.max()) if qp.size else 0.0,
+            "step_time_mean_s": step_mean,
+            "qp_time_mean_s": qp_mean,
+            "qp_time_max_s": qp_max,
             "wall_time_s": self.metadata.get("wall_time_s"),
         }
 
@@ -355,7 +794,7 @@ class SimulationResult:
         """
         path = result_path(path)
         _check_replaceable(path)
-        arrays = {k: np.ascontiguousarray(getattr(self, k)) for k in self._ARRAYS}
+        arrays = self._file_arrays()
         header = self._header(arrays, path)
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -386,9 +825,26 @@ class SimulationResult:
         _fsync_directory(path.parent)
         return path
 
+    def _file_arrays(self) -> dict:
+        """Return the arrays a file holds: those stored (never recomputed ones), metrics."""
+        arrays = {}
+        derived = self.__dict__.get("_derived_names", set())
+        for k in self._ARRAYS:
+            value = None if k in derived else self.stored(k)
+            if value is None and self.record == "full" and k in self._TRAJECTORY:
+                value = getattr(self, k)  # every array of a full record is kept
+            if value is not None and not (k == "qp_time" and self.solver != "clarabel"
+                                          and self.record != "full"):
+                arrays[k] = np.ascontiguousarray(value)
+        if self.accumulators is not None:
+            for k, value in self.accumulators.items():
+                arrays[f"metrics_{k}"] = np.ascontiguousarray(value)
+        return arrays
+
     def _header(self, arrays: dict, path: Path) -> str:
         header = {
             "format": FORMAT, "format_version": FORMAT_VERSION,
+            "record": self.record, "record_every": int(self.record_every),
             "checksum": arrays_checksum(arrays),
             "arrays": {k: {"dtype": a.dtype.str, "shape": list(a.shape)}
                        for k, a in arrays.items()},
@@ -449,8 +905,11 @@ class SimulationResult:
                 raise ResultFileError(f"{path} is corrupted: its {HEADER} cannot be read "
                                       f"({exc})", path) from None
             cls._check_header(path, header)
+            record = header.get("record", "full")
+            required = _stored_arrays(record, header["solver"])
+            listed = [k for k in header["arrays"] if isinstance(k, str)]
             arrays = {}
-            for name in cls._ARRAYS:
+            for name in dict.fromkeys([*required, *listed]):
                 member = f"{name}.npy"
                 entry = header["arrays"].get(name)
                 if member not in names or not isinstance(entry, dict):
@@ -468,9 +927,14 @@ class SimulationResult:
                 f"{path}: checksum mismatch (the arrays hash to {checksum[:19]}..., the file "
                 f"records {str(header['checksum'])[:19]}...): the arrays are not the ones "
                 "saved with this metadata", path)
-        return cls(**arrays, controller=header["controller"], solver=header["solver"],
+        acc = {k[len("metrics_"):]: arrays.pop(k) for k in list(arrays)
+               if k.startswith("metrics_")}
+        fields = {k: v for k, v in arrays.items() if k in cls._ARRAYS}
+        return cls(**fields, controller=header["controller"], solver=header["solver"],
                    on_infeasible=header["on_infeasible"],
-                   row_names=tuple(header["row_names"]), metadata=header["metadata"])
+                   row_names=tuple(header["row_names"]), metadata=header["metadata"],
+                   record=record, record_every=int(header.get("record_every", 1)),
+                   accumulators=acc or None)
 
     @staticmethod
     def _check_header(path: Path, header) -> None:
@@ -518,7 +982,7 @@ class SimulationResult:
 
 #: The ``format`` a result file's header declares, and the newest version this code reads.
 FORMAT = "safecbf.SimulationResult"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 #: The archive member that holds the header (JSON).
 HEADER = "safecbf.json"
 HEADER_KEYS = ("checksum", "arrays", "controller", "solver", "on_infeasible", "row_names",
@@ -528,6 +992,61 @@ HEADER_KEYS = ("checksum", "arrays", "controller", "solver", "on_infeasible", "r
 COMPRESS_LEVEL = 1
 _CORRUPT = (zipfile.BadZipFile, zlib.error, EOFError, ValueError, UnicodeDecodeError,
             OSError, KeyError)
+
+
+def _stored_arrays(record: str, solver: str) -> tuple:
+    """Names of the result arrays a file of this record mode must hold."""
+    bounds = ("p", "v", "q", "gamma")
+    if record == "summary":
+        return bounds
+    states = ("t", "x1", "x2", "leader", "leader_velocity", "w", "delta", "status",
+              "step_time")
+    if record == "states":
+        return states + bounds + (("qp_time",) if solver == "clarabel" else ())
+    return SimulationResult._ARRAYS
+
+
+def _scenario_from_dict(d: dict) -> Scenario:
+    """Rebuild the scenario of a result's metadata (its leader's values are kept)."""
+    import scipy.sparse as sp
+
+    n = int(d["n_agents"])
+    edges = np.asarray(d["edges"], dtype=float).reshape(-1, 3)
+    i, j = edges[:, 0].astype(int), edges[:, 1].astype(int)
+    adj = sp.coo_array((np.concatenate([edges[:, 2], edges[:, 2]]),
+                        (np.concatenate([i, j]), np.concatenate([j, i]))), shape=(n, n)).tocsr()
+    skip = {"name", "n_agents", "edges", "leader", "provenance"}
+    fields = {k: (tuple(v) if k == "rho" else v) for k, v in d.items() if k not in skip}
+    fields.update(x1_0=0.0, x2_0=0.0)  # validated against the bounds; never used here
+    return Scenario(adjacency=adj, leader=_StillLeader(), name=d.get("name", "custom"),
+                    **fields)
+
+
+class _StillLeader:
+    """A leader at rest at 0 (rebuilding a scenario whose leader values were recorded)."""
+
+    def __call__(self, t):
+        z = np.zeros(np.shape(t))
+        return (z, z) if np.ndim(t) else (0.0, 0.0)
+
+
+def _kernel_constants(sc: Scenario) -> dict:
+    """Return the compiled run's constant inputs (fresh, writable arrays)."""
+    L = sc.laplacian
+    rho1, rho2, rho3, rho4 = sc.rho
+    const = dict(p=sc.p, v=sc.v, w_max=sc.w_max, alpha=sc.alpha, f_hat=sc.f_hat,
+                 gamma=sc.gamma, k1=sc.k1, k2=sc.k2, eps=sc.eps, lam=sc.lam, rho1=rho1,
+                 rho2=rho2, rho3=rho3, rho4=rho4, slack_weight=sc.slack_weight)
+    from .kernels import PER_AGENT, SCALARS
+
+    per_agent = np.ascontiguousarray(np.broadcast_arrays(
+        *(np.asarray(const[k], dtype=float) for k in PER_AGENT), np.empty(sc.n_agents))[:-1])
+    return {
+        "csr": (np.array(L.indptr, dtype=np.int64), np.array(L.indices, dtype=np.int64),
+                np.array(L.data, dtype=float)),
+        "a0": np.array(sc.leader_weights, dtype=float), "per_agent": per_agent,
+        "scalars": np.array([const[k] for k in SCALARS], dtype=float),
+    }
 
 
 def arrays_checksum(arrays: dict) -> str:
@@ -758,32 +1277,91 @@ class _Progress:
         self.shown = False
 
 
-def recording_bytes(n_agents: int, n_steps: int, n_rows: int) -> int:
+def recording_bytes(n_agents: int, n_steps: int, n_rows: int, record: str = "full",
+                    record_every: int = 1, solver: str = "exact") -> int:
     """Memory a simulation of ``n_steps`` steps records (and briefly needs), in bytes.
 
-    Per step: positions and velocities, ``w``, ``delta``, the interval, the per-agent QP
-    times, ``u`` (``8 (7 + 2 R) N`` bytes with ``R`` rows), the rows themselves, the status,
-    and the time grid, leader and step-time columns with their temporaries.
+    ``"full"``: per step positions, velocities, ``w``, ``u``, ``delta``, the interval and
+    per-agent times (``8 (8 + 2 R) N`` bytes with ``R`` rows, the rows included), the status,
+    and the time grid, leader and step-time columns. ``"states"``: ``8 * 4 + 1 = 33`` bytes
+    per agent and recorded step (positions, velocities, ``w``, ``delta``, status; Clarabel's
+    QP times add 8). ``"summary"``: only the per-step columns (time grid, leader, tracking
+    sums) and the per-agent accumulators. Every mode evaluates the leader on the whole grid.
 
     Parameters
     ----------
     n_agents, n_steps, n_rows : int
         N, the number of steps and the controller's number of rows.
+    record : {"full", "states", "summary"}
+        What is kept.
+    record_every : int
+        Keep one sample and step in this many.
+    solver : str
+        ``"clarabel"`` also keeps per-agent QP times with ``"states"``.
 
     Returns
     -------
     int
     """
+    grid = 8 * 6 * (n_steps + 1)  # time grid, leader position and velocity, tracking sums
+    fixed = 8 * n_agents * (len(ACC_ROWS) + 40)  # accumulators, constants, step scratch
+    kept = n_steps // record_every + 1
+    if record == "summary":
+        return grid + fixed
+    if record == "states":
+        per = n_agents * (33 + (8 if solver == "clarabel" else 0)) + 8
+        return grid + fixed + kept * per
     per_step = 8 * (n_agents * (8 + 2 * n_rows) + 12) + n_agents
-    return (n_steps + 1) * per_step
+    return grid + fixed + kept * per_step
+
+
+#: The compiled run is called in chunks of about this many seconds, so that progress is
+#: reported and Ctrl-C is honoured between chunks.
+CHUNK_SECONDS = 0.25
+#: Agent-steps of the first chunk (before the speed of this run is known).
+FIRST_CHUNK_AGENT_STEPS = 200_000
+#: Teams of at least this many agents use every core by default (measured with
+#: ``python -m safecbf.bench``; below it the threads' start-up per step costs more than
+#: they save).
+THREAD_MIN_AGENTS = 4000
+
+
+def _choose_threads(threads, n_agents: int) -> int:
+    import numba
+
+    available = numba.config.NUMBA_NUM_THREADS
+    if threads is None:
+        return available if n_agents >= THREAD_MIN_AGENTS else 1
+    if (isinstance(threads, bool | np.bool_) or not isinstance(threads, int | np.integer)
+            or threads < 1):
+        raise ScenarioError(f"threads = {threads!r}, expected None (automatic) or a whole "
+                            f"number >= 1", parameter="threads")
+    return int(min(threads, available))
+
+
+def _check_record(record, record_every) -> int:
+    if not isinstance(record, str) or record not in RECORDS:
+        raise ScenarioError(f"record = {record!r}, expected one of {list(RECORDS)}",
+                            parameter="record")
+    if (isinstance(record_every, bool | np.bool_)
+            or not isinstance(record_every, int | np.integer) or record_every < 1):
+        raise ScenarioError(f"record_every = {record_every!r}, expected a whole number >= 1",
+                            parameter="record_every")
+    return int(record_every)
 
 
 def simulate(
     scenario: Scenario, controller: str, solver: str = "exact", on_infeasible: str = "midpoint",
     steps: int | None = None, progress: bool | None = None,
-    clarabel_tolerances: dict | None = None,
+    clarabel_tolerances: dict | None = None, record: str = "states", record_every: int = 1,
+    threads: int | None = None, compiled: bool | None = None,
 ) -> SimulationResult:
     """Simulate the sampled-data closed loop on ``[0, T]``.
+
+    With ``solver="exact"`` the whole time loop runs compiled (:mod:`safecbf.kernels`),
+    called once per chunk of steps (about :data:`CHUNK_SECONDS` each) so that progress is
+    reported and Ctrl-C stops the run between chunks; otherwise one
+    :meth:`~safecbf.control.StepController.solve` per step.
 
     Parameters
     ----------
@@ -802,6 +1380,20 @@ def simulate(
         on in a terminal, off under CI and pytest.
     clarabel_tolerances : dict, optional
         Clarabel settings for ``solver="clarabel"``.
+    record : {"states", "full", "summary"}
+        What to keep (see :class:`SimulationResult`): the states and inputs, from which
+        everything else is recomputed on demand (default); every array; or only the
+        metrics' accumulators.
+    record_every : int
+        Keep every k-th sample and step (the metrics still see every step).
+    threads : int, optional
+        Threads over the agents for the compiled run; default: every core for teams of at
+        least :data:`THREAD_MIN_AGENTS` agents, one thread below. The result is the same bits
+        whatever the number.
+    compiled : bool, optional
+        ``None`` (default): the compiled run for ``solver="exact"``; ``False``: one
+        compiled step per Python loop iteration (the step-by-step path, which the tests
+        compare with the compiled run); ``True``: require the compiled run.
 
     Returns
     -------
@@ -811,7 +1403,8 @@ def simulate(
     ------
     ScenarioError
         If an argument is invalid, or the run would record more than fits in memory (the
-        message gives the estimate, the memory available and the number of steps that fit).
+        message gives the estimate, the memory available, the cheaper record mode and the
+        number of steps that fit).
     InfeasibleStepError, SolverFailureError
         With ``on_infeasible="raise"``.
     BaseException
@@ -823,9 +1416,16 @@ def simulate(
     if progress is not None and not isinstance(progress, bool | np.bool_):
         raise ScenarioError(f"progress = {progress!r}, expected True, False or None",
                             parameter="progress")
-    setup_start = time.perf_counter()
-    ctrl = StepController(scenario, controller, solver, on_infeasible, clarabel_tolerances)
-    setup_time = time.perf_counter() - setup_start  # compilation, not counted in step_time
+    every = _check_record(record, record_every)
+    if compiled not in (None, True, False):
+        raise ScenarioError(f"compiled = {compiled!r}, expected None, True or False",
+                            parameter="compiled")
+    check_arguments(scenario, controller, solver, on_infeasible)
+    use_compiled = solver == "exact" and compiled is not False
+    if compiled and solver != "exact":
+        raise ScenarioError(f"compiled = True needs solver='exact', not {solver!r}",
+                            parameter="compiled")
+    n_threads = _choose_threads(threads, scenario.n_agents)
     sc = scenario
     n_total = sc.n_steps
     if steps is not None:
@@ -838,85 +1438,144 @@ def simulate(
         _check_qp1_initial(scenario)
     n = sc.n_agents
     n_rows = len(row_names(controller))
-    per_step = recording_bytes(n, 1, n_rows) // 2
-    check_memory(
-        recording_bytes(n, n_total, n_rows),
-        f"simulating {sc.name} with T = {sc.T:g} s at dt = {sc.dt:g} s, {n_total:,} steps "
-        f"for N = {n} agents,",
-        "simulate fewer steps (steps= in Python, --steps on the command line; at most "
-        "about {fit} fit), a shorter T or a larger dt",
-        "T", unit_bytes=per_step,
-    )
+    _check_recording_memory(sc, n_total, n_rows, record, every, solver)
+
+    setup_start = time.perf_counter()
+    ctrl = StepController(sc, controller, solver, on_infeasible, clarabel_tolerances,
+                          compile_step=not use_compiled)
+    if use_compiled:
+        from . import kernels
+
+        mod = kernels.run_kernels(controller)
+    else:
+        mod = kernels_for_metrics(controller)
+    setup_time = time.perf_counter() - setup_start  # compilation, not counted in step_time
+
     t_grid = np.arange(n_total + 1) * sc.dt  # the first n_total + 1 instants of time_grid
     lead_pos, lead_vel = sc.leader_state(t_grid)
     if sc.n_steps + 1 > LEADER_CHECK_POINTS:  # the scenario checked only a sample
         sc._check_leader_speed(t_grid, lead_vel)
     used_vel = lead_vel if sc.leader_velocity_known else np.zeros_like(t_grid)
+    lead_pos, used_vel = np.ascontiguousarray(lead_pos), np.ascontiguousarray(used_vel)
 
-    x1 = np.empty((n_total + 1, n))
-    x2 = np.empty((n_total + 1, n))
-    x1[0], x2[0] = sc.x1_0, sc.x2_0
-    w = np.empty((n_total, n))
-    delta = np.empty((n_total, n))
-    lower = np.empty((n_total, n))
-    upper = np.empty((n_total, n))
-    status = np.zeros((n_total, n), dtype=np.int8)
-    rows_a = np.zeros((n_total, n_rows, n))
-    rows_b = np.zeros((n_total, n_rows, n))
-    step_time = np.zeros(n_total)
-    qp_time = np.zeros((n_total, n))
+    keep = record != "summary"
+    full = record == "full"
+    m_samples = n_total // every + 1 if keep else 0
+    m_steps = (n_total + every - 1) // every if keep else 0
+    x1 = np.empty((m_samples, n))
+    x2 = np.empty((m_samples, n))
+    if keep:
+        x1[0], x2[0] = sc.x1_0, sc.x2_0
+    w = np.empty((m_steps, n))
+    delta = np.empty((m_steps, n))
+    status = np.zeros((m_steps, n), dtype=np.int8)
+    step_time = np.zeros(m_steps)
+    rows_shape = (m_steps, n_rows, n) if full else (0, n_rows, n)
+    rows_a, rows_b = np.zeros(rows_shape), np.zeros(rows_shape)
+    lower = np.empty((m_steps if full else 0, n))
+    upper = np.empty((m_steps if full else 0, n))
+    qp_time = np.zeros((m_steps, n)) if (solver == "clarabel" and keep) else None
+    metrics = new_accumulators(n, n_total + 1)
 
     # Plant: acceleration = gain * w + drift, constant over each period.
     if sc.true_mass is None:
-        gain, drift = np.ones(n), sc.f_hat
+        gain, drift = np.ones(n), np.array(sc.f_hat, dtype=float)
     else:
         gain, drift = 1.0 / (sc.g * sc.true_mass), np.zeros(n)
     dt = sc.dt
     half_dt2 = 0.5 * dt * dt
     bar = _Progress(n_total, f"{sc.name} {controller}", progress)
+    info = {"engine": "compiled" if use_compiled else "step", "threads": n_threads,
+            "chunks": 0}
+    sampled = [-1]  # the last sample folded into the accumulators
 
     def result(k_done: int, wall: float, stopped_by: BaseException | None = None):
         m = k_done
+        if sampled[0] < m:  # the state the run stopped at: count it as a sample
+            mod.sample_metrics(m, xa, xb, lead_pos[m], bounds[0], bounds[1], bounds[2],
+                               metrics["acc"], metrics["series"])
+            sampled[0] = m
+        compile_s = info.get("_compile_s", 0.0)
+        public = {k: v for k, v in info.items() if not k.startswith("_")}
         metadata = {"scenario": sc.to_dict(), "provenance": dict(sc.provenance),
-                    "versions": versions(), "wall_time_s": wall, "setup_time_s": setup_time,
+                    "versions": versions(), "wall_time_s": wall - compile_s,
+                    "setup_time_s": setup_time + compile_s,
                     "steps_completed": m, "steps_requested": n_total,
-                    "complete": stopped_by is None}
+                    "complete": stopped_by is None, "record": record, "record_every": every,
+                    **public}
         if stopped_by is not None:
             text = str(stopped_by)
             metadata["stopped_by"] = (type(stopped_by).__name__ + (f": {text}" if text else "")
                                       )[:500]
+        ms, mw = (m // every + 1, (m + every - 1) // every) if keep else (0, 0)
+        acc = {"acc": metrics["acc"].copy(), "series": metrics["series"][:, : m + 1].copy(),
+               "first": metrics["first"].copy()}
+        arrays = {}
+        if keep:
+            arrays = dict(t=t_grid[: m + 1: every].copy(), x1=x1[:ms], x2=x2[:ms],
+                          leader=np.array(lead_pos[: m + 1: every]),
+                          leader_velocity=np.array(lead_vel[: m + 1: every]),
+                          w=w[:mw], delta=delta[:mw], status=status[:mw],
+                          step_time=step_time[:mw])
+            if full:
+                arrays.update(rows_a=rows_a[:mw], rows_b=rows_b[:mw], lower=lower[:mw],
+                              upper=upper[:mw], u=w[:mw] / sc.g)
+            if qp_time is not None:
+                arrays["qp_time"] = qp_time[:mw]
         return SimulationResult(
-            t=t_grid[: m + 1].copy(), x1=x1[: m + 1], x2=x2[: m + 1],
-            leader=np.array(lead_pos[: m + 1]), leader_velocity=np.array(lead_vel[: m + 1]),
-            w=w[:m], u=w[:m] / sc.g, delta=delta[:m], status=status[:m],
-            rows_a=rows_a[:m], rows_b=rows_b[:m],
-            lower=lower[:m], upper=upper[:m], step_time=step_time[:m], qp_time=qp_time[:m],
-            p=np.array(sc.p), v=np.array(sc.v), q=np.array(sc.q), gamma=np.array(sc.gamma),
-            controller=controller, solver=solver, on_infeasible=on_infeasible,
-            row_names=row_names(controller), metadata=metadata,
+            **arrays, p=np.array(sc.p), v=np.array(sc.v), q=np.array(sc.q),
+            gamma=np.array(sc.gamma), controller=controller, solver=solver,
+            on_infeasible=on_infeasible, row_names=row_names(controller), metadata=metadata,
+            record=record, record_every=every, accumulators=acc,
         )
 
+    bounds = (np.array(sc.p, dtype=float), np.array(sc.v, dtype=float),
+              np.array(sc.gamma, dtype=float))
+    xa, xb = np.array(sc.x1_0, dtype=float), np.array(sc.x2_0, dtype=float)
     start = time.perf_counter()
     perf = time.perf_counter
-    solve = ctrl.solve
-    xa, xb = x1[0], x2[0]
     done = 0
     try:
-        for k in range(n_total):
-            t0 = perf()
-            sol = solve(t_grid[k], xa, xb, lead_pos[k], used_vel[k])
-            step_time[k] = perf() - t0
-            wk = sol.w
-            w[k], delta[k], status[k] = wk, sol.delta, sol.status
-            lower[k], upper[k], qp_time[k] = sol.lower, sol.upper, sol.qp_time
-            rows_a[k], rows_b[k] = sol.qp.a, sol.qp.b
-            acc = gain * wk + drift
-            xa = x1[k + 1] = xa + xb * dt + acc * half_dt2
-            xb = x2[k + 1] = xb + acc * dt
-            done = k + 1
-            bar.update(done)
+        if use_compiled:
+            done = _run_compiled(mod, sc, n_total, every, POLICIES.index(on_infeasible),
+                                 n_threads, xa, xb, lead_pos, used_vel, gain, drift, dt,
+                                 half_dt2, x1, x2, w, delta, status, full, lower, upper, rows_a,
+                                 rows_b, step_time, metrics, sampled, bar, info, controller,
+                                 t_grid)
+        else:
+            solve = ctrl.solve
+            acc, series, first = metrics["acc"], metrics["series"], metrics["first"]
+            g, q = np.array(sc.g, dtype=float), np.array(sc.q, dtype=float)
+            for k in range(n_total):
+                mod.sample_metrics(k, xa, xb, lead_pos[k], bounds[0], bounds[1], bounds[2],
+                                   acc, series)
+                sampled[0] = k
+                t0 = perf()
+                sol = solve(t_grid[k], xa, xb, lead_pos[k], used_vel[k])
+                elapsed = perf() - t0
+                wk = sol.w
+                accel = gain * wk + drift
+                x1_new, x2_new = plant_step(xa, xb, accel, dt, half_dt2)
+                mod.input_metrics(k, wk, sol.status, g, q, xa, xb, x2_new, accel, bounds[0],
+                                  acc, first)
+                if keep and k % every == 0:
+                    j = k // every
+                    step_time[j] = elapsed
+                    w[j], delta[j], status[j] = wk, sol.delta, sol.status
+                    if full:
+                        lower[j], upper[j] = sol.lower, sol.upper
+                        rows_a[j], rows_b[j] = sol.qp.a, sol.qp.b
+                    if qp_time is not None:
+                        qp_time[j] = sol.qp_time
+                if keep and (k + 1) % every == 0:
+                    x1[(k + 1) // every], x2[(k + 1) // every] = x1_new, x2_new
+                xa, xb = x1_new, x2_new
+                done = k + 1
+                bar.update(done)
     except BaseException as exc:  # anything, Ctrl-C included: keep the run so far
         bar.close(completed=False)
+        if use_compiled and "_progress" in info:
+            done = int(info["_progress"][0])
         try:
             partial = result(done, perf() - start, stopped_by=exc)
         except Exception:  # e.g. no memory left even for the summary copies
@@ -926,6 +1585,114 @@ def simulate(
         raise
     bar.close()
     return result(n_total, perf() - start)
+
+
+def kernels_for_metrics(controller: str):
+    """Return the generated module whose accumulators the step-by-step path calls.
+
+    Its metric functions do not involve the controller's rows, so a controller Numba
+    cannot compile (run with Clarabel) still gets them: the module is then the one of the
+    paper's controller ``"clf"``.
+
+    Parameters
+    ----------
+    controller : str
+        Controller name.
+
+    Returns
+    -------
+    module
+    """
+    from . import kernels
+
+    try:
+        return kernels.run_kernels(controller)
+    except ScenarioError:
+        return kernels.run_kernels("clf")
+
+
+def _run_compiled(mod, sc, n_total, every, policy, n_threads, xa, xb, lead_pos, used_vel,
+                  gain, drift, dt, half_dt2, x1, x2, w, delta, status, full, lower, upper,
+                  rows_a, rows_b, step_time, metrics, sampled, bar, info, controller,
+                  t_grid) -> int:
+    """Run the compiled loop chunk by chunk; return the number of steps completed."""
+    import numba
+
+    from .kernels import CSR
+
+    n = sc.n_agents
+    const = _kernel_constants(sc)
+    csr = CSR(*const["csr"])
+    g, q = np.array(sc.g, dtype=float), np.array(sc.q, dtype=float)
+    scratch = [np.empty(n), np.empty(n), np.zeros(n, dtype=np.int8), np.empty(n),
+               np.empty(n), np.empty((2, n))]
+    progress = np.zeros(2, dtype=np.int64)
+    progress[1] = -1
+    info["_progress"] = progress
+    kernel = mod.run_parallel if n_threads > 1 else mod.run_serial
+    blocks = n_threads if n_threads > 1 else 1
+    previous = numba.get_num_threads()
+
+    def call(k0, k1):
+        return kernel(k0, k1, every, policy, blocks, xa, xb, lead_pos, used_vel, csr,
+                      const["a0"], const["per_agent"], const["scalars"], gain, drift, g, q,
+                      dt, half_dt2, x1, x2, w, delta, status, full, lower, upper, rows_a,
+                      rows_b, *scratch, metrics["acc"], metrics["first"], metrics["series"],
+                      progress)
+
+    if n_threads > 1:
+        numba.set_num_threads(n_threads)
+    try:
+        t0 = time.perf_counter()
+        call(0, 0)  # compile (or load from the disk cache) before anything is timed
+        info["_compile_s"] = time.perf_counter() - t0
+        k = 0
+        chunk = first_chunk = max(1, FIRST_CHUNK_AGENT_STEPS // n)
+        while k < n_total:
+            k1 = min(n_total, k + chunk)
+            t0 = time.perf_counter()
+            stopped = call(k, k1)
+            elapsed = time.perf_counter() - t0
+            sampled[0] = int(progress[1])
+            info["chunks"] += 1
+            reached = int(progress[0])
+            if reached > k:  # spread the chunk's time over its recorded steps
+                j0, j1 = (k + every - 1) // every, (reached + every - 1) // every
+                step_time[j0:j1] = elapsed / (reached - k)
+            if stopped < k1:  # the raise policy stopped the run at step `stopped`
+                bad = np.flatnonzero(scratch[2] != 0).tolist()
+                t = float(t_grid[stopped])
+                raise InfeasibleStepError(
+                    infeasible_message(controller, t, bad, scratch[3], scratch[4]),
+                    agents=bad, time=t)
+            rate = (k1 - k) / max(elapsed, 1e-6)
+            chunk = int(min(max(first_chunk, rate * CHUNK_SECONDS), 8 * chunk))
+            k = k1
+            bar.update(k)
+    finally:
+        if n_threads > 1:
+            numba.set_num_threads(previous)
+    return n_total
+
+
+def _check_recording_memory(sc, n_total, n_rows, record, every, solver) -> None:
+    n = sc.n_agents
+    need = recording_bytes(n, n_total, n_rows, record, every, solver)
+    cheaper = ""
+    if record != "summary":
+        small = recording_bytes(n, n_total, n_rows, "summary", 1, solver)
+        if small < MEMORY_SHARE * (available_memory() or float("inf")):
+            cheaper = (f"record='summary' (metrics only) needs about {small / 1e9:.3g} GB, "
+                       f"or keep fewer samples with record_every; or ")
+    per_step = max(1, need // max(1, n_total + 1))
+    check_memory(
+        need,
+        f"simulating {sc.name} (record={record!r}) with T = {sc.T:g} s at dt = {sc.dt:g} s, "
+        f"{n_total:,} steps for N = {n} agents,",
+        cheaper + "simulate fewer steps (steps= in Python, --steps on the command line; at "
+        "most about {fit} fit), a shorter T or a larger dt",
+        "T", unit_bytes=per_step,
+    )
 
 
 def _check_qp1_initial(sc: Scenario) -> None:

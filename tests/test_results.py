@@ -54,9 +54,11 @@ def test_file_is_self_describing(tmp_path, short):
     with zipfile.ZipFile(path) as zf:
         header = json.loads(zf.read("safecbf.json"))
         members = set(zf.namelist())
-    assert header["format"] == "safecbf.SimulationResult" and header["format_version"] == 1
-    assert header["checksum"].startswith("sha256:")
-    assert members == {"safecbf.json"} | {f"{k}.npy" for k in SimulationResult._ARRAYS}
+    assert header["format"] == "safecbf.SimulationResult" and header["format_version"] == 2
+    assert header["checksum"].startswith("sha256:") and header["record"] == "states"
+    stored = {"t", "x1", "x2", "leader", "leader_velocity", "w", "delta", "status", "step_time",
+              "p", "v", "q", "gamma", "metrics_acc", "metrics_series", "metrics_first"}
+    assert members == {"safecbf.json"} | {f"{k}.npy" for k in stored}  # nothing recomputable
     assert header["arrays"]["x1"] == {"dtype": "<f8", "shape": list(short.x1.shape)}
     assert header["metadata"]["provenance"] == paper("fig3").provenance
     assert header["summary"]["steps"] == 200
@@ -205,13 +207,13 @@ def _make_bad(kind, tmp_path, short):
         return path, "checksum mismatch .*the arrays are not the ones saved with this metadata"
     if kind == "newer":
         _rewrite(path, header_change=lambda h: h.update(format_version=99))
-        return path, "format version 99 by a newer safecbf; this one reads up to version 1"
+        return path, "format version 99 by a newer safecbf; this one reads up to version 2"
     if kind == "missing key":
         _rewrite(path, header_change=lambda h: h.pop("controller"))
         return path, r"is incomplete: safecbf\.json lacks \['controller'\]"
     if kind == "missing array":
-        _rewrite(path, drop="rows_a.npy")
-        return path, "is incomplete: the array 'rows_a' is missing"
+        _rewrite(path, drop="x1.npy")
+        return path, "is incomplete: the array 'x1' is missing"
     raise AssertionError(kind)
 
 
@@ -259,11 +261,12 @@ def _stop_after(n, exc):
 @pytest.mark.parametrize("exc", [KeyboardInterrupt(), RuntimeError("my controller broke"),
                                  MemoryError()], ids=["ctrl-c", "user error", "memory"])
 def test_any_exception_during_simulate_keeps_exactly_the_completed_steps(monkeypatch, exc):
+    """The step-by-step path (compiled=False) stops at any step."""
     sc = paper("fig3").replace(T=0.5)
-    full = simulate(sc, "qp2")
+    full = simulate(sc, "qp2", compiled=False)
     monkeypatch.setattr(StepController, "solve", _stop_after(123, exc))
     with pytest.raises(type(exc)) as info:
-        simulate(sc, "qp2")
+        simulate(sc, "qp2", compiled=False)
     part = info.value.partial_result
     assert part.w.shape == (123, 5) and part.x1.shape == (124, 5) and part.t[-1] == 0.123
     for name in ("x1", "x2", "w", "u", "delta", "status", "rows_a", "lower", "leader"):
@@ -287,11 +290,43 @@ def test_a_leader_that_fails_midway_is_caught_before_the_run():
     assert calls[:2] == [0, 1]  # built: a scalar t, then the grid; simulate: the grid
 
 
+@pytest.mark.parametrize("record", ["states", "full", "summary"])
+def test_ctrl_c_between_compiled_chunks_keeps_exactly_the_completed_steps(monkeypatch, record):
+    """The compiled run is called in chunks; Ctrl-C (here: in the progress report, which runs
+    between chunks) keeps every step of the chunks completed, and their metrics."""
+    sc = paper("fig3").replace(T=0.5)
+    whole = simulate(sc, "qp2", record="full")
+    monkeypatch.setattr(S, "FIRST_CHUNK_AGENT_STEPS", 5 * 37)  # chunks of 37 steps
+    monkeypatch.setattr(S, "CHUNK_SECONDS", 0.0)
+    calls = []
+
+    def update(bar, k):
+        calls.append(k)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(S._Progress, "update", update)
+    with pytest.raises(KeyboardInterrupt) as info:
+        simulate(sc, "qp2", record=record)
+    part = info.value.partial_result
+    assert calls == [37, 74, 111] and part.steps_completed == 111
+    assert part.metadata["complete"] is False and part.metadata["engine"] == "compiled"
+    if record != "summary":
+        for name in ("x1", "x2", "w", "delta", "status", "rows_a", "lower", "u"):
+            np.testing.assert_array_equal(getattr(part, name),
+                                          getattr(whole, name)[: getattr(part, name).shape[0]])
+        assert part.x1.shape == (112, 5)
+    ref = simulate(sc, "qp2", steps=111)
+    assert part.summary()["violations"] == ref.summary()["violations"]
+    assert part.infeasible_steps() == ref.infeasible_steps()
+    assert part.tracking_rms() == pytest.approx(ref.tracking_rms(), rel=1e-12)
+
+
 def test_partial_run_saves_and_loads(tmp_path, monkeypatch):
     sc = paper("fig3").replace(T=0.5)
     monkeypatch.setattr(StepController, "solve", _stop_after(40, KeyboardInterrupt()))
     with pytest.raises(KeyboardInterrupt) as info:
-        simulate(sc, "qp2")
+        simulate(sc, "qp2", compiled=False)
     back = SimulationResult.load(info.value.partial_result.save(tmp_path / "part"))
     assert back.w.shape[0] == 40 and back.summary()["steps"] == 40
 
@@ -315,8 +350,11 @@ def test_memory_estimate_uses_what_is_available(monkeypatch):
     import safecbf.scenario as scenario_module
 
     monkeypatch.setattr(scenario_module, "available_memory", lambda: 10_000_000)
-    with pytest.raises(ValueError, match=r"needs about 0\.04\d* GB, more than the 0\.01 GB"):
-        simulate(paper("fig3"), "qp2")
+    with pytest.raises(ValueError, match=r"needs about 0\.04\d* GB, more than the 0\.01 GB.*"
+                                         r"record='summary' \(metrics only\) needs about"):
+        simulate(paper("fig3"), "qp2", record="full")
+    # the metrics alone fit
+    assert simulate(paper("fig3"), "qp2", record="summary").steps_completed == 50_000
     monkeypatch.setattr(scenario_module, "available_memory", lambda: None)  # unknown: run
     assert simulate(paper("fig3"), "qp2", steps=3).w.shape == (3, 5)
 
@@ -324,14 +362,15 @@ def test_memory_estimate_uses_what_is_available(monkeypatch):
 def test_recording_estimate_covers_what_a_run_allocates():
     import tracemalloc
 
-    sc = paper("fig3").replace(T=2.0)
-    simulate(sc, "qp2", steps=1)  # compile outside the measurement
-    tracemalloc.start()
-    simulate(sc, "qp2")
-    peak = tracemalloc.get_traced_memory()[1]
-    tracemalloc.stop()
-    estimate = S.recording_bytes(5, 2000, 5)
-    assert 0.5 * estimate < peak < 1.5 * estimate, (peak, estimate)
+    simulate(paper("fig3"), "qp2", steps=1)  # compile outside the measurement
+    for record, T in (("full", 2.0), ("states", 20.0)):
+        tracemalloc.start()
+        simulate(paper("fig3").replace(T=T), "qp2", record=record)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        estimate = S.recording_bytes(5, round(T * 1000), 5, record)
+        assert 0.5 * estimate < peak < 1.5 * estimate, (record, peak, estimate)
+    assert S.recording_bytes(5, 2000, 5, "states") < 0.3 * S.recording_bytes(5, 2000, 5)
 
 
 # ----------------------------------------------------------------------------- progress
