@@ -45,7 +45,15 @@ CLARABEL_TOLERANCES = {
 }
 
 
-DENSE_LIMIT = 256
+def _canonical_laplacian(sc):
+    """Return the scenario's Laplacian with sorted indices, no duplicates, no stored zeros."""
+    import scipy.sparse as sp
+
+    L = sp.csr_array(sc.laplacian, copy=True)
+    L.sum_duplicates()
+    L.eliminate_zeros()
+    L.sort_indices()
+    return L
 
 
 @C.jittable
@@ -260,8 +268,9 @@ class StepController:
         self.controller = check_controller(controller)
         self.solver, self.on_infeasible = solver, on_infeasible
         sc = scenario
-        # A dense Laplacian multiplies faster than a sparse one for small teams.
-        self._L = sc.laplacian.toarray() if sc.n_agents <= DENSE_LIMIT else sc.laplacian
+        # The sparse Laplacian for every team: scipy sums each row in stored order, as the
+        # compiled run does, so both paths compute the same consensus errors, bit for bit.
+        self._L = _canonical_laplacian(sc)
         self._a0 = sc.leader_weights
         rho1, rho2, rho3, rho4 = sc.rho
         self._const = dict(

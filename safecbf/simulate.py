@@ -1032,7 +1032,9 @@ class _StillLeader:
 
 def _kernel_constants(sc: Scenario) -> dict:
     """Return the compiled run's constant inputs (fresh, writable arrays)."""
-    L = sc.laplacian
+    from .control import _canonical_laplacian
+
+    L = _canonical_laplacian(sc)
     rho1, rho2, rho3, rho4 = sc.rho
     const = dict(p=sc.p, v=sc.v, w_max=sc.w_max, alpha=sc.alpha, f_hat=sc.f_hat,
                  gamma=sc.gamma, k1=sc.k1, k2=sc.k2, eps=sc.eps, lam=sc.lam, rho1=rho1,

@@ -1,0 +1,255 @@
+"""The compiled run against the step-by-step path; record modes; threads; the disk cache."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from safecbf import InfeasibleStepError, SimulationResult, simulate
+from safecbf import constraints as C
+from safecbf.scenarios import PAPER_CONTROLLER, paper, ring
+
+TOL = 1e-12
+TRAJECTORY = ("x1", "x2", "w", "delta", "u", "rows_a", "rows_b", "lower", "upper")
+
+
+def agree(a, b, tol=TOL):
+    assert a.metadata["engine"] == "compiled" and b.metadata["engine"] == "step"
+    np.testing.assert_array_equal(a.status, b.status)
+    for name in TRAJECTORY:
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.shape == y.shape, name
+        scale = 1.0 + np.abs(y)
+        assert np.all(np.abs(x - y) <= tol * scale), (name, np.max(np.abs(x - y) / scale))
+
+
+@pytest.fixture(scope="module")
+def mixed_team():
+    """fig3 with every per-agent parameter different (as in test_solvers.py)."""
+    return paper("fig3").replace(
+        p=[3.0, 3.5, 4.0, 2.8, 5.0], v=[2.5, 2.0, 3.0, 1.8, 2.2],
+        alpha=[1.0, 0.3, 0.6, 0.2, 0.45], beta=[0.1, 0.2, 0.05, 0.3, 0.02],
+        f_hat=[0.05, -0.2, 0.0, 0.3, -0.01], rho=(0.7, 1.3, 2.1, 0.9), lam=1.7,
+        slack_weight=3.0, true_mass=None, T=3.0,
+    )
+
+
+@pytest.mark.parametrize("name", ["fig1", "fig2", "fig3", "fig4", "fig5", "fig6"])
+def test_compiled_run_is_the_step_by_step_run_on_every_paper_scenario(name):
+    sc = paper(name).replace(T=13.0 if name == "fig2" else 3.0)  # fig2: past QP1's failure
+    ctrl = PAPER_CONTROLLER[name]
+    a, b = simulate(sc, ctrl), simulate(sc, ctrl, compiled=False)
+    agree(a, b)
+    if name == "fig2":
+        assert (a.status != 0).any()
+
+
+def test_full_length_compiled_run_is_the_step_by_step_run():
+    sc = paper("fig3")
+    agree(simulate(sc, "qp2"), simulate(sc, "qp2", compiled=False))
+
+
+@pytest.mark.parametrize("controller", ["clf", "qp1", "qp2"])
+def test_compiled_run_on_a_heterogeneous_team(mixed_team, controller):
+    sc = mixed_team
+    if controller == "qp1":  # the exponential CBF needs hdot_r(0) + rho2 h_r(0) > 0
+        sc = sc.replace(x1_0=[-1.8, -1.4, -1.0, -0.6, -0.2])
+    agree(simulate(sc, controller), simulate(sc, controller, compiled=False))
+
+
+def test_compiled_run_on_a_large_sparse_team():
+    sc = ring(300, T=0.3)  # above the dense limit: both paths use the sparse Laplacian
+    agree(simulate(sc, "qp2"), simulate(sc, "qp2", compiled=False))
+
+
+@C.jittable
+def braking_rows_only(w, s):
+    """QP2 without its velocity row: a user-defined controller."""
+    upper, lower = C.input_bound(w, s)
+    return (C.braking_cbf_plus(w, s), C.braking_cbf_minus(w, s), upper, lower)
+
+
+def test_a_user_controller_runs_compiled(monkeypatch):
+    from safecbf.qp import CONTROLLERS, Controller
+
+    monkeypatch.setitem(CONTROLLERS, "braking", Controller(
+        braking_rows_only, ("h+", "h-", "input upper", "input lower")))
+    sc = paper("fig3").replace(T=1.0)
+    a, b = simulate(sc, "braking"), simulate(sc, "braking", compiled=False)
+    agree(a, b)
+    assert a.rows_a.shape == (1000, 4, 5)
+
+
+@pytest.mark.parametrize("policy", ["midpoint", "brake"])
+def test_every_policy_compiled(policy):
+    sc = paper("fig2").replace(T=13.0)
+    a = simulate(sc, "qp1", on_infeasible=policy)
+    agree(a, simulate(sc, "qp1", on_infeasible=policy, compiled=False))
+    assert a.infeasible_steps()["count"] > 0
+
+
+def test_raise_policy_compiled_stops_where_the_step_by_step_run_stops():
+    sc = paper("fig2").replace(T=13.0)
+    with pytest.raises(InfeasibleStepError) as ea:
+        simulate(sc, "qp1", on_infeasible="raise")
+    with pytest.raises(InfeasibleStepError) as eb:
+        simulate(sc, "qp1", on_infeasible="raise", compiled=False)
+    assert str(ea.value).split(": the rows")[0] == str(eb.value).split(": the rows")[0]
+    assert ea.value.agents == eb.value.agents and ea.value.time == eb.value.time
+    agree(ea.value.partial_result, eb.value.partial_result)
+    assert ea.value.partial_result.steps_completed == 11627
+
+
+# --------------------------------------------------------------------------- record modes
+@pytest.fixture(scope="module")
+def fig2_modes():
+    sc = paper("fig2").replace(T=14.0)
+    return {mode: simulate(sc, "qp1", record=mode) for mode in ("full", "states", "summary")}
+
+
+def test_states_recomputes_what_full_records_bit_for_bit(fig2_modes, tmp_path):
+    full, states = fig2_modes["full"], fig2_modes["states"]
+    assert states.stored("rows_a") is None and states.stored("u") is None
+    back = SimulationResult.load(states.save(tmp_path / "s"))
+    for res in (states, back):
+        for name in SimulationResult._ARRAYS:
+            if name not in ("step_time", "qp_time"):
+                np.testing.assert_array_equal(getattr(res, name), getattr(full, name), name)
+        np.testing.assert_array_equal(res.active, full.active)
+        np.testing.assert_array_equal(res.row_margins(), full.row_margins())
+    full_back = SimulationResult.load(full.save(tmp_path / "f"))
+    np.testing.assert_array_equal(full_back.rows_a, full.rows_a)
+    assert (tmp_path / "s.npz").stat().st_size < 0.6 * (tmp_path / "f.npz").stat().st_size
+
+
+def test_every_record_mode_gives_the_same_metrics(fig2_modes, tmp_path):
+    full, summary = fig2_modes["full"], fig2_modes["summary"]
+    assert summary.record == "summary" and not summary.complete
+    with pytest.raises(ValueError, match="record='summary' keeps no trajectory"):
+        _ = summary.x1
+    for res in (summary, SimulationResult.load(summary.save(tmp_path / "m"))):
+        for k, v in full.violations().items():
+            np.testing.assert_array_equal(res.violations()[k], v)
+        assert res.infeasible_steps() == full.infeasible_steps()
+        for after in (None, 3.0, 10.0):
+            for rel in ("leader", "reachable"):
+                assert res.tracking_rms(after, rel) == pytest.approx(
+                    full.tracking_rms(after, rel), rel=1e-12)
+        np.testing.assert_allclose(res.input_total_variation(), full.input_total_variation(),
+                                   rtol=1e-12)
+        np.testing.assert_array_equal(res.input_reversals(), full.input_reversals())
+        for k, v in full.barrier_minima().items():
+            np.testing.assert_array_equal(res.barrier_minima()[k], v)
+        margins = res.safety_margins()
+        for k, v in full.safety_margins().items():
+            assert margins[k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
+    from safecbf.analysis import safety_margins
+
+    ours, theirs = full.safety_margins(), safety_margins(full)
+    for k, v in theirs.items():
+        assert ours[k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
+
+
+def test_record_every_keeps_every_kth_sample_and_all_metrics():
+    sc = paper("fig3").replace(T=2.0)
+    full = simulate(sc, "qp2", record="full")
+    dec = simulate(sc, "qp2", record_every=7)
+    np.testing.assert_array_equal(dec.x1, full.x1[::7])
+    np.testing.assert_array_equal(dec.t, full.t[::7])
+    np.testing.assert_array_equal(dec.w, full.w[::7])
+    np.testing.assert_array_equal(dec.rows_a, full.rows_a[::7])
+    assert dec.infeasible_steps() == full.infeasible_steps()
+    assert dec.tracking_rms() == pytest.approx(full.tracking_rms(), rel=1e-12)
+    with pytest.raises(ValueError, match="record_every = 0"):
+        simulate(sc, "qp2", record_every=0)
+    with pytest.raises(ValueError, match="record = 'all'"):
+        simulate(sc, "qp2", record="all")
+
+
+def test_threads_give_the_same_bits():
+    sc = ring(64, T=0.5)
+    one, two = simulate(sc, "qp2", threads=1), simulate(sc, "qp2", threads=2)
+    assert one.metadata["threads"] == 1 and two.metadata["threads"] == 2
+    for name in ("x1", "x2", "w", "status"):
+        np.testing.assert_array_equal(getattr(one, name), getattr(two, name))
+    assert one.tracking_rms() == two.tracking_rms()
+    with pytest.raises(ValueError, match="threads = 0"):
+        simulate(sc, "qp2", threads=0)
+
+
+# --------------------------------------------------------------------------- disk cache
+USER_MODULE = '''
+from safecbf import constraints as C
+
+GAIN = {gain}
+
+
+@C.jittable
+def my_family(w, s):
+    return GAIN * (s.w_max - w)
+
+
+@C.jittable
+def my_rows(w, s):
+    upper, lower = C.input_bound(w, s)
+    return (my_family(w, s), lower)
+'''
+
+DRIVER = '''
+import json, sys
+sys.path.insert(0, sys.argv[1])
+import my_controller
+from safecbf import simulate
+from safecbf.qp import CONTROLLERS, Controller
+from safecbf.scenarios import paper
+CONTROLLERS["mine"] = Controller(my_controller.my_rows, ("mine", "lower"))
+from safecbf import kernels
+res = simulate(paper("fig3").replace(T=0.05), "mine", record="full")
+mod = kernels.run_kernels("mine")
+print(json.dumps({"b0": float(res.rows_b[0, 0, 0]), "module": mod.__name__,
+                  "hits": len(mod.run_serial.stats.cache_hits),
+                  "misses": len(mod.run_serial.stats.cache_misses)}))
+'''
+
+
+def _run_driver(tmp_path, cache):
+    env = dict(os.environ, SAFECBF_CACHE_DIR=str(cache))
+    out = subprocess.run([sys.executable, "-c", DRIVER, str(tmp_path)], capture_output=True,
+                         text=True, env=env, check=True).stdout
+    import json
+
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def test_disk_cache_serves_a_new_process_and_never_stale_code(tmp_path):
+    cache = tmp_path / "cache"
+    (tmp_path / "my_controller.py").write_text(USER_MODULE.format(gain=1.0))
+    first = _run_driver(tmp_path, cache)
+    second = _run_driver(tmp_path, cache)
+    assert first["misses"] == 1 and first["hits"] == 0  # compiled in the first process
+    assert second["hits"] == 1 and second["misses"] == 0  # loaded from disk in the next
+    assert second["module"] == first["module"]
+    # edit the family the rows function calls (another function, same file: Numba's own
+    # cache would key only on the file of the cached function)
+    (tmp_path / "my_controller.py").write_text(USER_MODULE.format(gain=2.0))
+    edited = _run_driver(tmp_path, cache)
+    assert edited["module"] != first["module"] and edited["misses"] == 1
+    assert edited["b0"] == pytest.approx(2 * first["b0"])
+
+
+def test_an_unwritable_cache_is_not_an_error(tmp_path):
+    blocked = tmp_path / "file"
+    blocked.write_text("not a directory")
+    code = ("import warnings, sys; from safecbf import simulate; "
+            "from safecbf.scenarios import paper\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    warnings.simplefilter('always')\n"
+            "    r = simulate(paper('fig3').replace(T=0.01), 'qp2')\n"
+            "print(r.steps_completed, any('kernel cache' in str(x.message) for x in w))")
+    env = dict(os.environ, SAFECBF_CACHE_DIR=str(blocked / "sub"))
+    out = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True,
+                         text=True, env=env, check=True).stdout.split()
+    assert out == ["10", "True"]
