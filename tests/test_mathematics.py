@@ -736,6 +736,37 @@ def test_time_grid_and_input_total_variation(team):
                                [2.0, 3.5, 0, 0, 0], rtol=1e-15)
 
 
+def test_tracking_errors_and_their_rms(team):
+    r = simulate(team, "qp2", steps=10)
+    rng = np.random.default_rng(15)
+    x1 = rng.uniform(-3, 3, r.x1.shape)
+    lead = rng.uniform(-5, 5, r.leader.shape)
+    r = dataclasses.replace(r, x1=x1, leader=lead)
+    window = r.t >= 0.045
+    err = x1 - lead[:, None]
+    reach = x1 - np.clip(lead[:, None], -TEAM["p"], TEAM["p"])
+    assert r.tracking_rms(after=0.045) == pytest.approx(
+        math.sqrt((err[window] ** 2).sum() / (window.sum() * N)), rel=1e-14)
+    assert r.tracking_rms(after=0.045, relative_to="reachable") == pytest.approx(
+        math.sqrt((reach[window] ** 2).sum() / (window.sum() * N)), rel=1e-14)
+    second_half = r.t >= r.t[-1] / 2
+    assert r.tracking_rms() == pytest.approx(math.sqrt(np.mean(err[second_half] ** 2)),
+                                             rel=1e-14)
+    np.testing.assert_allclose(r.tracking_error, err, rtol=1e-15)
+
+
+def test_scaled_ring_tiles_the_paper_team():
+    from safecbf.scenarios import paper, ring
+
+    sc, base = ring(7), paper("fig3")
+    idx = [0, 1, 2, 3, 4, 0, 1]
+    for name in ("p", "v", "q", "g", "alpha", "beta", "f_hat", "x1_0", "x2_0", "true_mass"):
+        np.testing.assert_array_equal(getattr(sc, name), getattr(base, name)[idx])
+    np.testing.assert_array_equal(sc.leader_weights, [1, 0, 0, 0, 0, 0, 0])
+    ring7 = np.roll(np.eye(7), 1, axis=1) + np.roll(np.eye(7), -1, axis=1)
+    np.testing.assert_array_equal(sc.adjacency.toarray(), ring7)
+
+
 def test_gamma_must_be_positive():
     """alpha + beta = q g exactly leaves no guaranteed deceleration (gamma = 0): rejected."""
     q, g = TEAM["q"].copy(), TEAM["g"].copy()
