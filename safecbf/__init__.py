@@ -17,6 +17,7 @@ from .errors import (
     SolverFailureError,
 )
 from .qp import CONTROLLERS, QPData, QPSolution, build_qp, solve_exact
+from .qp import cvxpy_problem as cvxpy_problem  # the families as a cvxpy problem
 from .scenario import CosineLeader, Scenario
 from .simulate import SimulationResult, simulate, simulate_desired_dynamics
 

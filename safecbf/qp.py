@@ -38,6 +38,9 @@ __all__ = [
     "CONTROLLERS",
     "STATUS_NAMES",
     "ClarabelQP",
+    "EQUATIONS",
+    "constraint_names",
+    "cvxpy_problem",
     "QPData",
     "QPSolution",
     "Controller",
@@ -499,19 +502,249 @@ def active_rows(a, b, w, status, tol: float = 1e-9) -> np.ndarray:
     return (np.abs(a * w + b) <= tol * (1.0 + np.abs(b))) & (status == OPTIMAL)
 
 
+# --------------------------------------------------------------------------- cvxpy + Clarabel
+#: The paper's equations behind each row of the built-in controllers, "family/row of the QP":
+#: the CLF row, then the CBF and input rows in :class:`QPData` order.
+EQUATIONS = {
+    "clf": ("(7)/(13)", ("(9)/(16) upper", "(9)/(16) lower")),
+    "qp1": ("(7)/(13)", ("(10)/(14)", "(8)/(15)", "(9)/(16) upper", "(9)/(16) lower")),
+    "qp2": ("(7)/(17)", ("(11)/(18)", "(12)/(19)", "(8)/(20)", "(9)/(21) upper",
+                         "(9)/(21) lower")),
+}
+_BUILT_IN = dict(CONTROLLERS)
+
+
+def constraint_names(controller: str) -> tuple[str, ...]:
+    """One name per constraint of ``controller``'s QP: the paper's equation and the inequality.
+
+    Parameters
+    ----------
+    controller : str
+        Controller name.
+
+    Returns
+    -------
+    tuple of str
+        ``"(7)/(17) <= delta"`` for the CLF row, then ``"(11)/(18) >= 0"`` and so on; a
+        controller a user added is named by its ``row_names``.
+    """
+    ctrl = CONTROLLERS[check_controller(controller)]
+    if _BUILT_IN.get(controller) is ctrl:
+        clf, rows = EQUATIONS[controller]
+    else:
+        clf, rows = "(7)", ctrl.row_names
+    return (f"{clf} <= delta",) + tuple(f"{r} >= 0" for r in rows)
+
+
+def _num(x: float) -> str:
+    return f"{x:.4g}"
+
+
+def affine_text(a: float, b: float, var: str = "w") -> str:
+    """Write ``a w + b`` with 4 significant digits, as one would by hand.
+
+    Parameters
+    ----------
+    a, b : float
+        Coefficient of ``var`` and constant.
+    var : str
+        The variable's name.
+
+    Returns
+    -------
+    str
+        For example ``"-1.6 w - 0.94"``.
+    """
+    scale = max(abs(a), abs(b))
+    a = 0.0 if abs(a) <= 1e-12 * scale else a
+    b = 0.0 if abs(b) <= 1e-12 * scale else b
+    if a == 0.0:
+        return _num(b)
+    head = (f"-{var}" if a == -1 else var) if abs(a) == 1 else f"{_num(a)} {var}"
+    if b == 0.0:
+        return head
+    return f"{head} {'-' if b < 0 else '+'} {_num(abs(b))}"
+
+
+def _affine_coefficients(expr, w) -> tuple[float, float]:
+    """Return ``(a, b)`` of an expression affine in the scalar ``w``: its values at 1 and 0."""
+    saved = w.value
+    try:
+        w.value = 0.0
+        b = float(expr.value)
+        w.value = 1.0
+        a = float(expr.value) - b
+    finally:
+        w.value = saved
+    return a, b
+
+
+_AGENT_PROBLEM: list = []  # the class, made once cvxpy is imported (import it lazily)
+
+
+def _agent_problem_class():
+    if _AGENT_PROBLEM:
+        return _AGENT_PROBLEM[0]
+    import cvxpy as cp
+
+    class AgentProblem(cp.Problem):
+        r"""One agent's QP as a :class:`cvxpy.Problem`, with its constraints named and printable.
+
+        ``print(problem)`` shows each constraint under its paper equation, with the
+        coefficients rounded to four digits and the inequality written out. Attributes
+        beyond :class:`cvxpy.Problem`'s: ``w`` and ``delta`` (the variables), ``named``
+        (constraint name -> cvxpy constraint, in order), ``coefficients`` (name -> ``(a, b)``
+        of the row ``a w + b``), ``info`` (the agent's :class:`~safecbf.constraints.LocalInfo`)
+        and ``header`` (which QP, agent, time and state).
+        """
+
+        def __init__(self, objective, constraints=None, *, w=None, delta=None, named=None,
+                     coefficients=None, info=None, header="", slack_weight=1.0):
+            super().__init__(objective, constraints)
+            self.w, self.delta, self.info, self.header = w, delta, info, header
+            self.named = dict(named or {})
+            self.coefficients = dict(coefficients or {})
+            self.slack_weight = slack_weight
+
+        def __str__(self):
+            lines = [self.header] if self.header else []
+            lines.append(f"minimise    w^2 + {_num(self.slack_weight)} delta^2   over w, delta")
+            lines.append("subject to")
+            width = max((len(k) for k in self.named), default=0)
+            for name, (a, b) in self.coefficients.items():
+                rhs = "delta" if name.endswith("<= delta") else "0"
+                sign = "<=" if rhs == "delta" else ">="
+                lines.append(f"  {name:{width}s}   {affine_text(a, b)} {sign} {rhs}")
+            return "\n".join(lines)
+
+    _AGENT_PROBLEM.append(AgentProblem)
+    return AgentProblem
+
+
+def _affine_row(expr, name: str, controller: str, w):
+    """Check that a family's value is affine in ``w`` (cvxpy's curvature analysis)."""
+    import cvxpy as cp
+
+    if not isinstance(expr, cp.Expression):
+        return cp.Constant(float(expr))  # a row without w
+    if not expr.is_affine():
+        raise ScenarioError(
+            f"controller {controller!r}: constraint {name!r} is {expr.curvature.lower()} in w, "
+            f"not affine ({expr}); every row of the QP must be affine in w (cvxpy's curvature "
+            "check), which the closed form and the compiled step rely on",
+            parameter="controller")
+    if w not in expr.variables() and expr.variables():
+        raise ScenarioError(f"controller {controller!r}: constraint {name!r} uses a variable "
+                            "other than w", parameter="controller")
+    return expr
+
+
+def cvxpy_problem(scenario, controller: str, agent: int, x1, x2, t: float = 0.0):
+    r"""One agent's QP built from the constraint families themselves, as a cvxpy problem.
+
+    .. math::
+
+        \min_{w_i,\delta_i}\; w_i^2 + c\,\delta_i^2 \quad\text{s.t.}\quad
+        \text{(7)} \le \delta_i, \qquad \text{each CBF and input row} \ge 0
+
+    Every constraint is the family function of :mod:`safecbf.constraints` (through the
+    controller's row function) called with ``w`` a :class:`cvxpy.Variable` and the agent's
+    local information at ``(t, x1, x2)``, one constraint per paper equation
+    (:func:`constraint_names`). cvxpy's curvature analysis checks that each is affine in
+    ``w``. Solve it with ``problem.solve(solver="CLARABEL")``; only status ``"optimal"`` is a
+    solution.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Graph, bounds, gains and leader.
+    controller : str
+        ``"clf"``, ``"qp1"``, ``"qp2"`` or a controller added to :data:`CONTROLLERS`.
+    agent : int
+        Zero-based agent index.
+    x1, x2 : array_like, shape (N,)
+        The team's positions and velocities (the agent's QP depends on its neighbours').
+    t : float
+        Time: the leader's position (and velocity, when the followers know it).
+
+    Returns
+    -------
+    cvxpy.Problem
+        An ``AgentProblem`` (a :class:`cvxpy.Problem`) with ``w``, ``delta``, ``named``,
+        ``coefficients`` and a readable ``print``.
+
+    Raises
+    ------
+    ScenarioError
+        If an argument is invalid, or a row of the controller is not affine in ``w``
+        (a family that squares ``w``, say), or calls a NumPy function on ``w``.
+    """
+    import cvxpy as cp
+
+    from .control import StepController, _state, check_arguments
+    from .scenario import _real_scalar
+
+    check_arguments(scenario, controller, "exact", "midpoint")
+    n = scenario.n_agents
+    if isinstance(agent, bool) or not isinstance(agent, int | np.integer) or \
+            not 0 <= agent < n:
+        raise ScenarioError(f"agent = {agent!r}, expected an integer with 0 <= agent < {n}",
+                            parameter="agent")
+    x1, x2 = _state("x1", x1, n), _state("x2", x2, n)
+    t = _real_scalar("t", t)
+    if not np.isfinite(t):
+        raise ScenarioError(f"t = {t}, expected a finite time", parameter="t")
+    x01, v01 = scenario.leader_state(t)
+    x02 = v01 if scenario.leader_velocity_known else 0.0
+    ctrl = StepController(scenario, controller, compile_step=False)  # nothing compiled
+    info = ctrl.local_info(x1, x2, float(x01), float(x02)).agent(int(agent))
+    w, delta = cp.Variable(name="w"), cp.Variable(name="delta")
+    names = constraint_names(controller)
+    try:
+        values = (C.clf_condition(w, info),) + tuple(CONTROLLERS[controller].rows(w, info))
+    except RuntimeError as exc:
+        if "NumPy function on a CVXPY expression" not in str(exc):
+            raise
+        raise ScenarioError(f"controller {controller!r}: a row calls a NumPy function on w "
+                            "(np.abs, np.maximum, ...), so it is not affine in w; every row "
+                            "must be affine in w", parameter="controller") from None
+    if len(values) != len(names):
+        raise ScenarioError(f"controller {controller!r}: its rows function returned "
+                            f"{len(values) - 1} rows for {len(names) - 1} row names",
+                            parameter="controller")
+    exprs = [_affine_row(v, name, controller, w) for v, name in zip(values, names, strict=True)]
+    cons = [exprs[0] <= delta] + [e >= 0 for e in exprs[1:]]
+    coefficients = {name: _affine_coefficients(e, w) for name, e in zip(names, exprs,
+                                                                         strict=True)}
+    c = scenario.slack_weight
+    header = (f"{controller.upper()} of agent {agent + 1} at t = {t:g} s, "
+              f"x1 = {_num(x1[agent])}, x2 = {_num(x2[agent])}")
+    return _agent_problem_class()(
+        cp.Minimize(cp.square(w) + c * cp.square(delta)), cons, w=w, delta=delta,
+        named=dict(zip(names, cons, strict=True)), coefficients=coefficients, info=info,
+        header=header, slack_weight=c)
+
+
 class ClarabelQP:
-    r"""One agent's QP as a cvxpy problem, compiled once, solved with Clarabel.
+    r"""One agent's QP as a cvxpy problem with Parameters, compiled once, solved with Clarabel.
 
     .. math::
 
         \min_{w,\delta}\; w^2 + c\,\delta^2 \quad\text{s.t.}\quad
-        a^{\rm clf} w + b^{\rm clf} \le \delta, \qquad a w + b \ge 0
+        a^{\rm clf} w + b^{\rm clf} \le \delta, \qquad a_k w + b_k \ge 0
 
-    The row coefficients are :class:`cvxpy.Parameter` objects (the problem is DPP), so a
-    solve only updates numbers; the one compilation happens here, at construction
-    (:attr:`compile_seconds`), not in the first timed solve. Only status ``optimal`` is
-    accepted as a solution: cvxpy can report ``user_limit`` or ``optimal_inaccurate`` with a
-    value filled in that is not the optimum.
+    It is :func:`cvxpy_problem` with each row's two coefficients as a :class:`cvxpy.Parameter`
+    (constraints in the same order, under the same :func:`constraint_names`, in
+    :attr:`named`), fed by :func:`build_qp`, which evaluates the very same families. Why not
+    the families themselves, with the state as Parameters: they call NumPy on the state
+    (``np.abs``, ``np.maximum``), which cvxpy refuses on a Parameter, and they multiply state
+    quantities (:math:`e\,\dot x^d`, :math:`x_1 x_2`, :math:`\max(x_2,0)^2`), which DPP does
+    not allow, so cvxpy would compile the problem again at every solve: about 9 ms per QP
+    against about 1 ms (measured on this project's machine; see the report). The problem is
+    DPP; its one compilation happens here, at construction (:attr:`compile_seconds`), not in
+    the first timed solve. Only status ``optimal`` is accepted as a solution: cvxpy can
+    report ``user_limit`` or ``optimal_inaccurate`` with a value filled in that is not the
+    optimum.
 
     Parameters
     ----------
@@ -527,20 +760,20 @@ class ClarabelQP:
         import cvxpy as cp
 
         self._cp = cp
-        n_rows = len(row_names(controller))
+        names = constraint_names(controller)
+        n_rows = len(names) - 1
         self.w = cp.Variable(name="w")
         self.delta = cp.Variable(name="delta")
         self.clf_a = cp.Parameter(name="clf_a")
         self.clf_b = cp.Parameter(name="clf_b")
         self.a = cp.Parameter(n_rows, name="a")
         self.b = cp.Parameter(n_rows, name="b")
+        constraints = [self.clf_a * self.w + self.clf_b <= self.delta]  # (7) <= delta
+        constraints += [self.a[k] * self.w + self.b[k] >= 0 for k in range(n_rows)]
+        #: Constraint name (as :func:`constraint_names`) -> cvxpy constraint.
+        self.named = dict(zip(names, constraints, strict=True))
         self.problem = cp.Problem(
-            cp.Minimize(cp.square(self.w) + slack_weight * cp.square(self.delta)),
-            [
-                self.clf_a * self.w + self.clf_b <= self.delta,  # (13) / (17)
-                self.a * self.w + self.b >= 0,                    # CBF and input rows
-            ],
-        )
+            cp.Minimize(cp.square(self.w) + slack_weight * cp.square(self.delta)), constraints)
         self.tolerances = dict(tolerances or {})
         # Compile the parametrised problem now (DPP: once), so that no timed solve pays it.
         start = time.perf_counter()
@@ -549,6 +782,21 @@ class ClarabelQP:
         self.problem.get_problem_data(cp.CLARABEL)
         #: Seconds spent compiling the cvxpy problem at construction.
         self.compile_seconds = time.perf_counter() - start
+
+    def load(self, qp: QPData, i: int) -> None:
+        """Set the Parameters to agent ``i``'s rows.
+
+        Parameters
+        ----------
+        qp : QPData
+            Rows of all agents.
+        i : int
+            Zero-based agent index.
+        """
+        self.clf_a.value = float(qp.clf_a[i])
+        self.clf_b.value = float(qp.clf_b[i])
+        self.a.value = np.asarray(qp.a[:, i], dtype=float)
+        self.b.value = np.asarray(qp.b[:, i], dtype=float)
 
     def solve_agent(self, qp: QPData, i: int):
         """Solve agent ``i``'s QP.
@@ -569,14 +817,12 @@ class ClarabelQP:
         status_text : str
             cvxpy's status (or the solver error's text).
         seconds : float
-            Wall time of the solve call (cvxpy's work and the solver's).
+            Wall time of loading the rows and the solve call (cvxpy's work and the
+            solver's).
         """
         cp = self._cp
-        self.clf_a.value = float(qp.clf_a[i])
-        self.clf_b.value = float(qp.clf_b[i])
-        self.a.value = qp.a[:, i]
-        self.b.value = qp.b[:, i]
         start = time.perf_counter()
+        self.load(qp, i)
         try:
             with warnings.catch_warnings():
                 # cvxpy warns "Solution may be inaccurate" for optimal_inaccurate; the status
