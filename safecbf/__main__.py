@@ -12,12 +12,13 @@ from .errors import SafeCBFError
 DESCRIPTION = """\
 Safe consensus tracking with CLF/CBF quadratic programs: a reproduction of
 Fu, Wen & Yu, IEEE TAC 68(12), 2023. Simulate one of the paper's scenarios,
-or build the reproduction report."""
+sweep many scenarios, or build the reproduction report."""
 EPILOG = """examples:
   python -m safecbf simulate fig3
   python -m safecbf simulate fig2 --controller qp1 --on-infeasible raise --out runs/fig2
   python -m safecbf simulate fig3 --solver clarabel --T 5 --out runs/fig3-clarabel
   python -m safecbf report
+  python -m safecbf sweep sweep.toml --out table.csv
 
 Errors are reported in one line (exit status 2 for bad input or a failed run, 1 for an
 unexpected error, 130 on Ctrl-C); --debug shows the traceback. A run that stops early
@@ -74,7 +75,7 @@ def _build_parser() -> argparse.ArgumentParser:
     debug_help = "on an error, show the full traceback instead of one line"
     parser.add_argument("--debug", action="store_true", help=debug_help)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser,
-                                metavar="{simulate,report}")
+                                metavar="{simulate,sweep,report}")
     sim = sub.add_parser(
         "simulate", help="simulate a paper scenario and print a summary",
         description="Simulate one of the paper's scenarios and print a summary; with --out, "
@@ -96,6 +97,22 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="report progress on stderr every few seconds (default: in a "
                           "terminal)")
     sim.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                     help=debug_help)
+    swp = sub.add_parser(
+        "sweep", help="run many scenarios described in a TOML or JSON file, write a table",
+        description="Run a sweep described in a TOML or JSON file and write its table (one "
+                    "row per scenario). The file names a paper scenario as 'base', optional "
+                    "'overrides' (fields applied to it), 'ranges' (field -> list of values: a "
+                    "grid; with 'n', field -> [low, high]: n uniform draws, with 'seed'), and "
+                    "optionally 'controller', 'solver', 'workers'.")
+    swp.add_argument("file", help="the sweep description (.toml or .json)")
+    swp.add_argument("--out", required=True, metavar="TABLE",
+                     help="table to write: .csv, or .parquet (needs pyarrow)")
+    swp.add_argument("--workers", type=int, help="local processes (default: the file's, "
+                                                 "else every core)")
+    swp.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                     help="report progress on stderr (default: in a terminal)")
+    swp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                      help=debug_help)
     rep = sub.add_parser("report", help="execute the notebooks and build the HTML report")
     rep.add_argument("--out", default="reports/build",
@@ -171,6 +188,85 @@ def _simulate(args) -> int:
     return 0
 
 
+def read_sweep_file(path) -> dict:
+    """Read a sweep description (TOML or JSON) and build its scenarios.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+
+    Returns
+    -------
+    dict
+        ``scenarios`` (list of Scenario), ``controller``, ``solver``, ``workers``.
+
+    Raises
+    ------
+    ScenarioError
+        If the file cannot be read or parsed, or describes invalid scenarios.
+    """
+    import json
+    from pathlib import Path
+
+    import tomllib
+
+    from .errors import ScenarioError
+    from .scenarios import PAPER_CONTROLLER, paper, vary
+
+    p = Path(path)
+    try:
+        text = p.read_bytes()
+        spec = tomllib.loads(text.decode()) if p.suffix.lower() == ".toml" else json.loads(text)
+    except (OSError, ValueError) as exc:
+        raise ScenarioError(f"sweep file {p}: {type(exc).__name__}: {exc}",
+                            parameter="file") from None
+    known = {"base", "overrides", "ranges", "n", "seed", "controller", "solver", "workers"}
+    unknown = sorted(set(spec) - known)
+    if unknown:
+        raise ScenarioError(f"sweep file {p}: unknown key(s) {unknown}; the keys are "
+                            f"{sorted(known)}", parameter=unknown[0])
+    base_name = spec.get("base", "fig3")
+    base = paper(base_name)
+    if spec.get("overrides"):
+        base = base.replace(**spec["overrides"])
+    n = spec.get("n")
+    ranges = {k: (tuple(v) if n is not None and isinstance(v, list) and len(v) == 2
+                  and all(isinstance(x, int | float) for x in v) else v)
+              for k, v in (spec.get("ranges") or {}).items()}
+    return {"scenarios": vary(base, n=n, seed=spec.get("seed"), **ranges),
+            "controller": spec.get("controller", PAPER_CONTROLLER.get(base_name, "qp2")),
+            "solver": spec.get("solver", "exact"), "workers": spec.get("workers")}
+
+
+def _sweep(args) -> int:
+    from .sweep import sweep
+
+    out = args.out
+    if not out.lower().endswith((".csv", ".parquet")):
+        print(f"error: --out {out}: expected a .csv or .parquet file name", file=sys.stderr)
+        return 2
+    if out.lower().endswith(".parquet"):
+        try:
+            import pyarrow  # noqa: F401
+        except ImportError:
+            print("error: writing Parquet needs pyarrow, which is not installed (pip install "
+                  "pyarrow); or write a .csv table", file=sys.stderr)
+            return 2
+    spec = read_sweep_file(args.file)
+    workers = args.workers or spec["workers"]
+    table = sweep(spec["scenarios"], spec["controller"], spec["solver"], workers=workers,
+                  progress=args.progress)
+    if out.lower().endswith(".parquet"):
+        table.to_parquet(out)
+    else:
+        table.to_csv(out, index=False)
+    failed = int(table["error"].notna().sum())
+    print(f"wrote {out}: {len(table)} scenarios ({failed} failed) in "
+          f"{table.attrs['wall_s']:.1f} s with {table.attrs['workers']} worker(s)")
+    return 0
+
+
 def _report(args) -> int:
     from .report import build_report
 
@@ -205,6 +301,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "simulate":
             return _simulate(args)
+        if args.command == "sweep":
+            return _sweep(args)
         return _report(args)
     except KeyboardInterrupt as exc:
         if args.debug:

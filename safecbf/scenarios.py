@@ -18,6 +18,7 @@ from .scenario import CosineLeader, Scenario, check_memory
 
 __all__ = [
     "FIGURES", "PAPER_CONTROLLER", "PROVENANCE", "REASONS", "paper", "ring", "ring_adjacency",
+    "vary",
 ]
 
 #: Estimated masses m_hat (paper).
@@ -223,3 +224,77 @@ def ring(n: int, base: str = "fig3", T: float | None = None) -> Scenario:
         true_mass=sc.true_mass[idx], T=sc.T if T is None else T,
         name=f"{base}-ring{n}",
     )
+
+
+def vary(base: Scenario, n: int | None = None, seed: int | None = None,
+         **ranges) -> list[Scenario]:
+    """Scenarios around ``base``: a grid of values, or ``n`` random draws.
+
+    >>> grid = vary(paper("fig3"), p=[2.0, 3.0], k1=[1.0, 2.0])       # 4 scenarios
+    >>> draws = vary(paper("fig3"), n=100, seed=1, p=(2.0, 4.0))      # 100 scenarios
+
+    Parameters
+    ----------
+    base : Scenario
+        Every other parameter is taken from it.
+    n : int, optional
+        Number of random draws. Without it, every range must be a list of values and the
+        result is their grid (every combination, the last name varying fastest).
+    seed : int, optional
+        Seed of the draws (``numpy.random.default_rng``).
+    **ranges
+        Scenario field -> values. For draws, a pair ``(low, high)`` draws uniformly in
+        it (the same number for every agent of a per-agent parameter), a list picks one
+        of its values at random.
+
+    Returns
+    -------
+    list of Scenario
+        Named ``"<base name>-<index>"``; a combination the scenario model refuses raises.
+
+    Raises
+    ------
+    ScenarioError
+        If a name is not a Scenario field, a range is not a list or a (low, high) pair, or
+        ``n`` is not a whole number >= 1.
+    """
+    import dataclasses
+    import itertools
+
+    if not isinstance(base, Scenario):
+        raise ScenarioError(f"base is {type(base).__name__}, expected a Scenario",
+                            parameter="base")
+    fields = {f.name for f in dataclasses.fields(Scenario)}
+    for name, values in ranges.items():
+        if name not in fields:
+            raise ScenarioError(f"vary: {name!r} is not a Scenario field; the fields are "
+                                f"{', '.join(sorted(fields))}", parameter=name)
+        if not isinstance(values, list | tuple) or not values:
+            raise ScenarioError(f"vary: {name} = {values!r}, expected a list of values or a "
+                                "(low, high) pair", parameter=name)
+    if n is None:
+        for name, values in ranges.items():
+            if isinstance(values, tuple):
+                raise ScenarioError(f"vary: {name} = {values!r} is a (low, high) range; give "
+                                    "n= to draw from it, or a list for a grid", parameter=name)
+        names = list(ranges)
+        combos = [dict(zip(names, combo, strict=True))
+                  for combo in itertools.product(*(ranges[k] for k in names))]
+    else:
+        if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1:
+            raise ScenarioError(f"vary: n = {n!r}, expected a whole number of scenarios >= 1",
+                                parameter="n")
+        rng = np.random.default_rng(seed)
+        combos = []
+        for _ in range(n):
+            combo = {}
+            for name, values in ranges.items():
+                if isinstance(values, tuple):
+                    if len(values) != 2:
+                        raise ScenarioError(f"vary: {name} = {values!r}, expected (low, high)",
+                                            parameter=name)
+                    combo[name] = float(rng.uniform(float(values[0]), float(values[1])))
+                else:
+                    combo[name] = values[int(rng.integers(len(values)))]
+            combos.append(combo)
+    return [base.replace(name=f"{base.name}-{i}", **combo) for i, combo in enumerate(combos)]

@@ -1,0 +1,100 @@
+"""Sweeps: rows equal single runs, locally and on a Dask LocalCluster; failures are rows."""
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from safecbf import ScenarioError, simulate, sweep
+from safecbf.scenarios import paper, vary
+
+
+@pytest.fixture(scope="module")
+def scenarios():
+    base = paper("fig3").replace(T=2.0)
+    return vary(base, n=4, seed=3, p=(2.0, 4.0), k1=[1.5, 2.0])
+
+
+def check_rows(table, scenarios):
+    assert list(table["name"]) == [sc.name for sc in scenarios]
+    assert "p" in table.columns
+    for row, sc in zip(table.itertuples(), scenarios, strict=True):
+        res = simulate(sc, "qp2")
+        viol = res.violations()
+        assert row.max_position_excess == viol["position"].max()
+        assert row.max_velocity_excess == viol["velocity"].max()
+        assert row.max_input_excess == viol["input"].max()
+        assert row.infeasible_steps == res.infeasible_steps()["count"]
+        assert row.tracking_rms == pytest.approx(res.tracking_rms(), rel=1e-12)
+        assert row.p == pytest.approx(sc.p[0]) and pd.isna(row.error)
+
+
+def test_vary_grid_and_draws():
+    base = paper("fig3")
+    grid = vary(base, p=[2.0, 3.0], k1=[1.0, 2.0, 3.0])
+    assert len(grid) == 6 and [sc.k1 for sc in grid[:3]] == [1.0, 2.0, 3.0]
+    draws = vary(base, n=5, seed=1, p=(2.0, 4.0))
+    assert all(2.0 <= sc.p[0] <= 4.0 for sc in draws) and draws[0].name == "fig3-0"
+    assert [sc.p[0] for sc in draws] == [sc.p[0] for sc in vary(base, n=5, seed=1,
+                                                                 p=(2.0, 4.0))]
+    with pytest.raises(ScenarioError, match="'pp' is not a Scenario field"):
+        vary(base, pp=[1.0])
+    with pytest.raises(ScenarioError, match="give n= to draw"):
+        vary(base, p=(2.0, 4.0))
+
+
+def test_sweep_rows_equal_single_runs_in_one_process(scenarios):
+    check_rows(sweep(scenarios, workers=1), scenarios)
+
+
+def test_sweep_on_two_local_processes(scenarios):
+    table = sweep(scenarios, workers=2)
+    assert table.attrs["workers"] == 2
+    check_rows(table, scenarios)
+
+
+def test_a_failing_scenario_is_an_error_row(scenarios):
+    bad = paper("fig2").replace(T=13.0)
+    # a controller the scenario cannot run: qp1 needs hdot_r(0) + rho2 h_r(0) > 0
+    bad = bad.replace(x1_0=[-1.8, 2.8, -1.0, -0.6, -0.2], x2_0=[0, 0.5, 0, 0, 0], name="bad")
+    table = sweep([scenarios[0], bad], controller="qp1", workers=1)
+    assert pd.isna(table["error"].iloc[0])
+    assert "hdot_r(0) + rho2*h_r(0)" in table["error"].iloc[1]
+    assert math.isnan(table["tracking_rms"].iloc[1])
+
+
+def test_a_lambda_leader_is_named_before_anything_runs():
+    sc = paper("fig3").replace(T=0.1, leader=lambda t: (np.cos(t) * 0, np.sin(t) * 0))
+    with pytest.raises(ScenarioError, match="scenario 1 .* its leader .*lambda.* cannot be "
+                                            "pickled"):
+        sweep([paper("fig3").replace(T=0.1), sc], workers=2)
+
+
+def test_sweep_on_a_dask_local_cluster(scenarios):
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        table = sweep(scenarios, client=client, chunk_size=1)
+    check_rows(table, scenarios)
+
+
+def test_cli_sweep_writes_a_table(tmp_path):
+    spec = tmp_path / "sweep.toml"
+    spec.write_text('base = "fig3"\nn = 3\nseed = 2\nworkers = 1\n[overrides]\nT = 1.0\n'
+                    '[ranges]\np = [2.5, 4.0]\n')
+    out = tmp_path / "table.csv"
+    r = subprocess.run([sys.executable, "-m", "safecbf", "sweep", str(spec), "--out", str(out)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "3 scenarios (0 failed)" in r.stdout
+
+
+    table = pd.read_csv(out)
+    assert len(table) == 3 and table["p"].between(2.5, 4.0).all()
+    r = subprocess.run([sys.executable, "-m", "safecbf", "sweep", str(spec), "--out",
+                        str(tmp_path / "t.parquet")], capture_output=True, text=True)
+    assert r.returncode in (0, 2) and "Traceback" not in r.stderr
