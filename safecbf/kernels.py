@@ -193,6 +193,24 @@ def rows_at(x1s, x2s, lead, lead_vel, csr, a0, per_agent, scalars):
     return a_out, b_out, lower, upper
 
 
+@register_jitable(inline="always")
+def apply_agent(i, j, j_next, record_step, record_next, full, w, delta, status, lower, upper,
+                xa, xb, gain, drift, g, q, p, dt, half_dt2, acc, rec_w, rec_delta,
+                rec_status, rec_lower, rec_upper, rec_x1, rec_x2):
+    """Record agent i's step, apply its input to the plant, fold it into the metrics."""
+    if record_step:
+        rec_w[j, i], rec_delta[j, i], rec_status[j, i] = w[i], delta[i], status[i]
+        if full:
+            rec_lower[j, i], rec_upper[j, i] = lower[i], upper[i]
+    x1_old, x2_old = xa[i], xb[i]
+    accel = gain[i] * w[i] + drift[i]
+    xa[i], xb[i] = plant_step(x1_old, x2_old, accel, dt, half_dt2)
+    accumulate_input(i, w[i], status[i], g[i], q[i], x1_old, x2_old, xb[i],
+                     accel, p[i], acc)
+    if record_next:
+        rec_x1[j_next, i], rec_x2[j_next, i] = xa[i], xb[i]
+
+
 def _run(k0, k1, every, policy, n_blocks, xa, xb, lead_pos, used_vel, csr, a0, per_agent,
          scalars, gain, drift, g, q, dt, half_dt2, rec_x1, rec_x2, rec_w, rec_delta,
          rec_status, full, rec_lower, rec_upper, rec_a, rec_b, w, delta, status, lower,
@@ -203,6 +221,11 @@ def _run(k0, k1, every, policy, n_blocks, xa, xb, lead_pos, used_vel, csr, a0, p
     keep = rec_x1.shape[0] > 0  # record="summary" passes empty records
     for k in range(k0, k1):
         x01 = lead_pos[k]
+        # integer divisions once per step, not per agent
+        j, j_next = k // every, (k + 1) // every
+        record_step = keep and k - j * every == 0
+        record_next = keep and k + 1 - j_next * every == 0
+        record_rows = full and record_step
         xi, xi_dot = C.consensus_errors(csr, a0, xa, xb, x01, used_vel[k])
         for blk in RANGE(n_blocks):
             col_a, col_b = cols[blk, 0], cols[blk, 1]
@@ -215,35 +238,32 @@ def _run(k0, k1, every, policy, n_blocks, xa, xb, lead_pos, used_vel, csr, a0, p
                     wi = fallback_input(policy, lower[i], upper[i], xb[i], w_max[i])
                     di = implied_slack(clf_a, clf_b, wi)
                 w[i], delta[i], clf[0, i], clf[1, i] = wi, di, clf_a, clf_b
-                if full and k % every == 0:
+                if record_rows:
                     for r in range(N_ROWS):
-                        rec_a[k // every, r, i] = col_a[r]
-                        rec_b[k // every, r, i] = col_b[r]
+                        rec_a[j, r, i] = col_a[r]
+                        rec_b[j, r, i] = col_b[r]
+                if policy != RAISE:  # apply at once: one parallel region per step
+                    apply_agent(i, j, j_next, record_step, record_next, full, w, delta, status,
+                                lower, upper, xa, xb, gain, drift, g, q, p, dt, half_dt2, acc,
+                                rec_w, rec_delta, rec_status, rec_lower, rec_upper, rec_x1,
+                                rec_x2)
         total_leader, total_reach = 0.0, 0.0
         for i in range(n):
             total_leader += acc[18, i]
             total_reach += acc[19, i]
         series[0, k], series[1, k] = total_leader, total_reach
         progress[1] = k
-        if policy == RAISE:
+        if policy == RAISE:  # apply only once every agent is known to be feasible
             for i in range(n):
                 if status[i] != OPTIMAL:
                     progress[0] = k
                     return k
-        for blk in RANGE(n_blocks):
+        for blk in RANGE(n_blocks if policy == RAISE else 0):
             for i in range(blk * n // n_blocks, (blk + 1) * n // n_blocks):
-                if keep and k % every == 0:
-                    j = k // every
-                    rec_w[j, i], rec_delta[j, i], rec_status[j, i] = w[i], delta[i], status[i]
-                    if full:
-                        rec_lower[j, i], rec_upper[j, i] = lower[i], upper[i]
-                x1_old, x2_old = xa[i], xb[i]
-                accel = gain[i] * w[i] + drift[i]
-                xa[i], xb[i] = plant_step(x1_old, x2_old, accel, dt, half_dt2)
-                accumulate_input(i, w[i], status[i], g[i], q[i], x1_old, x2_old, xb[i],
-                                 accel, p[i], acc)
-                if keep and (k + 1) % every == 0:
-                    rec_x1[(k + 1) // every, i], rec_x2[(k + 1) // every, i] = xa[i], xb[i]
+                apply_agent(i, j, j_next, record_step, record_next, full, w, delta, status,
+                            lower, upper, xa, xb, gain, drift, g, q, p, dt, half_dt2, acc,
+                            rec_w, rec_delta, rec_status, rec_lower, rec_upper, rec_x1,
+                            rec_x2)
         note_first_infeasible(k, status, acc, first)
         progress[0] = k + 1
     return k1

@@ -10,6 +10,7 @@ constant over the period.
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import os
@@ -52,8 +53,13 @@ def versions() -> dict:
     Returns
     -------
     dict
-        Name -> version string.
+        Name -> version string (read once per process).
     """
+    return dict(_versions())
+
+
+@functools.cache
+def _versions() -> dict:
     import importlib.metadata as md
 
     out = {"python": sys.version.split()[0], "platform": platform.platform()}
@@ -1325,7 +1331,7 @@ FIRST_CHUNK_AGENT_STEPS = 200_000
 #: Teams of at least this many agents use every core by default (measured with
 #: ``python -m safecbf.bench``; below it the threads' start-up per step costs more than
 #: they save).
-THREAD_MIN_AGENTS = 4000
+THREAD_MIN_AGENTS = 50_000
 
 
 def _choose_threads(threads, n_agents: int) -> int:
