@@ -1,39 +1,66 @@
 """Benchmark: ``python -m safecbf.bench`` (``make bench``).
 
-Times the two solvers side by side in one run, on the paper's QP2 scenario scaled to
-N = 5, 100, 1000 and 10 000 agents (a ring; see :func:`safecbf.scenarios.ring`), and the
-full 5-agent, 50 000-step paper scenario with the exact solver. The per-step columns time one
-control step (every agent's QP); the paper run times whole simulations. Prints a table; nothing is
-asserted here (speed goals are read off this output, not enforced by flaky tests).
+Prints, row by row as each is measured:
+
+1. the paper run (fig3, QP2, 5 agents x 50 000 steps) and rings of N = 10^3, 10^4, 10^5
+   agents (:func:`safecbf.scenarios.ring`; 10^5 with ``record="summary"``): nanoseconds per
+   agent-step, bytes recorded per agent-step, a cold run (a new process that imports safecbf
+   and runs once, the compiled code loaded from the disk cache) and the warm run, and the
+   process's peak memory;
+2. the per-QP peers: the exact solver's time per agent-step against cvxpy + Clarabel (the
+   reference of :class:`~safecbf.qp.ClarabelQP`) and against Clarabel called directly with one
+   solver reused for every QP (only its data updated);
+3. :func:`safecbf.sweep` of paper-size scenarios with one worker and with every core.
+
+Nothing is asserted: the speed goals are read off this output, not enforced by flaky tests.
+The machine's load is printed first; other processes on a shared machine change every number.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
+import subprocess
 import sys
 import time
-from collections.abc import Iterator
 
 import numpy as np
 
 from .errors import SafeCBFError
 from .qp import row_names
 from .scenario import check_memory
-from .scenarios import BYTES_PER_AGENT, paper, ring
-from .simulate import recording_bytes, simulate, versions
+from .scenarios import BYTES_PER_AGENT
+from .simulate import recording_bytes, versions
 
-SIZES = (5, 100, 1000, 10_000)
-EXACT_STEPS = {5: 5000, 100: 2000, 1000: 1000, 10_000: 200}
-CLARABEL_STEPS = {5: 100, 100: 10, 1000: 2, 10_000: 1}
+#: Ring sizes, and the steps and record mode of each run.
+SIZES = (1000, 10_000, 100_000)
+RUNS = {1000: (1000, "states"), 10_000: (1000, "states"), 100_000: (1000, "summary")}
+#: With ``--long``: the issue's full targets.
+LONG_RUNS = {1000: (1000, "states"), 10_000: (1000, "states"), 100_000: (10_000, "summary")}
 
-
-def _per_step(controller: str, n: int, solver: str, steps: int) -> tuple[float, float]:
-    sc = ring(n, base="fig3", T=max(steps, 1) * 1e-3)
-    res = simulate(sc, controller, solver=solver, steps=steps, progress=False)
-    step = float(np.median(res.step_time))
-    return step, step / n
+_CHILD = r"""
+import json, resource, sys, time
+t0 = time.perf_counter()
+import safecbf
+from safecbf import simulate
+from safecbf.scenarios import paper, ring
+n, steps, record = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
+sc = paper("fig3") if n == 5 else ring(n, T=steps * 1e-3)
+imported = time.perf_counter() - t0
+res = simulate(sc, "qp2", record=record, steps=steps)
+cold = time.perf_counter() - t0
+t1 = time.perf_counter()
+res = simulate(sc, "qp2", record=record, steps=steps)
+warm = time.perf_counter() - t1
+stored = sum(res.stored(k).nbytes for k in res._ARRAYS
+             if res.stored(k) is not None and k not in ("p", "v", "q", "gamma"))
+print(json.dumps({"import_s": imported, "cold_s": cold, "warm_s": warm,
+                  "kernel_s": res.metadata["wall_time_s"], "threads": res.metadata["threads"],
+                  "stored_bytes": stored,
+                  "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
 
 
 def check_sizes(sizes, controller: str = "qp2") -> list[int]:
@@ -61,101 +88,155 @@ def check_sizes(sizes, controller: str = "qp2") -> list[int]:
     n_rows = len(row_names(controller))
     for n in sizes:
         n = _agent_count(n)
-        steps = EXACT_STEPS.get(n, 100)
-        check_memory(BYTES_PER_AGENT * n + recording_bytes(n, steps, n_rows),
+        steps, record = RUNS.get(n, (1000, "states"))
+        check_memory(BYTES_PER_AGENT * n + recording_bytes(n, steps, n_rows, record),
                      f"the benchmark at N = {n} agents ({steps} steps)",
                      "expected a smaller --sizes", "n")
         out.append(n)
     return out
 
 
-def iter_rows(sizes=SIZES, controller: str = "qp2",
-              clarabel_budget_s: float = 30.0) -> Iterator[dict]:
-    """Measure both solvers at each size, yielding each row as soon as it is measured.
+def measure_run(n: int, steps: int, record: str) -> dict:
+    """Run fig3 (``n = 5``) or a ring of ``n`` agents in a new process, cold then warm.
 
     Parameters
     ----------
-    sizes : sequence of int
-        Numbers of agents (checked first, see :func:`check_sizes`).
-    controller : str
-        Controller to time.
-    clarabel_budget_s : float
-        Skip the Clarabel measurement when its predicted time exceeds this.
-
-    Yields
-    ------
-    dict
-        ``n``, per-step and per-QP times of each solver, their ratio.
-
-    Raises
-    ------
-    ScenarioError
-        If a size is invalid (before anything is measured).
-    """
-    sizes = check_sizes(sizes, controller)
-    clarabel_per_qp = None
-    for n in sizes:
-        ex_step, ex_qp = _per_step(controller, n, "exact", EXACT_STEPS.get(n, 100))
-        row = {"n": n, "exact_step_s": ex_step, "exact_qp_s": ex_qp,
-               "clarabel_step_s": None, "clarabel_qp_s": None, "ratio": None}
-        steps = CLARABEL_STEPS.get(n, 1)
-        predicted = None if clarabel_per_qp is None else clarabel_per_qp * n * steps
-        if predicted is None or predicted <= clarabel_budget_s:
-            cl_step, clarabel_per_qp = _per_step(controller, n, "clarabel", steps)
-            row.update(clarabel_step_s=cl_step, clarabel_qp_s=clarabel_per_qp,
-                       ratio=cl_step / ex_step)
-        yield row
-
-
-def run(sizes=SIZES, controller: str = "qp2", clarabel_budget_s: float = 30.0) -> list[dict]:
-    """Measure both solvers at each size (all rows of :func:`iter_rows`).
-
-    Parameters
-    ----------
-    sizes : sequence of int
-        Numbers of agents.
-    controller : str
-        Controller to time.
-    clarabel_budget_s : float
-        Skip the Clarabel measurement when its predicted time exceeds this.
-
-    Returns
-    -------
-    list of dict
-        One row per size: ``n``, per-step and per-QP times of each solver, their ratio.
-
-    Raises
-    ------
-    ScenarioError
-        If a size is invalid (before anything is measured).
-    """
-    return list(iter_rows(sizes, controller, clarabel_budget_s))
-
-
-def paper_run() -> dict:
-    """Wall time of the full 5-agent, 50 000-step fig3 scenario with the exact solver.
-
-    Run twice: the first run in this process includes compiling the step kernel (about a
-    second), the second is the steady state.
+    n, steps : int
+        Agents and steps.
+    record : str
+        Record mode.
 
     Returns
     -------
     dict
-        ``steps``, ``first_s`` (with compilation), ``wall_s`` (second run), ``per_step_us``.
+        ``import_s``, ``cold_s`` (import and first run), ``warm_s`` (second run),
+        ``kernel_s`` (the compiled loop alone), ``threads``, ``stored_bytes``, ``peak_mb``,
+        ``ns_per_agent_step``, ``bytes_per_agent_step``.
     """
+    out = subprocess.run([sys.executable, "-c", _CHILD, str(n), str(steps), record],
+                         capture_output=True, text=True, check=True).stdout
+    row = json.loads(out.strip().splitlines()[-1])
+    row.update(n=n, steps=steps, record=record,
+               ns_per_agent_step=row["warm_s"] / (n * steps) * 1e9,
+               bytes_per_agent_step=row["stored_bytes"] / (n * steps))
+    return row
+
+
+def paper_warm(repeats: int = 5) -> float:
+    """Median wall time of the full fig3 QP2 run in this process (after one run to load).
+
+    Parameters
+    ----------
+    repeats : int
+        Timed runs.
+
+    Returns
+    -------
+    float
+        Seconds.
+    """
+    from .scenarios import paper
+    from .simulate import simulate
+
     sc = paper("fig3")
+    simulate(sc, "qp2")
     walls = []
-    for _ in range(2):
+    for _ in range(repeats):
         start = time.perf_counter()
-        res = simulate(sc, "qp2", progress=False)
+        simulate(sc, "qp2")
         walls.append(time.perf_counter() - start)
-    steps = res.w.shape[0]
-    return {"steps": steps, "first_s": walls[0], "wall_s": walls[1],
-            "per_step_us": walls[1] / steps * 1e6}
+    return float(np.median(walls))
 
 
-def _fmt(x, scale, unit):
-    return "skipped" if x is None else f"{x * scale:10.2f} {unit}"
+def qp_peers(n_qps: int = 300) -> dict:
+    """Median time per agent-QP of cvxpy + Clarabel and of Clarabel with a reused solver.
+
+    The QPs are those of the first steps of fig3 (QP2), taken from a recorded run.
+
+    Parameters
+    ----------
+    n_qps : int
+        QPs solved by each.
+
+    Returns
+    -------
+    dict
+        ``cvxpy_clarabel_s``, ``clarabel_direct_s``.
+    """
+    import clarabel
+    import scipy.sparse as sp
+
+    from .control import CLARABEL_TOLERANCES, StepController
+    from .qp import ClarabelQP
+    from .scenarios import paper
+    from .simulate import simulate
+
+    sc = paper("fig3").replace(T=2.0)
+    res = simulate(sc, "qp2")
+    ctrl = StepController(sc, "qp2")
+    qps = []
+    for k in range(0, res.w.shape[0], max(1, res.w.shape[0] * 5 // n_qps)):
+        qp, _, _ = ctrl.qp_data(res.x1[k], res.x2[k], res.leader[k], 0.0)
+        qps.extend((qp, i) for i in range(sc.n_agents))
+    qps = qps[:n_qps]
+    ref = ClarabelQP("qp2", sc.slack_weight, CLARABEL_TOLERANCES)
+    cvx = [ref.solve_agent(qp, i)[4] for qp, i in qps]
+
+    settings = clarabel.DefaultSettings()
+    settings.verbose, settings.presolve_enable = False, False
+    for key, value in CLARABEL_TOLERANCES.items():
+        setattr(settings, key, value)
+    n_rows = qps[0][0].a.shape[0]
+
+    def data(qp, i):  # z = (w, delta); A z + s = b, s >= 0
+        a = np.vstack([[qp.clf_a[i], -1.0], np.column_stack([-qp.a[:, i], np.zeros(n_rows)])])
+        return a, np.concatenate([[-qp.clf_b[i]], qp.b[:, i]])
+
+    P = sp.csc_matrix(np.diag([2.0, 2.0 * sc.slack_weight]))
+    dense0, b0 = data(*qps[0])
+    A0 = sp.csc_matrix(np.ones_like(dense0))  # every entry stored: one sparsity pattern
+    A0.data[:] = dense0.ravel(order="F")
+    solver = clarabel.DefaultSolver(P, np.zeros(2), A0, b0,
+                                    [clarabel.NonnegativeConeT(n_rows + 1)], settings)
+    direct = []
+    for qp, i in qps:
+        dense, b = data(qp, i)
+        A0.data[:] = dense.ravel(order="F")
+        start = time.perf_counter()
+        solver.update(A=A0, b=b)
+        solver.solve()
+        direct.append(time.perf_counter() - start)
+    return {"cvxpy_clarabel_s": float(np.median(cvx)),
+            "clarabel_direct_s": float(np.median(direct))}
+
+
+def sweep_speedup(n_scenarios: int) -> dict:
+    """Wall time of :func:`safecbf.sweep` of paper-size scenarios, one worker and all cores.
+
+    Parameters
+    ----------
+    n_scenarios : int
+        Scenarios (random draws of fig3's position bound, T = 50 s, dt = 1e-3).
+
+    Returns
+    -------
+    dict
+        ``n``, ``workers``, ``one_s``, ``all_s``, ``speedup``.
+    """
+    from .scenarios import paper, vary
+    from .sweep import sweep
+
+    scenarios = vary(paper("fig3"), n=n_scenarios, seed=0, p=(2.5, 5.0))
+    workers = os.cpu_count() or 1
+    sweep(scenarios[:2], workers=1)  # load the compiled code in this process
+    start = time.perf_counter()
+    sweep(scenarios, workers=1)
+    one = time.perf_counter() - start
+    start = time.perf_counter()
+    sweep(scenarios, workers=workers)
+    every = time.perf_counter() - start
+    return {"n": n_scenarios, "workers": workers, "one_s": one, "all_s": every,
+            "speedup": one / every}
 
 
 def _size(text: str) -> int:
@@ -184,16 +265,19 @@ def main(argv=None) -> int:
     from .__main__ import OneLineParser
 
     parser = OneLineParser(prog="python -m safecbf.bench",
-                           description="Time the exact solver against the cvxpy + Clarabel "
-                                       "reference on rings of N agents, and the full fig3 run.")
+                           description="Time the compiled run (paper run and rings of N "
+                                       "agents), its per-QP peers, and sweeps.")
     parser.add_argument("--sizes", type=_size, nargs="+", default=list(SIZES),
                         metavar="N", help=f"numbers of agents (default: {list(SIZES)})")
-    parser.add_argument("--controller", default="qp2", choices=("clf", "qp1", "qp2"))
-    parser.add_argument("--paper-run", action=argparse.BooleanOptionalAction, default=True,
-                        help="time the full 5-agent, 50 000-step fig3 run first (default: on)")
+    parser.add_argument("--long", action="store_true",
+                        help="the issue's full targets: N = 10^5 x 10^4 steps, a sweep of "
+                             "1000 scenarios (several minutes)")
+    parser.add_argument("--sweep-scenarios", type=int, default=None,
+                        help="scenarios in the sweep measurement (default 40; 1000 with "
+                             "--long)")
     args = parser.parse_args(argv)
     try:
-        check_sizes(args.sizes, args.controller)
+        check_sizes(args.sizes)
         _print_table(args)
     except SafeCBFError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -209,25 +293,48 @@ def _print_table(args) -> None:
         print(line, flush=True)
 
     v = versions()
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     out(f"safecbf benchmark  python {v['python']}  numpy {v['numpy']}  numba {v['numba']}  "
-        f"cvxpy {v['cvxpy']}  clarabel {v['clarabel']}  {platform.machine()}  "
-        f"{os.cpu_count()} cores")
-    if args.paper_run:
-        pr = paper_run()
-        out(f"\npaper scenario fig3 (QP2, N = 5, {pr['steps']} steps), exact solver: "
-            f"{pr['wall_s']:.2f} s  ({pr['per_step_us']:.1f} us per simulated step, recording "
-            f"included); first run with compilation {pr['first_s']:.2f} s\n")
-    out(f"controller {args.controller}; median over the steps of each run")
-    head = (f"{'N':>6} | {'exact / step':>14} | {'exact / QP':>13} | {'clarabel / step':>16} | "
-            f"{'clarabel / QP':>14} | {'ratio':>8}")
+        f"{platform.machine()}  {os.cpu_count()} cores  load average {load[0]:.2f} "
+        f"{load[1]:.2f} {load[2]:.2f} (other processes slow every number)")
+    runs = LONG_RUNS if args.long else RUNS
+    head = (f"{'run':>22} | {'ns/agent-step':>13} | {'B/agent-step':>12} | {'cold s':>7} | "
+            f"{'warm s':>7} | {'peak MB':>8} | threads")
     out(head)
     out("-" * len(head))
-    for r in iter_rows(args.sizes, args.controller):
-        ratio = "" if r["ratio"] is None else f"{r['ratio']:7.0f}x"
-        out(f"{r['n']:>6} | {_fmt(r['exact_step_s'], 1e6, 'us'):>14} | "
-            f"{_fmt(r['exact_qp_s'], 1e6, 'us'):>13} | "
-            f"{_fmt(r['clarabel_step_s'], 1e3, 'ms'):>16} | "
-            f"{_fmt(r['clarabel_qp_s'], 1e6, 'us'):>14} | {ratio:>8}")
+    start = time.perf_counter()
+    measure_run(5, 10, "states")  # a new cache directory compiles here, once per machine
+    out(f"{'(priming the cache)':>22} | first process on this machine compiles; this one took "
+        f"{time.perf_counter() - start:.1f} s")
+    paper = measure_run(5, 50_000, "states")
+    paper["warm_s"] = paper_warm()
+    paper["ns_per_agent_step"] = paper["warm_s"] / 250_000 * 1e9
+    rows = [("paper fig3 5 x 50000", paper)]
+    out(_line(*rows[0]))
+    for n in args.sizes:
+        steps, record = runs.get(n, (1000, "states"))
+        row = measure_run(n, steps, record)
+        rows.append((f"ring {n} x {steps} {record}", row))
+        out(_line(*rows[-1]))
+    out("targets: paper warm <= 30 ms, cold <= 1.5 s; 10^4 x 1000 states <= 60 ns/agent-step; "
+        "10^5 x 10^4 summary <= 60 s and <= 2 GB")
+    peers = qp_peers()
+    exact = paper["ns_per_agent_step"] * 1e-9
+    out(f"\nper agent-QP: exact (compiled run, fig3) {exact * 1e9:.0f} ns; cvxpy + Clarabel "
+        f"{peers['cvxpy_clarabel_s'] * 1e6:.1f} us ({peers['cvxpy_clarabel_s'] / exact:.0f}x); "
+        f"Clarabel direct, reused solver {peers['clarabel_direct_s'] * 1e6:.1f} us "
+        f"({peers['clarabel_direct_s'] / exact:.0f}x)")
+    n_sweep = args.sweep_scenarios or (1000 if args.long else 40)
+    sw = sweep_speedup(n_sweep)
+    out(f"sweep of {sw['n']} paper-size scenarios (T = 50 s, dt = 1e-3): 1 worker "
+        f"{sw['one_s']:.1f} s, {sw['workers']} workers {sw['all_s']:.1f} s, speed-up "
+        f"{sw['speedup']:.2f}x (1000 scenarios: about {sw['all_s'] * 1000 / sw['n']:.0f} s; "
+        "target <= 60 s and >= 1.7x)")
+
+
+def _line(label: str, r: dict) -> str:
+    return (f"{label:>22} | {r['ns_per_agent_step']:13.1f} | {r['bytes_per_agent_step']:12.1f} | "
+            f"{r['cold_s']:7.2f} | {r['warm_s']:7.3f} | {r['peak_mb']:8.0f} | {r['threads']}")
 
 
 if __name__ == "__main__":
