@@ -185,6 +185,7 @@ def _notebook_html(nb, title: str, nav: str, edition: str) -> str:
     from nbconvert import HTMLExporter
     from nbconvert.preprocessors import TagRemovePreprocessor
 
+    nb = _without_widgets(nb)
     exporter = HTMLExporter(template_name="lab")
     exporter.mathjax_url = f"mathjax/MathJax.js?config={MATHJAX_CONFIG}"
     if edition == "student":
@@ -195,6 +196,25 @@ def _notebook_html(nb, title: str, nav: str, edition: str) -> str:
     # the static pages do not run; the report must open offline.
     body = body.replace(f'<script src="{exporter.require_js_url}"></script>', "")
     return re.sub(r"(<body[^>]*>)", lambda m: m.group(1) + nav, body, count=1)
+
+
+#: The MIME type of a live ipywidgets view: it needs a running kernel (and, in a static page,
+#: a widget manager fetched from a CDN), so the static report drops it; every notebook shows
+#: the figure of one call of the slider's callback above it instead.
+WIDGET_VIEW = "application/vnd.jupyter.widget-view+json"
+
+
+def _without_widgets(nb):
+    """Return a copy of ``nb`` without widget views and without the saved widget state."""
+    import copy
+
+    nb = copy.deepcopy(nb)
+    nb.metadata.pop("widgets", None)
+    for cell in nb.cells:
+        if cell.cell_type == "code":
+            cell.outputs = [o for o in cell.get("outputs", [])
+                            if WIDGET_VIEW not in o.get("data", {})]
+    return nb
 
 
 def _mathematics_html(env, nav_pages: list[dict]) -> str:
@@ -382,6 +402,13 @@ def render_index(record_dir, timings: dict | None = None, pages: dict | None = N
                         "caption": CAPTIONS[name],
                         "png": base64.b64encode(png.read_bytes()).decode()})
 
+    extra = []  # figures the notebooks recorded beyond the paper's six
+    for rec in _read(record_dir, "figure-*.json"):
+        png = record_dir / f"figure-{rec['name']}.png"
+        if rec["name"] not in FIGURES and png.exists():
+            extra.append({"name": rec["name"], "caption": rec["caption"],
+                          "png": base64.b64encode(png.read_bytes()).decode()})
+
     def href(notebook, section=None):
         page = pages.get(notebook)
         return None if page is None else page + (f"#{section}" if section else "")
@@ -405,7 +432,7 @@ def render_index(record_dir, timings: dict | None = None, pages: dict | None = N
         built=f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M UTC}", commit=_git_commit(),
         pages=page_list, summary=_summary(claims, safety, measurements["solver-agreement"]),
         claims=ledger, safety=safety, agreement=measurements["solver-agreement"]["text"],
-        parameters=_parameters(), figures=figures, findings=findings,
+        parameters=_parameters(), figures=figures, extra_figures=extra, findings=findings,
         explanations=explanations, environment=environment)
 
 
