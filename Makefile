@@ -32,8 +32,9 @@ report-teacher: venv
 lab: venv
 	$(VENV)/bin/jupyter lab notebooks
 
+# BENCH_ARGS=--long runs the issue's full targets (N = 10^5 x 10^4 steps, 1000-scenario sweep).
 bench: venv
-	$(PY) -m safecbf.bench
+	$(PY) -m safecbf.bench $(BENCH_ARGS)
 
 # Re-pin environment.txt from what the venv holds now (after deliberate upgrades).
 freeze: venv

@@ -158,3 +158,18 @@ def test_garbage_collector_paused_restores_the_collector():
     with pytest.raises(RuntimeError), garbage_collector_paused():
         raise RuntimeError
     assert gc.isenabled()
+
+
+def test_time_qps_times_each_step_of_both_solvers():
+    from safecbf.control import time_qps
+
+    sc = paper("fig3").replace(T=0.02)
+    exact = time_qps(sc, "qp2")
+    clar = time_qps(sc, "qp2", solver="clarabel", steps=5)
+    assert exact["qp_time"].shape == (20, 5) and clar["qp_time"].shape == (5, 5)
+    assert np.all(exact["qp_time"] > 0) and np.all(clar["qp_time"] > exact["qp_time"][:5])
+    assert np.all(exact["qp_time"] * 5 <= exact["step_time"][:, None])  # its share of a step
+    assert exact["setup_time_s"] >= 0 and isinstance(exact["gc_pauses"], list)
+    # the same closed loop as simulate
+    res = simulate(sc, "qp2")
+    assert res.steps_completed == 20
