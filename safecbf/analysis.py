@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from . import constraints as C
-from .qp import build_qp, check_controller
+from .qp import OPTIMAL, build_qp, check_controller, solve_exact
 from .scenario import Scenario
 
 __all__ = [
@@ -68,8 +68,8 @@ def feasible_region(scenario: Scenario, controller: str, agent: int, x1, x2) -> 
     )
     w01 = np.array([0.0, 1.0]).reshape((2,) + (1,) * x1.ndim)
     qp = build_qp(controller, s, scenario.slack_weight, w01=w01)
-    lower, upper, rows_ok = qp.interval()
-    return (lower <= upper) & rows_ok
+    # the solver's own verdict (it allows for rounding where a row's bound ties an input bound)
+    return solve_exact(qp)[2] == OPTIMAL
 
 
 def solver_agreement(scenario: Scenario, controller: str, n_states: int, seed: int = 0) -> dict:

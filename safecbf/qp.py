@@ -213,7 +213,9 @@ class QPData:
         Returns
         -------
         lower, upper : ndarray, shape (N,)
-            Bounds of the feasible interval (``lower > upper`` when empty).
+            Bounds of the feasible interval as computed. ``lower > upper`` by no more than
+            the rows' rounding allowance still counts as feasible (see
+            :func:`solve_agent_qp`): ask :func:`solve_exact` for the verdict.
         rows_without_w_hold : ndarray of bool, shape (N,)
             False where a row with ``a == 0`` has ``b < 0`` (no ``w`` can help).
         """
