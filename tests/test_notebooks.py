@@ -1,6 +1,7 @@
 """Every classroom notebook runs as Jupyter runs it, cleanly, and records what it measured."""
 
 import json
+import re
 from pathlib import Path
 
 import nbformat
@@ -35,6 +36,13 @@ def test_notebook_executes_cleanly_and_records_its_claims(path, tmp_path):
     images = [o for c in nb.cells for o in c.get("outputs", [])
               if "image/png" in o.get("data", {})]
     assert images, "the inline backend rendered no figure"
+    if path.stem == "05_qp2_safe_tracking":  # the team's animation, embedded offline
+        html = [o["data"]["text/html"] for c in nb.cells for o in c.get("outputs", [])
+                if "text/html" in o.get("data", {})]
+        anim = [h for h in html if "anim-state" in h or "Animation" in h]
+        assert anim and "data:image/png;base64," in anim[0], "no embedded animation"
+        assert not re.search(r"src=[\"']https?://", anim[0]), "the animation fetches from the web"
+        assert len(anim[0]) < 1_500_000, len(anim[0])
 
 
 @pytest.mark.notebook

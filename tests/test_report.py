@@ -138,7 +138,8 @@ def test_links_and_images_are_present(report):
     for stem, anchor in re.findall(r'href="([^"#:]+)\.html#([^"]+)"', text):
         page = (build / f"{stem}.html").read_text()
         assert f'id="{anchor}"' in page, (stem, anchor)
-    assert text.count("data:image/png;base64,") >= 6
+    assert text.count("data:image/png;base64,") >= 7
+    assert 'id="figure-qp1-vs-qp2"' in text and 'href="#more-figures"' in text  # beyond the six
     assert (build / "mathjax" / "MathJax.js").exists() and (build / MARKER).exists()
 
 

@@ -1,0 +1,90 @@
+"""The classroom scaffolding: sliders that redraw quickly, editions with and without answers."""
+
+import re
+import time
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import nbformat
+import pytest
+from matplotlib.figure import Figure
+
+from safecbf import widgets
+from safecbf.report import _notebook_html
+
+NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
+
+
+@pytest.mark.parametrize("explorer, values", [
+    (widgets.theorem1_explorer, [{"eps": 0.01}, {"eps": 0.5}]),
+    (widgets.bounds_explorer, [{"p": 3.0, "rho": 1.0}, {"p": 2.0, "rho": 3.5}]),
+    (widgets.braking_explorer, [{"alpha": 1.0}, {"alpha": 1.4}]),
+], ids=["eps", "p-rho", "alpha"])
+def test_every_slider_callback_builds_and_redraws(fig3, explorer, values):
+    update = explorer(fig3)
+    update(**values[0])  # first call: compiled code loads
+    plt.close("all")
+    for v in values:
+        start = time.perf_counter()
+        fig = update(**v)
+        fig.canvas.draw()
+        seconds = time.perf_counter() - start
+        assert isinstance(fig, Figure) and fig.axes
+        assert seconds < 2.0, f"{explorer.__name__}{v} took {seconds:.2f} s"  # ~0.1-0.4 s here
+        plt.close(fig)
+    assert widgets.sliders(update, **{k: (0.5, 1.5, 0.5) for k in values[0]}) is not None
+    plt.close("all")
+
+
+def _small_notebook():
+    nb = nbformat.v4.new_notebook(cells=[
+        nbformat.v4.new_markdown_cell("## Exercises\n1. Predict, then run."),
+        nbformat.v4.new_code_cell("print('the answer is 42')"),
+    ])
+    nb.cells[1].metadata["tags"] = ["answer"]
+    nb.cells[1].metadata["jupyter"] = {"source_hidden": True}
+    nb.cells[1].outputs = [nbformat.v4.new_output("stream", name="stdout",
+                                                  text="the answer is 42\n"),
+                           nbformat.v4.new_output("display_data", data={
+                               "text/plain": "interactive(...)",
+                               "application/vnd.jupyter.widget-view+json": {
+                                   "model_id": "abc", "version_major": 2,
+                                   "version_minor": 0}})]
+    nb.metadata["widgets"] = {"application/vnd.jupyter.widget-state+json": {"state": {}}}
+    return nb
+
+
+def test_teacher_edition_shows_answers_and_student_edition_does_not():
+    nb = _small_notebook()
+    student = _notebook_html(nb, "small", "", "student")
+    teacher = _notebook_html(nb, "small", "", "teacher")
+    assert "the answer is 42" in teacher and "the answer is 42" not in student
+    assert "Predict, then run" in student and "Predict, then run" in teacher
+    for html in (student, teacher):  # widget views need a kernel and a CDN: dropped
+        assert "widget-view" not in html and not re.search(r'src="https?://', html)
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_each_notebook_opens_with_objectives_and_has_exercises(path):
+    nb = nbformat.read(path, as_version=4)
+    head = "\n".join(c.source for c in nb.cells[:3])
+    assert "## Learning objectives" in head and "**Prerequisites.**" in head
+    assert "doi.org/10.1109/TAC.2023.3283697" in head and "Ames" in head
+    exercises = next(c.source for c in nb.cells if c.source.startswith("## Exercises"))
+    n = len(re.findall(r"^\d\. ", exercises, re.M))
+    assert 2 <= n <= 3, exercises
+    assert "Predict, then run" in exercises
+    answers = [c for c in nb.cells if "answer" in c.metadata.get("tags", [])]
+    assert len(answers) == n
+    assert all(c.metadata.get("jupyter", {}).get("source_hidden") for c in answers)
+
+
+def test_sliders_in_at_least_three_notebooks():
+    with_sliders = [p.stem for p in NOTEBOOKS
+                    if "widgets.sliders(" in p.read_text()]
+    assert len(with_sliders) >= 3, with_sliders
+
+
+def test_notebook_06_takes_leader_and_bounds_from_the_scenario():
+    text = (Path(__file__).parent.parent / "notebooks" / "06_position_bounds.ipynb").read_text()
+    assert "4 * np.cos" not in text and "cos(0.2" not in text
