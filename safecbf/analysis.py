@@ -219,6 +219,8 @@ def safety_margins(result) -> dict:
     acceleration is constant, so the velocity is monotone and the position is a parabola
     whose only interior extremum lies where the velocity crosses zero, at
     :math:`x_1(t_k) - x_2(t_k)^2 / (2a_k)`. Velocity and input extremes lie at the samples.
+    The run keeps these maxima and minima as it goes, in every record mode (see
+    :meth:`~safecbf.simulate.SimulationResult.safety_margins`); this reads them.
 
     Parameters
     ----------
@@ -233,23 +235,7 @@ def safety_margins(result) -> dict:
         ``input_excess`` (largest excess over the bound, 0 when it held) and
         ``infeasible_steps`` (agent-steps without a QP solution).
     """
-    viol = result.violations()
-    x1, x2 = result.x1, result.x2
-    acc = np.diff(x2, axis=0) / np.diff(result.t)[:, None]
-    turns = (x2[:-1] * x2[1:] < 0) & (acc != 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        peak = np.where(turns, np.abs(x1[:-1] - x2[:-1] ** 2 / (2 * acc)), 0.0)
-    between = np.max(peak - result.p, axis=0, initial=-np.inf) if peak.size else np.zeros(0)
-    between = np.where(between > 1e-12 * result.p, between, 0.0)
-    return {
-        "min_h_plus": float(result.h_r_plus.min()), "min_h_minus": float(result.h_r_minus.min()),
-        "min_h_s": float(result.h_s.min()),
-        "position_excess": float(viol["position"].max()),
-        "position_excess_between_samples": float(between.max(initial=0.0)),
-        "velocity_excess": float(viol["velocity"].max()),
-        "input_excess": float(viol["input"].max()),
-        "infeasible_steps": int(result.infeasible_steps()["count"]),
-    }
+    return result.safety_margins()
 
 
 def record_safety(name: str, result) -> dict:
