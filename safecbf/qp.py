@@ -1,4 +1,4 @@
-r"""The controllers' QPs: one data builder, two solvers (spec §5).
+r"""The controllers' QPs: one data builder, two solvers (mathematics §5).
 
 Each agent solves
 
@@ -331,7 +331,7 @@ def row_allowance(ak, bk, w):
 
 @C.jittable
 def solve_agent_qp(clf_a, clf_b, a, b, slack_weight):
-    r"""Solve one agent's QP in closed form (spec §5).
+    r"""Solve one agent's QP in closed form (mathematics §5).
 
     .. math::
 
@@ -453,7 +453,7 @@ def _solve_arrays(qp: QPData):
 
 
 def solve_exact(qp: QPData):
-    r"""Solve every agent's QP in closed form (spec §5), compiled, no Python loop over agents.
+    r"""Solve every agent's QP in closed form (mathematics §5), compiled, no loop in Python.
 
     .. math::
 

@@ -17,3 +17,19 @@ def test_readme_python_examples_run():
     finally:
         CONTROLLERS.clear()
         CONTROLLERS.update(saved)
+
+
+def test_nothing_points_outside_the_repository():
+    """The project states its mathematics itself: no pointer to files a clone does not have."""
+    import subprocess
+
+    root = README.parent
+    files = subprocess.run(["git", "ls-files"], cwd=root, capture_output=True, text=True,
+                           check=True).stdout.split()
+    outside = ("../" + "shared", "spec" + ".md", "spec" + " §")  # split: this file is scanned
+    hits = [(f, word) for f in files if (root / f).is_file() and not f.endswith(".png")
+            for word in outside if word in (root / f).read_text(errors="ignore")]
+    assert not hits, hits
+    for link in re.findall(r"\]\(([^)#]+)\)", README.read_text()):
+        if not link.startswith(("http://", "https://")):
+            assert (root / link).exists(), link
