@@ -49,6 +49,7 @@ __all__ = [
     "braking_cbf_plus",
     "clf_condition",
     "consensus_errors",
+    "consensus_errors_csr",
     "desired_velocity",
     "exponential_position_cbf",
     "h_r_minus",
@@ -169,6 +170,57 @@ def braking_barriers(x1, x2, p, gamma):
 
 
 # --------------------------------------------------------------------------- desired dynamics
+@jittable
+def consensus_errors_csr(indptr, indices, data, leader_weights, x1, x2, x01, x02, xi, xi_dot):
+    r"""Local consensus errors :math:`\xi_i` and :math:`\dot\xi_i` (§2, §3), written into arrays.
+
+    .. math::
+
+        \xi_i = \sum_{j=0}^N a_{ij}(x_{i1} - x_{j1}), \qquad
+        \dot\xi_i = \sum_{j=0}^N a_{ij}(x_{i2} - x_{j2})
+
+    computed as :math:`\xi = L x_1 + a_0 \circ (x_1 - x_{01})` with the follower graph's
+    Laplacian :math:`L = D - A` in compressed-row form (the term :math:`j = 0` is the leader's).
+    Each row of :math:`L x` is summed in stored order from 0, as scipy's ``csr_array @ x``
+    does. This is the one definition: :func:`consensus_errors` calls it compiled, and the
+    compiled run (:mod:`safecbf.kernels`) calls it on preallocated arrays, so nothing is
+    allocated per step.
+
+    Parameters
+    ----------
+    indptr, indices, data : ndarray
+        The Laplacian's compressed rows (scipy's ``csr_array`` fields).
+    leader_weights : ndarray, shape (N,)
+        :math:`a_{i0}`.
+    x1, x2 : ndarray, shape (N,)
+        Follower positions and velocities.
+    x01, x02 : float
+        Leader position, and the leader velocity the followers use (0 when unknown).
+    xi, xi_dot : ndarray, shape (N,)
+        Outputs, overwritten.
+    """
+    for i in range(x1.shape[0]):
+        lx1, lx2 = 0.0, 0.0  # row i of L x1 and L x2
+        for jj in range(indptr[i], indptr[i + 1]):
+            lx1 += data[jj] * x1[indices[jj]]
+            lx2 += data[jj] * x2[indices[jj]]
+        xi[i] = lx1 + leader_weights[i] * (x1[i] - x01)
+        xi_dot[i] = lx2 + leader_weights[i] * (x2[i] - x02)
+
+
+_consensus_errors_compiled = None
+
+
+def _csr_fields(laplacian):
+    """``indptr, indices, data`` of a Laplacian (scipy sparse, compressed rows, or dense)."""
+    if not all(hasattr(laplacian, f) for f in ("indptr", "indices", "data")) or getattr(
+            laplacian, "format", "csr") != "csr":
+        import scipy.sparse as sp
+
+        laplacian = sp.csr_array(laplacian)
+    return laplacian.indptr, laplacian.indices, np.asarray(laplacian.data, dtype=float)
+
+
 def consensus_errors(laplacian, leader_weights, x1, x2, x01, x02):
     r"""Local consensus errors :math:`\xi_i` and :math:`\dot\xi_i` (§2, §3).
 
@@ -177,10 +229,12 @@ def consensus_errors(laplacian, leader_weights, x1, x2, x01, x02):
         \xi_i = \sum_{j=0}^N a_{ij}(x_{i1} - x_{j1}), \qquad
         \dot\xi_i = \sum_{j=0}^N a_{ij}(x_{i2} - x_{j2})
 
+    :func:`consensus_errors_csr` (the definition), compiled, on fresh output arrays.
+
     Parameters
     ----------
     laplacian : sparse array, shape (N, N)
-        L = D - A of the follower graph.
+        L = D - A of the follower graph (a dense array is converted to compressed rows).
     leader_weights : ndarray, shape (N,)
         :math:`a_{i0}`.
     x1, x2 : ndarray, shape (N,)
@@ -192,8 +246,19 @@ def consensus_errors(laplacian, leader_weights, x1, x2, x01, x02):
     -------
     xi, xi_dot : ndarray, shape (N,)
     """
-    xi = laplacian @ x1 + leader_weights * (x1 - x01)
-    xi_dot = laplacian @ x2 + leader_weights * (x2 - x02)
+    global _consensus_errors_compiled
+    if _consensus_errors_compiled is None:
+        from numba import njit
+
+        _consensus_errors_compiled = njit(cache=True)(consensus_errors_csr)
+    indptr, indices, data = _csr_fields(laplacian)
+    x1 = np.ascontiguousarray(x1, dtype=float)
+    x2 = np.ascontiguousarray(x2, dtype=float)
+    a0 = np.ascontiguousarray(np.broadcast_to(np.asarray(leader_weights, dtype=float),
+                                              x1.shape))
+    xi, xi_dot = np.empty(x1.shape), np.empty(x1.shape)
+    _consensus_errors_compiled(indptr, indices, data, a0, x1, x2, float(x01), float(x02), xi,
+                               xi_dot)
     return xi, xi_dot
 
 

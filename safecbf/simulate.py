@@ -148,39 +148,40 @@ def new_accumulators(n_agents: int, n_samples: int) -> dict:
 
 
 @register_jitable(inline="always")
-def accumulate_state(i, k, x1, x2, x01, p, v, gamma, acc, series):
-    """Fold agent ``i``'s state at sample ``k`` into the accumulators (maxima, minima, errors).
+def accumulate_state(i, a, b, x01, p, v, gamma, acc):
+    """Fold agent ``i``'s state at a sample into the accumulators (maxima, minima, errors).
+
+    Only ``acc`` is an array: an inlined function's array arguments cost reference counting
+    per call, which per agent and step was a good part of the compiled run.
 
     Parameters
     ----------
-    i, k : int
-        Agent and sample.
-    x1, x2 : ndarray, shape (N,)
-        State at the sample.
+    i : int
+        Agent.
+    a, b : float
+        Its position and velocity at the sample.
     x01 : float
         Leader position.
-    p, v, gamma : ndarray, shape (N,)
-        Bounds and guaranteed decelerations.
+    p, v, gamma : float
+        Its bounds and guaranteed deceleration.
     acc : ndarray, shape (len(ACC_ROWS), N)
-        Accumulators, updated in place.
-    series : ndarray, shape (2, n + 1)
-        Per-sample squared tracking errors (filled by the caller from rows 18, 19).
+        Accumulators, updated in place (rows 18, 19: the sample's squared tracking errors,
+        which the caller sums into the per-sample series).
     """
-    a, b = x1[i], x2[i]
-    acc[0, i] = max(acc[0, i], abs(a) - p[i])
-    acc[1, i] = max(acc[1, i], abs(b) - v[i])
-    acc[3, i] = min(acc[3, i], C.h_r_plus(a, b, p[i], gamma[i]))
-    acc[4, i] = min(acc[4, i], C.h_r_minus(a, b, p[i], gamma[i]))
-    acc[5, i] = min(acc[5, i], C.velocity_barrier(b, v[i]))
-    acc[6, i] = min(acc[6, i], C.position_barrier(a, p[i]))
+    acc[0, i] = max(acc[0, i], abs(a) - p)
+    acc[1, i] = max(acc[1, i], abs(b) - v)
+    acc[3, i] = min(acc[3, i], C.h_r_plus(a, b, p, gamma))
+    acc[4, i] = min(acc[4, i], C.h_r_minus(a, b, p, gamma))
+    acc[5, i] = min(acc[5, i], C.velocity_barrier(b, v))
+    acc[6, i] = min(acc[6, i], C.position_barrier(a, p))
     acc[7, i] = max(acc[7, i], abs(a))
     e = a - x01
-    r = a - reachable_position(x01, p[i])
+    r = a - reachable_position(x01, p)
     acc[18, i] = e * e
     acc[19, i] = r * r
 
 
-@register_jitable(inline="always")
+@register_jitable
 def accumulate_input(i, w, status, g, q, x1_old, x2_old, x2_new, accel, p, acc):
     """Fold agent ``i``'s input of one step into the accumulators.
 
@@ -1763,9 +1764,11 @@ def simulate_desired_dynamics(scenario: Scenario, eps: float | None = None,
     x = np.empty((n_steps + 1, scenario.n_agents))
     x[0] = scenario.x1_0
     zero = np.zeros(scenario.n_agents)
-    dense_L = scenario.laplacian.toarray()
+    from .control import _canonical_laplacian
+
+    L = _canonical_laplacian(scenario)
     for k in range(n_steps):
-        xi, _ = C.consensus_errors(dense_L, scenario.leader_weights, x[k], zero, lead[k], 0.0)
+        xi, _ = C.consensus_errors(L, scenario.leader_weights, x[k], zero, lead[k], 0.0)
         x_d2, _ = C.desired_velocity(xi, zero, scenario.k1, scenario.k2, eps)
         x[k + 1] = x[k] + dt * x_d2
     err = np.linalg.norm(x - lead[:, None], axis=1)
