@@ -299,7 +299,7 @@ def _print_table(args) -> None:
         f"{load[1]:.2f} {load[2]:.2f} (other processes slow every number)")
     runs = LONG_RUNS if args.long else RUNS
     head = (f"{'run':>22} | {'ns/agent-step':>13} | {'B/agent-step':>12} | {'cold s':>7} | "
-            f"{'warm s':>7} | {'peak MB':>8} | threads")
+            f"{'warm s':>7} | {'peak MB':>8} | threads | load")
     out(head)
     out("-" * len(head))
     start = time.perf_counter()
@@ -329,12 +329,18 @@ def _print_table(args) -> None:
     out(f"sweep of {sw['n']} paper-size scenarios (T = 50 s, dt = 1e-3): 1 worker "
         f"{sw['one_s']:.1f} s, {sw['workers']} workers {sw['all_s']:.1f} s, speed-up "
         f"{sw['speedup']:.2f}x (1000 scenarios: about {sw['all_s'] * 1000 / sw['n']:.0f} s; "
-        "target <= 60 s and >= 1.7x)")
+        f"target <= 60 s and >= 1.7x)  load {_load()}")
 
 
 def _line(label: str, r: dict) -> str:
     return (f"{label:>22} | {r['ns_per_agent_step']:13.1f} | {r['bytes_per_agent_step']:12.1f} | "
-            f"{r['cold_s']:7.2f} | {r['warm_s']:7.3f} | {r['peak_mb']:8.0f} | {r['threads']}")
+            f"{r['cold_s']:7.2f} | {r['warm_s']:7.3f} | {r['peak_mb']:8.0f} | {r['threads']:>7} | "
+            f"{_load()}")
+
+
+def _load() -> str:
+    """Return the 1-minute load average now (each row carries the load it was measured under)."""
+    return f"{os.getloadavg()[0]:.2f}" if hasattr(os, "getloadavg") else "n/a"
 
 
 if __name__ == "__main__":

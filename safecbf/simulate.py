@@ -147,12 +147,13 @@ def new_accumulators(n_agents: int, n_samples: int) -> dict:
             "first": np.full(1, -1, dtype=np.int64)}
 
 
-@register_jitable(inline="always")
+@register_jitable
 def accumulate_state(i, a, b, x01, p, v, gamma, acc):
     """Fold agent ``i``'s state at a sample into the accumulators (maxima, minima, errors).
 
-    Only ``acc`` is an array: an inlined function's array arguments cost reference counting
-    per call, which per agent and step was a good part of the compiled run.
+    Only ``acc`` is an array, and the compiled run makes a plain call (no
+    ``inline="always"``): Numba counts references, per agent and step, to every array an
+    inlined function receives, which was a good part of the compiled run's time.
 
     Parameters
     ----------
