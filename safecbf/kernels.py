@@ -159,7 +159,7 @@ def rows_at(x1s, x2s, lead, lead_vel, csr, a0, per_agent, scalars):
 def _run(k0, k1, every, policy, n_blocks, xa, xb, lead_pos, used_vel, csr, a0, per_agent,
          scalars, gain, drift, g, q, dt, half_dt2, rec_x1, rec_x2, rec_w, rec_delta,
          rec_status, full, rec_lower, rec_upper, rec_a, rec_b, w, delta, status, lower,
-         upper, clf, acc, first, series, progress):
+         upper, acc, first, series, progress):
     n = xa.shape[0]
     p, v, w_max, gamma = per_agent[0], per_agent[1], per_agent[2], per_agent[5]
     cols = np.empty((n_blocks, 2, N_ROWS))
@@ -184,7 +184,7 @@ def _run(k0, k1, every, policy, n_blocks, xa, xb, lead_pos, used_vel, csr, a0, p
                 if not ok and policy != RAISE:
                     wi = fallback_input(policy, lo, up, xb[i], w_max[i])
                     di = implied_slack(clf_ai, clf_bi, wi)
-                w[i], delta[i], clf[0, i], clf[1, i] = wi, di, clf_ai, clf_bi
+                w[i], delta[i] = wi, di
                 if record_rows:
                     for r in range(N_ROWS):
                         rec_a[j, r, i] = col_a[r]

@@ -1635,7 +1635,7 @@ def _run_compiled(mod, sc, n_total, every, policy, n_threads, xa, xb, lead_pos, 
     csr = CSR(*const["csr"])
     g, q = np.array(sc.g, dtype=float), np.array(sc.q, dtype=float)
     scratch = [np.empty(n), np.empty(n), np.zeros(n, dtype=np.int8), np.empty(n),
-               np.empty(n), np.empty((2, n))]
+               np.empty(n)]
     progress = np.zeros(2, dtype=np.int64)
     progress[1] = -1
     info["_progress"] = progress
