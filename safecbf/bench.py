@@ -213,6 +213,12 @@ def qp_peers(n_qps: int = 300) -> dict:
 def sweep_speedup(n_scenarios: int) -> dict:
     """Wall time of :func:`safecbf.sweep` of paper-size scenarios, one worker and all cores.
 
+    A sweep with several workers pays a fixed start-up (each spawned process imports safecbf
+    and loads the compiled code from the disk cache, about a second), which a short sweep
+    cannot amortise. It is measured on its own (a sweep of one very short scenario per
+    worker), so that the projection to 1000 scenarios is start-up + 1000 x time per scenario
+    rather than a short sweep scaled up.
+
     Parameters
     ----------
     n_scenarios : int
@@ -221,7 +227,9 @@ def sweep_speedup(n_scenarios: int) -> dict:
     Returns
     -------
     dict
-        ``n``, ``workers``, ``one_s``, ``all_s``, ``speedup``.
+        ``n``, ``workers``, ``one_s``, ``all_s``, ``speedup`` (measured on ``n``),
+        ``startup_s`` (the workers' start-up), and ``one_1000_s``, ``all_1000_s``,
+        ``speedup_1000`` (projected to 1000 scenarios).
     """
     from .scenarios import paper, vary
     from .sweep import sweep
@@ -235,8 +243,15 @@ def sweep_speedup(n_scenarios: int) -> dict:
     start = time.perf_counter()
     sweep(scenarios, workers=workers)
     every = time.perf_counter() - start
+    tiny = [sc.replace(T=1e-3, name=f"startup-{k}") for k, sc in enumerate(scenarios[:workers])]
+    start = time.perf_counter()
+    sweep(tiny, workers=workers)
+    startup = time.perf_counter() - start if workers > 1 else 0.0
+    one_1000 = one * 1000 / n_scenarios
+    all_1000 = startup + max(every - startup, 0.0) * 1000 / n_scenarios
     return {"n": n_scenarios, "workers": workers, "one_s": one, "all_s": every,
-            "speedup": one / every}
+            "speedup": one / every, "startup_s": startup, "one_1000_s": one_1000,
+            "all_1000_s": all_1000, "speedup_1000": one_1000 / all_1000}
 
 
 def _size(text: str) -> int:
@@ -328,8 +343,10 @@ def _print_table(args) -> None:
     sw = sweep_speedup(n_sweep)
     out(f"sweep of {sw['n']} paper-size scenarios (T = 50 s, dt = 1e-3): 1 worker "
         f"{sw['one_s']:.1f} s, {sw['workers']} workers {sw['all_s']:.1f} s, speed-up "
-        f"{sw['speedup']:.2f}x (1000 scenarios: about {sw['all_s'] * 1000 / sw['n']:.0f} s; "
-        f"target <= 60 s and >= 1.7x)  load {_load()}")
+        f"{sw['speedup']:.2f}x; workers' start-up {sw['startup_s']:.1f} s; 1000 scenarios "
+        f"projected: 1 worker {sw['one_1000_s']:.0f} s, {sw['workers']} workers "
+        f"{sw['all_1000_s']:.0f} s, {sw['speedup_1000']:.2f}x (target <= 60 s and >= 1.7x)  "
+        f"load {_load()}")
 
 
 def _line(label: str, r: dict) -> str:
