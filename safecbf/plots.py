@@ -11,7 +11,7 @@ from .simulate import SimulationResult
 
 __all__ = ["animate_team", "barrier_panel", "compare_qp1_qp2", "draw_bounds", "draw_graph",
            "feasibility_map", "figure_panels", "infeasible_timeline", "interval_panel",
-           "interval_picture", "legend_outside"]
+           "interval_picture", "legend_outside", "offline_jshtml"]
 
 COLORS = plt.get_cmap("tab10").colors
 
@@ -420,7 +420,7 @@ def animate_team(results: dict, frames: int = 40, dpi: int = 50, every_s: float 
     Returns
     -------
     matplotlib.animation.FuncAnimation
-        Embed it offline with ``HTML(anim.to_jshtml())``.
+        Embed it offline with ``HTML(offline_jshtml(anim))``.
     """
     from matplotlib.animation import FuncAnimation
 
@@ -462,3 +462,41 @@ def animate_team(results: dict, frames: int = 40, dpi: int = 50, every_s: float 
     anim = FuncAnimation(fig, draw, frames=frames, interval=150, blit=False)
     plt.close(fig)
     return anim
+
+
+#: Matplotlib's animation player draws its buttons with Font Awesome icons fetched from a
+#: CDN; offline, the same buttons get these characters instead.
+_PLAYER_ICONS = {
+    "fa fa-minus": "&minus;", "fa fa-plus": "+", "fa fa-fast-backward": "&#9198;",
+    "fa fa-step-backward": "&#9664;&#124;", "fa fa-play fa-flip-horizontal": "&#9664;",
+    "fa fa-pause": "&#10074;&#10074;", "fa fa-play": "&#9654;",
+    "fa fa-step-forward": "&#124;&#9654;", "fa fa-fast-forward": "&#9197;",
+}
+
+
+def offline_jshtml(anim, default_mode: str = "once") -> str:
+    """Return an animation as a self-contained HTML player that fetches nothing.
+
+    :meth:`matplotlib.animation.Animation.to_jshtml` embeds every frame, but links a
+    stylesheet from a CDN for the buttons' icons; a page that must open offline drops that
+    link and labels the buttons with characters.
+
+    Parameters
+    ----------
+    anim : matplotlib.animation.Animation
+        The animation (for example from :func:`animate_team`).
+    default_mode : {"once", "loop", "reflect"}
+        What the player does at the last frame.
+
+    Returns
+    -------
+    str
+        HTML with the frames inline.
+    """
+    import re
+
+    html = anim.to_jshtml(default_mode=default_mode)
+    html = re.sub(r'<link rel="stylesheet"\s+href="https?://[^"]*font-awesome[^"]*">', "", html)
+    for cls, char in _PLAYER_ICONS.items():
+        html = html.replace(f'<i class="{cls}"></i>', char)
+    return html

@@ -88,3 +88,21 @@ def test_sliders_in_at_least_three_notebooks():
 def test_notebook_06_takes_leader_and_bounds_from_the_scenario():
     text = (Path(__file__).parent.parent / "notebooks" / "06_position_bounds.ipynb").read_text()
     assert "4 * np.cos" not in text and "cos(0.2" not in text
+
+
+def test_offline_player_fetches_nothing_and_labels_its_buttons():
+    import re
+
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import FuncAnimation
+
+    from safecbf import plots
+
+    fig, ax = plt.subplots()
+    (line,) = ax.plot([0.0], [0.0])
+    anim = FuncAnimation(fig, lambda k: (line.set_data([0, k], [0, k]),), frames=3)
+    html = plots.offline_jshtml(anim)
+    plt.close(fig)
+    assert "data:image/png;base64," in html
+    assert not re.search(r"(src|href)=[\"']?\s*https?://", html), "the player fetches"
+    assert 'class="fa' not in html  # every icon replaced by a character

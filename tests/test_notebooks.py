@@ -41,7 +41,8 @@ def test_notebook_executes_cleanly_and_records_its_claims(path, tmp_path):
                 if "text/html" in o.get("data", {})]
         anim = [h for h in html if "anim-state" in h or "Animation" in h]
         assert anim and "data:image/png;base64," in anim[0], "no embedded animation"
-        assert not re.search(r"src=[\"']https?://", anim[0]), "the animation fetches from the web"
+        assert not re.search(r"(src|href)=[\"']?\s*https?://", anim[0]), \
+            "the animation fetches from the web"
         assert len(anim[0]) < 1_500_000, len(anim[0])
 
 
