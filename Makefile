@@ -22,11 +22,11 @@ test: lint
 	$(PY) -m pytest
 
 report: venv
-	$(PY) -m safecbf report
+	@$(PY) -m safecbf report
 
 # The same report with the exercises' answers shown, in its own directory.
 report-teacher: venv
-	$(PY) -m safecbf report --teacher --out reports/build-teacher
+	@$(PY) -m safecbf report --teacher --out reports/build-teacher
 
 # The notebooks in JupyterLab, with the project's kernel (the one in .venv).
 lab: venv
