@@ -61,8 +61,10 @@ def _fmt_summary(s: dict) -> str:
         f"{inf['solver_failures']}",
         f"tracking RMS over the second half: {s['tracking_rms_second_half']:.4f} from the "
         f"leader, {s['reachable_tracking_rms_second_half']:.4f} from the leader clipped to ±p",
-        f"per-agent QP time: mean {s['qp_time_mean_s'] * 1e6:.2f} us, "
-        f"max {s['qp_time_max_s'] * 1e6:.2f} us",
+        (f"per-agent QP time: mean {s['qp_time_mean_s'] * 1e6:.2f} us, "
+         f"max {s['qp_time_max_s'] * 1e6:.2f} us" if s["solver"] == "clarabel" else
+         f"wall time per simulated step: {s['step_time_mean_s'] * 1e6:.2f} us (the whole run "
+         "compiled; single QPs are not timed: safecbf.control.time_qps times them)"),
     ]
     return "\n".join(lines)
 

@@ -43,7 +43,8 @@ C7_TRACKING_FACTOR = 1.25
 #: C2: "practical tracking" means an RMS error below this fraction of the error of an agent
 #: that stays at the origin (the leader's own RMS).
 C2_TRACKING_FRACTION = 0.25
-#: C8: an agent "cannot follow" when it stays this far short of the leader's peak |x_01|.
+#: C8: an agent is held back when it stays this far short of the nearer of its own bound and
+#: the leader's peak |x_01|.
 C8_SHORTFALL = 0.5
 #: C9: the paper's bound on a local QP solve, in seconds.
 C9_LIMIT_S = 0.05
@@ -190,14 +191,15 @@ def _describe_c5(v):
 
 # --------------------------------------------------------------------------- C6
 def _judge_c6(v):
-    fewer = v["reversals_fig4"] < v["reversals_fig3"]
-    smaller = v["tv_u_fig4"] < v["tv_u_fig3"]
-    return _three(fewer and smaller, fewer or smaller)
+    # Chattering is judged by the reversals alone: the total variation of u = w / g scales
+    # with the mass the controller assumes, which Fig. 4 takes heavier (the true masses).
+    return REPRODUCED if v["reversals_fig4"] < v["reversals_fig3"] else NOT_REPRODUCED
 
 
 def _describe_c6(v):
     return (f"mean input reversals per agent over {v['T']:g} s: {v['reversals_fig4']:.0f} "
-            f"(Fig. 4) against {v['reversals_fig3']:.0f} (Fig. 3); mean total variation of u "
+            f"(Fig. 4) against {v['reversals_fig3']:.0f} (Fig. 3); mean total variation of the "
+            f"commanded acceleration w {v['tv_w_fig4']:.1f} against {v['tv_w_fig3']:.1f}, of u "
             f"{v['tv_u_fig4']:.1f} against {v['tv_u_fig3']:.1f}")
 
 
@@ -210,20 +212,27 @@ def _judge_c7(v):
 def _describe_c7(v):
     return (f"{_safety_text(v['safety'])}; RMS error from the leader after t = {AFTER_S:g} s "
             f"{v['rms']:.3f}, against {v['rms_clf']:.3f} for the unconstrained CLF-only run "
-            f"(which reaches |x_i1| = {v['clf_max_abs_x1']:.2f}, beyond p = 5)")
+            f"(which reaches |x_i1| = {v['clf_max_abs_x1']:.2f})")
 
 
 # --------------------------------------------------------------------------- C8
+def _shortfalls(v):
+    """How far each agent stays from where it may go: its own bound or the leader's peak."""
+    return [min(p, v["leader_peak"]) - r for p, r in zip(v["p"], v["reach"], strict=True)]
+
+
 def _judge_c8(v):
-    short = max(v["leader_peak"] - r for r in v["reach"]) > C8_SHORTFALL
-    return _three(_safe(v) and short, _safe(v))
+    held_back = max(_shortfalls(v)) > C8_SHORTFALL
+    return _three(_safe(v) and held_back, _safe(v))
 
 
 def _describe_c8(v):
     reach = ", ".join(f"{r:.2f}" for r in v["reach"])
     bounds = ", ".join(f"{p:g}" for p in v["p"])
+    worst = max(range(len(v["reach"])), key=lambda i: _shortfalls(v)[i])
     return (f"{_safety_text(v['safety'])}; max |x_i1| per agent: {reach} (bounds {bounds}; "
-            f"the leader reaches {v['leader_peak']:.2f})")
+            f"the leader reaches {v['leader_peak']:.2f}); agent {worst + 1} stays "
+            f"{_shortfalls(v)[worst]:.2f} short of where its own bound would let it go")
 
 
 # --------------------------------------------------------------------------- C9
@@ -292,9 +301,9 @@ CLAIMS = {c.key: c for c in [
           "continuous (no chattering)",
           "how often each input reverses direction, and the inputs' total variation, in "
           "Fig. 4 against Fig. 3",
-          "reproduced when Fig. 4's inputs reverse less often and have a smaller total "
-          "variation than Fig. 3's; partly when only one of the two holds; not reproduced "
-          "when neither does",
+          "reproduced when Fig. 4's inputs reverse direction less often than Fig. 3's; not "
+          "reproduced otherwise (the total variations are shown, not judged: u = w/g scales "
+          "with the mass the controller assumes, and Fig. 4 assumes the heavier true masses)",
           _judge_c6, _describe_c6, "05_qp2_safe_tracking", "c6"),
     Claim("C7", "Fig. 5: with p = 5 the agents track the leader within the constraints",
           "bound excess and infeasible steps of Fig. 5's run, and its RMS tracking error "
@@ -308,8 +317,9 @@ CLAIMS = {c.key: c for c in [
           "all stay safe",
           "bound excess and infeasible steps of Fig. 6's run, and how far each agent gets",
           f"reproduced when there is {_SAFE_SENTENCE}, and some agent stays more than "
-          f"{C8_SHORTFALL:g} short of the leader's peak; partly when safe but every agent "
-          "follows; not reproduced when unsafe",
+          f"{C8_SHORTFALL:g} short of the nearer of its own bound and the leader's peak (held "
+          "back by its neighbours, not only by its box); partly when safe but every agent "
+          "gets as far as its box allows; not reproduced when unsafe",
           _judge_c8, _describe_c8, "06_position_bounds", "c8"),
     Claim("C9", "The local QP solve time is below 0.05 s",
           "the distribution of wall times per agent-QP of both solvers, with Python's garbage "

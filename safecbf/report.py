@@ -506,8 +506,14 @@ def build_report(out="reports/build", notebooks: list[Path] | None = None,
     notebooks = sorted(NOTEBOOKS.glob("*.ipynb")) if notebooks is None else \
         [Path(p) for p in notebooks]
     _check_target(out)  # at once, before waiting for another build
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with _locked(out):
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        lock = _locked(out)
+        lock.__enter__()
+    except OSError as exc:
+        raise ReportError(f"--out {out}: cannot write in {out.parent} "
+                          f"({exc.strerror or exc}); choose a directory you can write") from None
+    try:
         _check_target(out)  # again: the build we waited for may have changed it
         tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
         umask = os.umask(0)
@@ -522,5 +528,7 @@ def build_report(out="reports/build", notebooks: list[Path] | None = None,
             raise
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
+    finally:
+        lock.__exit__(None, None, None)
     _progress(f"report: {out / 'index.html'} ({time.perf_counter() - start:.1f} s)")
     return out / "index.html"

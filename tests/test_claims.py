@@ -67,11 +67,13 @@ CASES = [
     ("C5", (("safety", "velocity_excess"), 1e-3), "not reproduced"),
     ("C5", (("safety", "input_excess"), 1e-3), "not reproduced"),
     ("C5", (("safety", "infeasible_steps"), 1), "not reproduced"),
-    ("C6", (("reversals_fig4",), 2000), "partly"),
-    ("C6", (("tv_u_fig4",), 200.0), "partly"),
+    ("C6", (("reversals_fig4",), 2000), "not reproduced"),
+    ("C6", (("reversals_fig4",), 1023), "not reproduced"),      # as many: not fewer
+    ("C6", (("tv_u_fig4",), 200.0), "reproduced"),              # u's variation is not judged
     ("C7", (("rms",), 0.49), "partly"),                         # 0.49 > 1.25 x 0.389
     ("C7", (("safety", "position_excess"), 0.2), "not reproduced"),
-    ("C8", (("reach",), [3.9, 3.9, 3.9, 3.9, 3.9]), "partly"),  # every agent follows
+    ("C8", (("reach",), [1.97, 2.9, 1.97, 3.9, 1.97]), "partly"),  # each as far as its box
+    ("C8", (("reach",), [1.97, 2.9, 1.97, 3.4, 1.97]), "reproduced"),  # agent 4 held back
     ("C8", (("safety", "infeasible_steps"), 4), "not reproduced"),
     ("C9", (("clarabel_p99_s",), 0.06), "partly"),
     ("C9", (("exact_p99_s",), 0.06), "partly"),
@@ -94,8 +96,7 @@ def test_criterion_discriminates(key, change, verdict):
 def test_every_claim_can_fail():
     """No criterion that can only say 'reproduced': each claim has a case that is not."""
     assert {k for k, _, v in CASES if v != "reproduced"} == set(CLAIMS)
-    # C6's "not reproduced" is today's measurement, tested on its own below
-    assert {k for k, _, v in CASES if v == "not reproduced"} == set(CLAIMS) - {"C6"}
+    assert {k for k, _, v in CASES if v == "not reproduced"} == set(CLAIMS)
 
 
 def test_c6_not_reproduced_when_fig4_is_no_smoother():

@@ -12,8 +12,15 @@ def test_readme_python_examples_run():
     saved = dict(CONTROLLERS)  # the examples register a controller; restore the registry
     blocks = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
     assert len(blocks) >= 2
+    ns = {}
     try:
-        exec(compile("\n".join(blocks), str(README), "exec"), {})
+        exec(compile("\n".join(blocks), str(README), "exec"), ns)
+        # what the comments promise
+        res2 = ns["res2"]
+        assert all(v.max() == 0 for v in res2.violations().values())
+        assert res2.infeasible_steps()["count"] == 0
+        assert ns["prob"].status == "optimal" and ns["step"].feasible.all()
+        assert ns["table"]["p"].nunique() == 4 and ns["table"]["tracking_rms"].nunique() > 1
     finally:
         CONTROLLERS.clear()
         CONTROLLERS.update(saved)

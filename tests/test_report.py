@@ -211,6 +211,11 @@ def test_a_foreign_directory_or_a_file_is_refused_untouched(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine"]
 
 
+def test_an_unwritable_target_is_one_clear_error():
+    with pytest.raises(ReportError, match=r"--out /proc/x: cannot write in /proc"):
+        build_report("/proc/x", notebooks=[])
+
+
 def test_console_output_is_one_line_per_notebook(report, tmp_path, capfd):
     nb = record_copying_notebook(tmp_path / "replay.ipynb", report.parent / "records")
     build_report(tmp_path / "out", notebooks=[nb])
