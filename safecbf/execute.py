@@ -120,7 +120,6 @@ def run_notebook(path, record_dir=None, timeout: int = 600):
     import nbformat
     from nbclient import NotebookClient
     from nbclient.exceptions import CellExecutionError, CellTimeoutError, DeadKernelError
-    from traitlets.config import Config
 
     path = Path(path)
     nb = nbformat.read(path, as_version=4)
@@ -129,13 +128,9 @@ def run_notebook(path, record_dir=None, timeout: int = 600):
     def on_cell_start(cell, cell_index):
         running["index"] = cell_index + 1
 
-    # IPC transport: the kernel talks over local sockets, so it does not warn on stderr that
-    # it runs over TCP without encryption.
-    # The socket path must be absolute: the kernel runs in the notebook's directory.
-    sockets = Path(tempfile.mkdtemp(prefix="safecbf-kernel-"))
-    # nbclient creates (and shuts down) the kernel manager from this configuration.
-    config = Config({"KernelManager": {"transport": "ipc", "ip": str(sockets / "kernel")}})
-    client = NotebookClient(nb, timeout=timeout, kernel_name="python3", config=config,
+    # A private directory for the kernel's log (see below).
+    scratch = Path(tempfile.mkdtemp(prefix="safecbf-kernel-"))
+    client = NotebookClient(nb, timeout=timeout, kernel_name="python3",
                             resources={"metadata": {"path": str(path.parent)}},
                             on_cell_start=on_cell_start)
     # The kernel inherits this process's environment: point it at the record directory and
@@ -164,8 +159,9 @@ def run_notebook(path, record_dir=None, timeout: int = 600):
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
     # The kernel's own stderr (its log) goes to a file: a dying kernel's last words are
-    # quoted in the error, and nothing else of it reaches the console.
-    log = open(sockets / "kernel.log", "w+b")  # noqa: SIM115  (closed in finally)
+    # quoted in the error, and nothing else of it reaches the console (not even its warning
+    # that it runs over local TCP without encryption).
+    log = open(scratch / "kernel.log", "w+b")  # noqa: SIM115  (closed in finally)
     try:
         client.execute(stdout=log, stderr=log)
     except BaseException as exc:
@@ -191,7 +187,7 @@ def run_notebook(path, record_dir=None, timeout: int = 600):
         log.close()
         for key, value in saved.items():
             _set_env(key, value)
-        shutil.rmtree(sockets, ignore_errors=True)
+        shutil.rmtree(scratch, ignore_errors=True)
     problem = first_problem(nb)
     if problem is not None:
         cell, what = problem
