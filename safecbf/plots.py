@@ -6,6 +6,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from .analysis import feasible_region
+from .qp import solve_agent_qp
 from .scenario import Scenario
 from .simulate import SimulationResult
 
@@ -344,7 +345,9 @@ def interval_picture(clf_a: float, clf_b: float, lower: float, upper: float,
     """
     ax = ax or plt.subplots(figsize=(WIDTH, 4), layout="constrained")[1]
     c = slack_weight
-    w0 = -c * clf_a * clf_b / (1 + c * clf_a**2) if clf_b > 0 else 0.0
+    # the closed form itself: without rows it returns the unconstrained minimiser w0, with
+    # the two rows w >= lower and w <= upper the clipped one
+    w0 = solve_agent_qp(clf_a, clf_b, np.empty(0), np.empty(0), c)[0]
     ends = [x for x in (lower, upper, w0) if np.isfinite(x)]
     span = max(max(ends) - min(ends), 1.0)
     ws = np.linspace(min(ends) - 0.3 * span, max(ends) + 0.3 * span, 400)
@@ -355,7 +358,8 @@ def interval_picture(clf_a: float, clf_b: float, lower: float, upper: float,
     if lower <= upper:
         ax.axvspan(lower, upper, color="#bfe3bf", alpha=0.8,
                    label=f"$[l, u]$ = [{lower:.3g}, {upper:.3g}]")
-        w = min(max(w0, lower), upper)
+        w = solve_agent_qp(clf_a, clf_b, np.array([1.0, -1.0]), np.array([-lower, upper]),
+                           c)[0]
         ax.plot([w], [w**2 + c * max(0.0, clf_a * w + clf_b) ** 2], "o", color="b", ms=9,
                 label=f"clipped minimiser $w^*$ = {w:.3g}")
     else:
