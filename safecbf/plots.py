@@ -5,6 +5,7 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
+from . import constraints as C
 from .analysis import feasible_region
 from .qp import solve_agent_qp
 from .scenario import Scenario
@@ -192,8 +193,9 @@ def feasibility_map(scenario: Scenario, agent: int, controllers=("qp1", "qp2"), 
         if ctrl == "qp2" or runs:
             xs = np.linspace(0, v, 100)
             g = scenario.gamma[agent]
-            ax.plot(p - xs**2 / (2 * g), xs, "b", lw=1.2, label=r"$h^+=0$")
-            ax.plot(-p + xs**2 / (2 * g), -xs, "b--", lw=1.2, label=r"$h^-=0$")
+            # the curves h+ = 0 and h- = 0: x1 = h+(0, x2) for x2 >= 0, x1 = -h-(0, x2) for x2 <= 0
+            ax.plot(C.h_r_plus(0.0, xs, p, g), xs, "b", lw=1.2, label=r"$h^+=0$")
+            ax.plot(-C.h_r_minus(0.0, -xs, p, g), -xs, "b--", lw=1.2, label=r"$h^-=0$")
         for k, (label, res) in enumerate(runs.items()):
             ax.plot(res.x1[:, agent], res.x2[:, agent], styles[k % 4], lw=1.0, label=label)
             bad = res.status[:, agent] != 0

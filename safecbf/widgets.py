@@ -130,8 +130,9 @@ def braking_explorer(scenario, agent: int = 0, n: int = 201):
         ax.contourf(x1, x2, ok.astype(float), levels=[-0.5, 0.5, 1.5],
                     colors=["#f4a6a6", "#bfe3bf"])
         xs = np.linspace(0, v, 200)
-        ax.plot(p - xs**2 / (2 * g), xs, "b", lw=1.5, label=r"$h^+ = 0$")
-        ax.plot(-p + xs**2 / (2 * g), -xs, "b--", lw=1.5, label=r"$h^- = 0$")
+        # h+ = 0 at x1 = h+(0, x2) (x2 >= 0); h- = 0 at x1 = -h-(0, x2) (x2 <= 0)
+        ax.plot(C.h_r_plus(0.0, xs, p, g), xs, "b", lw=1.5, label=r"$h^+ = 0$")
+        ax.plot(-C.h_r_minus(0.0, -xs, p, g), -xs, "b--", lw=1.5, label=r"$h^- = 0$")
         ax.set_xlim(-1.1 * p, 1.1 * p)
         ax.set_ylim(-1.1 * v, 1.1 * v)
         ax.set_title(f"α = {float(alpha):g}: γ = q g − α − β = {g:.3g} "
