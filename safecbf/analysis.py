@@ -334,3 +334,39 @@ def record_finding(key: str, title: str, text: str, values: dict, notebook: str)
     rec = {"key": key, "title": title, "text": text, "values": values, "notebook": notebook}
     write_record(f"finding-{key}", rec)
     return rec
+
+
+def record_study(key: str, title: str, notebook: str, text: list[str], tables: list[dict],
+                 figures: list[str], values: dict) -> dict:
+    """Record a study beyond the paper for the report's section "Beyond the paper".
+
+    Every sentence in ``text`` and every cell in ``tables`` must come from what the
+    notebook measured in this run; the report prints them as given, with the figures the
+    notebook recorded under the names in ``figures`` (:func:`record_figure`).
+
+    Parameters
+    ----------
+    key : str
+        File stem (``"sampled-data"``, ``"robustness"``).
+    title : str
+        The study's heading.
+    notebook : str
+        Notebook file stem (the report links to its page).
+    text : list of str
+        Paragraphs, each composed from the measured numbers.
+    tables : list of dict
+        Each ``{"caption": str, "columns": [str, ...], "rows": [[cell, ...], ...]}``.
+    figures : list of str
+        Names of figures recorded with :func:`record_figure`, in the order shown.
+    values : dict
+        The raw numbers.
+
+    Returns
+    -------
+    dict
+        The record.
+    """
+    rec = {"key": key, "title": title, "notebook": notebook, "text": list(text),
+           "tables": [dict(t) for t in tables], "figures": list(figures), "values": values}
+    write_record(f"study-{key}", rec)
+    return rec
