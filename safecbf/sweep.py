@@ -26,13 +26,33 @@ from .scenario import Scenario
 __all__ = ["COLUMNS", "run_one", "sweep", "varying_parameters"]
 
 #: The metric columns of a sweep's table, after the scenario's name and varying parameters.
+#: Each equals what :func:`safecbf.simulate` and the :class:`~safecbf.SimulationResult`
+#: methods give for the scenario alone (the tracking columns over ``t >= after``):
+#:
+#: * ``max_position_excess``, ``max_velocity_excess``, ``max_input_excess``: the largest
+#:   entry of each of :meth:`~safecbf.SimulationResult.violations`;
+#: * ``infeasible_steps``, ``first_infeasible_time``, ``solver_failures``,
+#:   ``first_infeasible_agent`` (zero-based, NaN when none): from
+#:   :meth:`~safecbf.SimulationResult.infeasible_steps`;
+#: * ``tracking_rms``, ``reachable_tracking_rms``: :meth:`~safecbf.SimulationResult.tracking_rms`
+#:   from the leader and from the leader clipped to each box;
+#: * ``standing_still_rms``: the RMS error of an agent that stays at the origin, the RMS of
+#:   the leader's position over the same window (``res.leader[res.t >= after]``);
+#: * ``leader_peak``: the largest ``|x_01|`` at the samples (``abs(res.leader).max()``);
+#: * ``max_abs_x1``: each agent's largest ``|x_i1|`` (a tuple, ``abs(res.x1).max(axis=0)``);
+#: * ``position_excess_between_samples``, ``min_h_plus``, ``min_h_minus``, ``min_h_s``:
+#:   from :meth:`~safecbf.SimulationResult.safety_margins`;
+#: * ``wall_s``: the run's wall time; ``error``: None, or why the scenario failed.
 COLUMNS = ("max_position_excess", "max_velocity_excess", "max_input_excess",
-           "infeasible_steps", "first_infeasible_time", "tracking_rms", "wall_s", "error")
+           "infeasible_steps", "first_infeasible_time", "tracking_rms",
+           "reachable_tracking_rms", "standing_still_rms", "leader_peak", "max_abs_x1",
+           "position_excess_between_samples", "min_h_plus", "min_h_minus", "min_h_s",
+           "solver_failures", "first_infeasible_agent", "wall_s", "error")
 _SKIP = {"name", "n_agents", "edges", "leader", "provenance"}
 
 
 def run_one(scenario: Scenario, controller: str = "qp2", solver: str = "exact",
-            record: str = "summary") -> dict:
+            record: str = "summary", after: float | None = None) -> dict:
     """Simulate one scenario and return its row of the sweep table (never raises).
 
     Parameters
@@ -43,6 +63,9 @@ def run_one(scenario: Scenario, controller: str = "qp2", solver: str = "exact",
         As for :func:`safecbf.simulate`.
     record : str
         As for :func:`safecbf.simulate`; the metrics are the same in every mode.
+    after : float, optional
+        Start of the window of the tracking columns, in seconds (default: the second half
+        of the run, as :meth:`~safecbf.SimulationResult.tracking_rms`).
 
     Returns
     -------
@@ -57,13 +80,32 @@ def run_one(scenario: Scenario, controller: str = "qp2", solver: str = "exact",
         res = simulate(scenario, controller, solver=solver, record=record, threads=1,
                        progress=False)
         viol = res.violations()
-        first = res.infeasible_steps()["first_time"]
+        infeasible = res.infeasible_steps()
+        first = infeasible["first_time"]
+        margins = res.safety_margins()
+        t = np.arange(res.steps_completed + 1) * res.dt  # the run's sampling instants
+        leader = scenario.leader_state(t)[0]             # the positions the run saw
+        window_start = t[-1] / 2 if after is None else after
+        window = leader[t >= window_start]
         row = {"max_position_excess": float(viol["position"].max()),
                "max_velocity_excess": float(viol["velocity"].max()),
                "max_input_excess": float(viol["input"].max()),
-               "infeasible_steps": int(res.infeasible_steps()["count"]),
+               "infeasible_steps": int(infeasible["count"]),
                "first_infeasible_time": math.nan if first is None else first,
-               "tracking_rms": res.tracking_rms(), "error": None}
+               "tracking_rms": res.tracking_rms(after),
+               "reachable_tracking_rms": res.tracking_rms(after, relative_to="reachable"),
+               "standing_still_rms": (float(np.sqrt(np.mean(window**2))) if window.size
+                                      else math.nan),
+               "leader_peak": float(np.abs(leader).max()),
+               "max_abs_x1": tuple(float(x) for x in res.summary()["max_abs_x1"]),
+               "position_excess_between_samples":
+                   margins["position_excess_between_samples"],
+               "min_h_plus": margins["min_h_plus"], "min_h_minus": margins["min_h_minus"],
+               "min_h_s": margins["min_h_s"],
+               "solver_failures": int(infeasible["solver_failures"]),
+               "first_infeasible_agent": (float(infeasible["first_agents"][0])
+                                          if infeasible["first_agents"] else math.nan),
+               "error": None}
     except Exception as exc:  # a failed scenario is a row, never a lost sweep
         row = {k: math.nan for k in COLUMNS}
         row["error"] = f"{type(exc).__name__}: {exc}"[:500]
@@ -71,8 +113,8 @@ def run_one(scenario: Scenario, controller: str = "qp2", solver: str = "exact",
     return row
 
 
-def _run_chunk(items, controller, solver, record):
-    return [(i, run_one(sc, controller, solver, record)) for i, sc in items]
+def _run_chunk(items, controller, solver, record, after=None):
+    return [(i, run_one(sc, controller, solver, record, after)) for i, sc in items]
 
 
 def _describe(value):
@@ -121,7 +163,8 @@ def _check_picklable(index: int, sc: Scenario) -> None:
 
 def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = "exact",
           record: str = "summary", workers: int | None = None, client=None,
-          progress: bool | None = None, chunk_size: int | None = None):
+          progress: bool | None = None, chunk_size: int | None = None,
+          after: float | None = None):
     """Run many scenarios and return one row per scenario.
 
     Parameters
@@ -144,6 +187,8 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
         Report the scenarios done on stderr (default: in a terminal).
     chunk_size : int, optional
         Scenarios per task (default: about four tasks per worker).
+    after : float, optional
+        Start of the window of the tracking columns (default: each run's second half).
 
     Returns
     -------
@@ -155,8 +200,9 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
     Raises
     ------
     ScenarioError
-        If an item is not a Scenario, ``workers`` is not a whole number >= 1, or a scenario
-        cannot be sent to a worker process (a lambda leader), all before anything runs.
+        If an item is not a Scenario, ``workers`` is not a whole number >= 1, ``after`` is
+        not a finite number >= 0, or a scenario cannot be sent to a worker process (a lambda
+        leader), all before anything runs.
     """
     import pandas as pd
 
@@ -175,6 +221,10 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ScenarioError(f"workers = {workers!r}, expected a whole number >= 1",
                             parameter="workers")
+    if after is not None and (isinstance(after, bool) or not isinstance(after, int | float)
+                              or not math.isfinite(after) or after < 0):
+        raise ScenarioError(f"after = {after!r}, expected a finite number of seconds >= 0 "
+                            "or None (the second half)", parameter="after")
     n = len(items)
     slots = workers if client is None else max(1, len(client.scheduler_info()["workers"]))
     size = chunk_size or max(1, math.ceil(n / (4 * slots)))
@@ -188,7 +238,7 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
             from distributed import as_completed
 
             futures = [client.submit(_run_chunk, chunk, controller, solver, record,
-                                     pure=False) for chunk in chunks]
+                                     after, pure=False) for chunk in chunks]
             for future in as_completed(futures):
                 for i, row in future.result():
                     rows[i] = row
@@ -196,7 +246,7 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
                 bar.update(done)
         elif workers == 1 or n <= 1:
             for chunk in chunks:
-                for i, row in _run_chunk(chunk, controller, solver, record):
+                for i, row in _run_chunk(chunk, controller, solver, record, after):
                     rows[i] = row
                     done += 1
                 bar.update(done)
@@ -208,7 +258,8 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
             context = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(max_workers=min(workers, len(chunks)),
                                      mp_context=context) as pool:
-                futures = [pool.submit(_run_chunk, chunk, controller, solver, record)
+                futures = [pool.submit(_run_chunk, chunk, controller, solver, record,
+                                       after)
                            for chunk in chunks]
                 for future in as_completed(futures):
                     for i, row in future.result():

@@ -30,6 +30,44 @@ def check_rows(table, scenarios):
         assert row.infeasible_steps == res.infeasible_steps()["count"]
         assert row.tracking_rms == pytest.approx(res.tracking_rms(), rel=1e-12)
         assert row.p == pytest.approx(sc.p[0]) and pd.isna(row.error)
+        check_new_columns(table.loc[row.Index], res, None)
+
+
+def check_new_columns(row, res, after):
+    """The columns beyond the safety maxima, each against the run's own methods."""
+    window = res.t >= (res.t[-1] / 2 if after is None else after)
+    margins = res.safety_margins()
+    infeasible = res.infeasible_steps()
+    assert row["reachable_tracking_rms"] == pytest.approx(
+        res.tracking_rms(after, relative_to="reachable"), rel=1e-12)
+    assert row["tracking_rms"] == pytest.approx(res.tracking_rms(after), rel=1e-12)
+    assert row["standing_still_rms"] == pytest.approx(
+        np.sqrt(np.mean(res.leader[window] ** 2)), rel=1e-12)
+    assert row["leader_peak"] == np.abs(res.leader).max()
+    assert row["max_abs_x1"] == tuple(np.abs(res.x1).max(axis=0))
+    for key in ("position_excess_between_samples", "min_h_plus", "min_h_minus", "min_h_s"):
+        assert row[key] == margins[key], key
+    assert row["solver_failures"] == infeasible["solver_failures"]
+    first = infeasible["first_agents"]
+    assert (math.isnan(row["first_infeasible_agent"]) if not first
+            else row["first_infeasible_agent"] == first[0])
+
+
+@pytest.mark.parametrize(("figure", "controller", "after"),
+                         [("fig3", "qp2", None), ("fig2", "qp1", 5.0), ("fig1", "clf", 1.5)])
+def test_every_new_column_equals_the_single_run(figure, controller, after):
+    sc = paper(figure).replace(T=12.5 if controller == "qp1" else 3.0)
+    table = sweep([sc], controller=controller, workers=1, after=after)
+    row = table.iloc[0]
+    res = simulate(sc, controller)
+    check_new_columns(row, res, after)
+    if controller == "qp1":  # fig2 runs out of room at about 11.6 s
+        assert row["infeasible_steps"] > 0 and not math.isnan(row["first_infeasible_agent"])
+
+
+def test_after_must_be_a_time():
+    with pytest.raises(ScenarioError, match="after = -1.0, expected a finite number"):
+        sweep([paper("fig3").replace(T=0.1)], workers=1, after=-1.0)
 
 
 def test_vary_grid_and_draws():
