@@ -19,6 +19,7 @@ EPILOG = """examples:
   python -m safecbf simulate fig3 --solver clarabel --T 5 --out runs/fig3-clarabel
   python -m safecbf report
   python -m safecbf sweep sweep.toml --out table.csv
+  python -m safecbf robustness --draws 1000 --out robustness.parquet
 
 Errors are reported in one line (exit status 2 for bad input or a failed run, 1 for an
 unexpected error, 130 on Ctrl-C); --debug shows the traceback. A run that stops early
@@ -77,7 +78,7 @@ def _build_parser() -> argparse.ArgumentParser:
     debug_help = "on an error, show the full traceback instead of one line"
     parser.add_argument("--debug", action="store_true", help=debug_help)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser,
-                                metavar="{simulate,sweep,report}")
+                                metavar="{simulate,sweep,robustness,report}")
     sim = sub.add_parser(
         "simulate", help="simulate a paper scenario and print a summary",
         description="Simulate one of the paper's scenarios and print a summary; with --out, "
@@ -115,6 +116,27 @@ def _build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                      help="report progress on stderr (default: in a terminal)")
     swp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                     help=debug_help)
+    rob = sub.add_parser(
+        "robustness", help="does each claim survive the reconstruction? random scenarios",
+        description="Draw scenarios in which every reconstructed parameter varies over a "
+                    "defensible range (safecbf.robustness.RANGES), run the controllers each "
+                    "claim needs, judge C2, C3, C5, C7, C8 in every scenario by the ledger's "
+                    "criterion, print one line per claim and write the table (one row per "
+                    "scenario).")
+    rob.add_argument("--draws", type=int, default=1000,
+                     help="scenarios to draw (5 simulations each; default 1000)")
+    rob.add_argument("--seed", type=int, default=0, help="seed of the draws (default 0)")
+    rob.add_argument("--out", required=True, metavar="TABLE",
+                     help="table to write: .parquet (needs pyarrow) or .csv")
+    rob.add_argument("--workers", type=int, help="local processes (default: every core)")
+    rob.add_argument("--T", type=float, default=50.0,
+                     help="horizon in seconds (default 50, the paper's)")
+    rob.add_argument("--after", type=float,
+                     help="start of the tracking window in seconds (default 25, the ledger's)")
+    rob.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                     help="report progress on stderr (default: in a terminal)")
+    rob.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                      help=debug_help)
     rep = sub.add_parser("report", help="execute the notebooks and build the HTML report")
     rep.add_argument("--out", default="reports/build",
@@ -241,31 +263,61 @@ def read_sweep_file(path) -> dict:
             "solver": spec.get("solver", "exact"), "workers": spec.get("workers")}
 
 
-def _sweep(args) -> int:
-    from .sweep import sweep
-
-    out = args.out
+def _check_table_name(out: str) -> str | None:
+    """Return why ``out`` cannot be written as a table, or None."""
     if not out.lower().endswith((".csv", ".parquet")):
-        print(f"error: --out {out}: expected a .csv or .parquet file name", file=sys.stderr)
-        return 2
+        return f"--out {out}: expected a .csv or .parquet file name"
     if out.lower().endswith(".parquet"):
         try:
             import pyarrow  # noqa: F401
         except ImportError:
-            print("error: writing Parquet needs pyarrow, which is not installed (pip install "
-                  "pyarrow); or write a .csv table", file=sys.stderr)
-            return 2
-    spec = read_sweep_file(args.file)
-    workers = args.workers or spec["workers"]
-    table = sweep(spec["scenarios"], spec["controller"], spec["solver"], workers=workers,
-                  progress=args.progress)
+            return ("writing Parquet needs pyarrow, which is not installed (pip install "
+                    "pyarrow); or write a .csv table")
+    return None
+
+
+def _write_table(table, out: str) -> None:
     if out.lower().endswith(".parquet"):
         table.to_parquet(out)
     else:
         table.to_csv(out, index=False)
+
+
+def _sweep(args) -> int:
+    from .sweep import sweep
+
+    out = args.out
+    problem = _check_table_name(out)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
+    spec = read_sweep_file(args.file)
+    workers = args.workers or spec["workers"]
+    table = sweep(spec["scenarios"], spec["controller"], spec["solver"], workers=workers,
+                  progress=args.progress)
+    _write_table(table, out)
     failed = int(table["error"].notna().sum())
     print(f"wrote {out}: {len(table)} scenarios ({failed} failed) in "
           f"{table.attrs['wall_s']:.1f} s with {table.attrs['workers']} worker(s)")
+    return 0
+
+
+def _robustness(args) -> int:
+    from . import robustness
+
+    problem = _check_table_name(args.out)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
+    table = robustness.study(args.draws, seed=args.seed, workers=args.workers,
+                             progress=args.progress, T=args.T, after=args.after)
+    summary = robustness.summarize(table, robustness.verdicts_of(table))
+    print(robustness.VERDICT_RULE)
+    print(robustness.INFLUENCE_RULE)
+    print("\n".join(robustness.summary_lines(summary)))
+    _write_table(table, args.out)
+    print(f"wrote {args.out}: {len(table)} scenarios, {table.attrs['simulations']} "
+          f"simulations in {table.attrs['wall_s']:.1f} s")
     return 0
 
 
@@ -305,6 +357,8 @@ def main(argv: list[str] | None = None) -> int:
             return _simulate(args)
         if args.command == "sweep":
             return _sweep(args)
+        if args.command == "robustness":
+            return _robustness(args)
         return _report(args)
     except KeyboardInterrupt as exc:
         if args.debug:

@@ -17,8 +17,8 @@ from .errors import ScenarioError
 from .scenario import CosineLeader, Scenario, check_memory
 
 __all__ = [
-    "FIGURES", "PAPER_CONTROLLER", "PROVENANCE", "REASONS", "paper", "ring", "ring_adjacency",
-    "vary",
+    "FIGURES", "PAPER_CONTROLLER", "PROVENANCE", "REASONS", "paper", "path_adjacency",
+    "random_connected_adjacency", "ring", "ring_adjacency", "star_adjacency", "vary",
 ]
 
 #: Estimated masses m_hat (paper).
@@ -135,6 +135,116 @@ def ring_adjacency(n: int) -> sp.csr_array:
     adj = sp.coo_array((np.ones(2 * n), (rows, cols)), shape=(n, n)).tocsr()
     adj.data[:] = 1.0  # n = 2: the two directed copies of the single edge are summed
     return adj
+
+
+def _edges_adjacency(n: int, rows, cols) -> sp.csr_array:
+    """Unit-weight undirected adjacency of the edges ``rows[k] - cols[k]`` (each once)."""
+    rows, cols = np.asarray(rows, dtype=int), np.asarray(cols, dtype=int)
+    both_r, both_c = np.concatenate([rows, cols]), np.concatenate([cols, rows])
+    adj = sp.coo_array((np.ones(both_r.size), (both_r, both_c)), shape=(n, n)).tocsr()
+    adj.data[:] = 1.0
+    return adj
+
+
+def path_adjacency(n: int) -> sp.csr_array:
+    """Unit-weight undirected path 1-2-...-n (the ring without its closing edge).
+
+    Parameters
+    ----------
+    n : int
+        Number of agents.
+
+    Returns
+    -------
+    scipy.sparse.csr_array, shape (n, n)
+
+    Raises
+    ------
+    ScenarioError
+        If ``n`` is not a whole number >= 1.
+    """
+    n = _agent_count(n)
+    i = np.arange(n - 1)
+    return _edges_adjacency(n, i, i + 1)
+
+
+def star_adjacency(n: int, center: int = 0) -> sp.csr_array:
+    """Unit-weight undirected star: agent ``center`` (zero-based) linked to every other.
+
+    Parameters
+    ----------
+    n : int
+        Number of agents.
+    center : int
+        Zero-based index of the hub.
+
+    Returns
+    -------
+    scipy.sparse.csr_array, shape (n, n)
+
+    Raises
+    ------
+    ScenarioError
+        If ``n`` is not a whole number >= 1 or ``center`` is not an agent's index.
+    """
+    n = _agent_count(n)
+    if (isinstance(center, bool | np.bool_) or not isinstance(center, numbers.Integral)
+            or not 0 <= center < n):
+        raise ScenarioError(f"center = {center!r}, expected an agent index in 0..{n - 1}",
+                            parameter="center")
+    others = np.array([j for j in range(n) if j != center], dtype=int)
+    return _edges_adjacency(n, np.full(others.size, int(center)), others)
+
+
+def random_connected_adjacency(n: int, rng, edge_probability: float = 0.5,
+                               max_tries: int = 1000) -> sp.csr_array:
+    """Draw a random connected unit-weight graph: G(n, edge_probability) until connected.
+
+    Each of the ``n (n - 1) / 2`` possible edges is present with ``edge_probability``,
+    independently; a disconnected draw is discarded and drawn again (so every connected
+    graph with the same number of edges is equally likely).
+
+    Parameters
+    ----------
+    n : int
+        Number of agents.
+    rng : numpy.random.Generator
+        The source of randomness (the same state gives the same graph).
+    edge_probability : float
+        Probability of each edge, in (0, 1].
+    max_tries : int
+        Draws before giving up.
+
+    Returns
+    -------
+    scipy.sparse.csr_array, shape (n, n)
+
+    Raises
+    ------
+    ScenarioError
+        If ``n`` is not a whole number >= 1, ``rng`` is not a numpy Generator,
+        ``edge_probability`` is not in (0, 1], or no connected graph came out of
+        ``max_tries`` draws.
+    """
+    from scipy.sparse.csgraph import connected_components
+
+    n = _agent_count(n)
+    if not isinstance(rng, np.random.Generator):
+        raise ScenarioError(f"rng is {type(rng).__name__}, expected a numpy.random.Generator "
+                            "(numpy.random.default_rng(seed))", parameter="rng")
+    if (isinstance(edge_probability, bool) or not isinstance(edge_probability, numbers.Real)
+            or not 0 < edge_probability <= 1):
+        raise ScenarioError(f"edge_probability = {edge_probability!r}, expected a number in "
+                            "(0, 1]", parameter="edge_probability")
+    rows, cols = np.triu_indices(n, k=1)
+    for _ in range(max_tries):
+        keep = rng.random(rows.size) < edge_probability
+        adj = _edges_adjacency(n, rows[keep], cols[keep])
+        if connected_components(adj, directed=False)[0] == 1:
+            return adj
+    raise ScenarioError(f"no connected graph of {n} agents in {max_tries} draws at "
+                        f"edge_probability = {edge_probability:g}; expected a larger "
+                        "probability", parameter="edge_probability")
 
 
 def paper(name: str) -> Scenario:
