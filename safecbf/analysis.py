@@ -64,7 +64,7 @@ def feasible_region(scenario: Scenario, controller: str, agent: int, x1, x2) -> 
         x1=x1, x2=x2, x_d2=zero, xdot_d2=zero, p=grid(scenario.p), v=grid(scenario.v),
         w_max=grid(scenario.w_max), alpha=grid(scenario.alpha), f_hat=grid(scenario.f_hat),
         gamma=grid(scenario.gamma), lam=scenario.lam, rho1=scenario.rho[0], rho2=scenario.rho[1],
-        rho3=scenario.rho[2], rho4=scenario.rho[3],
+        rho3=scenario.rho[2], rho4=scenario.rho[3], beta=grid(scenario.beta), dt=scenario.dt,
     )
     w01 = np.array([0.0, 1.0]).reshape((2,) + (1,) * x1.ndim)
     qp = build_qp(controller, s, scenario.slack_weight, w01=w01)

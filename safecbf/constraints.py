@@ -35,18 +35,47 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba.extending import register_jitable
+from numba.extending import overload, register_jitable
 
 #: Marks a function that compiled code may call. It returns the function itself, so Python
 #: callers (numpy arrays, cvxpy expressions) are unaffected; Numba compiles the same source
 #: for scalars when :mod:`safecbf.kernels` calls it.
 jittable = register_jitable
 
+
+def positive_part(x):
+    r"""Return :math:`\max(x, 0)`: elementwise for arrays, cvxpy's ``pos`` for an expression.
+
+    The one primitive a condition needs when it is not affine in ``w`` (the sampled-data
+    rows of mathematics §9): the same family then builds a numpy value, a compiled value
+    (Numba uses the implementation registered below, ``np.maximum`` on floats) and a convex
+    cvxpy expression.
+
+    Parameters
+    ----------
+    x : float, ndarray or cvxpy.Expression
+
+    Returns
+    -------
+    float, ndarray or cvxpy.Expression
+    """
+    if hasattr(x, "is_dcp"):  # a cvxpy expression
+        import cvxpy as cp
+
+        return cp.pos(x)
+    return np.maximum(x, 0.0)
+
+
+@overload(positive_part)
+def _positive_part_compiled(x):
+    return lambda x: np.maximum(x, 0.0)
+
 __all__ = [
     "LocalInfo",
     "braking_barriers",
     "braking_cbf_minus",
     "braking_cbf_plus",
+    "braking_end_velocity",
     "clf_condition",
     "consensus_errors",
     "consensus_errors_csr",
@@ -54,12 +83,25 @@ __all__ = [
     "exponential_position_cbf",
     "h_r_minus",
     "h_r_plus",
+    "held_motion",
+    "in_sampled_safe_set",
     "input_bound",
     "jittable",
+    "max_acceleration",
     "position_barrier",
+    "positive_part",
+    "sampled_braking_minus",
+    "sampled_braking_minus_bound",
+    "sampled_braking_plus",
+    "sampled_braking_plus_bound",
+    "sampled_deceleration",
+    "sampled_position_bound",
+    "sampled_velocity_cbf",
+    "sampling_bound",
     "theorem1_bound",
     "velocity_barrier",
     "velocity_cbf",
+    "worst_case_end",
 ]
 
 KAPPA = 0.2785  # the constant of Theorem 1 (|x| - x tanh(x/eps) <= kappa*eps)
@@ -123,8 +165,7 @@ def h_r_plus(x1, x2, p, gamma):
     ndarray
         Positive when the agent can stop before :math:`+p`.
     """
-    towards = np.maximum(x2, 0.0)
-    return p - x1 - towards * towards / (2 * gamma)
+    return p - x1 - positive_part(x2) ** 2 / (2 * gamma)
 
 
 @jittable
@@ -147,8 +188,7 @@ def h_r_minus(x1, x2, p, gamma):
     ndarray
         Positive when the agent can stop before :math:`-p`.
     """
-    towards = np.minimum(x2, 0.0)
-    return p + x1 - towards * towards / (2 * gamma)
+    return p + x1 - positive_part(-x2) ** 2 / (2 * gamma)
 
 
 @jittable
@@ -291,7 +331,7 @@ def desired_velocity(xi, xi_dot, k1, k2, eps):
 
 
 class LocalInfo(NamedTuple):
-    """What agent i knows when it solves its QP: its state, its consensus terms, its bounds.
+    r"""What agent i knows when it solves its QP: its state, its consensus terms, its bounds.
 
     All array attributes have shape (N,) (one entry per agent) or are scalars; the families
     below broadcast over them. Inside compiled code every attribute is one agent's float
@@ -309,6 +349,12 @@ class LocalInfo(NamedTuple):
         Uncertainty bound, nominal drift, guaranteed deceleration.
     lam, rho1, rho2, rho3, rho4 : float
         CLF rate and CBF rates.
+    beta : ndarray
+        Bound on the nominal drift, :math:`|\hat f_i| \le \beta_i` (default 0; used by the
+        sampled-data rows, mathematics §9).
+    dt : float
+        Sampling period :math:`\Delta t` over which ``w`` is held (default 0; used by the
+        sampled-data rows only).
     """
 
     x1: np.ndarray
@@ -326,6 +372,8 @@ class LocalInfo(NamedTuple):
     rho2: float
     rho3: float
     rho4: float
+    beta: np.ndarray = 0.0
+    dt: float = 0.0
 
     def agent(self, i: int) -> LocalInfo:
         """Return agent ``i``'s information alone, as Python floats.
@@ -510,6 +558,322 @@ def braking_cbf_minus(w, s: LocalInfo):
         -(towards / s.gamma) * w - (towards / s.gamma) * s.f_hat + s.alpha * towards / s.gamma
         + s.x2 + s.rho4 * h_r_minus(s.x1, s.x2, s.p, s.gamma)
     )
+
+
+# --------------------------------------------------------------------------- sampled data (§9)
+#: The sampled-data barrier brakes with this fraction of the guaranteed deceleration
+#: :math:`\gamma_i` [our choice]. At the barrier's boundary full braking then still gains
+#: about :math:`10^{-3}\gamma_i` of acceleration over the worst case, so the QP's interval is
+#: never empty by a rounding error where the braking bound meets the input bound.
+SAMPLED_DECELERATION_FRACTION = 0.999
+
+
+@jittable
+def held_motion(x1, x2, acc, dt, half_dt2):
+    r"""Return the exact motion over one period of constant acceleration ``acc`` (§9).
+
+    .. math::
+
+        x_1^+ = x_1 + x_2\,\Delta t + a\,\tfrac12\Delta t^2, \qquad x_2^+ = x_2 + a\,\Delta t
+
+    The plant's zero-order-hold update (:func:`safecbf.simulate.plant_step` is this function)
+    and the worst-case end state of the sampled-data rows.
+
+    Parameters
+    ----------
+    x1, x2 : float, ndarray or cvxpy.Expression
+        State at the period's start.
+    acc : float, ndarray or cvxpy.Expression
+        Acceleration held over the period.
+    dt, half_dt2 : float
+        The period and :math:`\Delta t^2/2`.
+
+    Returns
+    -------
+    x1, x2
+        State at the period's end.
+    """
+    return x1 + x2 * dt + acc * half_dt2, x2 + acc * dt
+
+
+@jittable
+def max_acceleration(s: LocalInfo):
+    r"""Return the largest acceleration, :math:`a^{\max}_i = q_i g_i + \alpha_i + \beta_i`.
+
+    Parameters
+    ----------
+    s : LocalInfo
+
+    Returns
+    -------
+    ndarray
+    """
+    return s.w_max + s.alpha + s.beta
+
+
+@jittable
+def sampled_deceleration(s: LocalInfo):
+    r"""Deceleration of the sampled-data barrier, :math:`\gamma^s_i = 0.999\,\gamma_i` (§9).
+
+    Parameters
+    ----------
+    s : LocalInfo
+
+    Returns
+    -------
+    ndarray
+    """
+    return SAMPLED_DECELERATION_FRACTION * s.gamma
+
+
+@jittable
+def sampled_position_bound(s: LocalInfo):
+    r"""Position bound at the samples, :math:`\bar p_i = p_i - a^{\max}_i\Delta t^2/8` (§9).
+
+    Between two samples whose positions lie in :math:`[-\bar p_i, \bar p_i]` the position
+    bulges out by at most :math:`a^{\max}_i\Delta t^2/8` (a curve whose second derivative is
+    at most :math:`a^{\max}_i` in size rises at most that far above its chord), so it stays
+    in :math:`[-p_i, p_i]` at every instant.
+
+    Parameters
+    ----------
+    s : LocalInfo
+
+    Returns
+    -------
+    ndarray
+    """
+    return s.p - max_acceleration(s) * s.dt * s.dt / 8
+
+
+@jittable
+def worst_case_end(w, s: LocalInfo, towards):
+    r"""End of the held period when the drift pushes as hard as it may towards ``towards * p``.
+
+    The drift takes its extreme :math:`\hat f_i + \alpha_i` (``towards = 1``) or
+    :math:`\hat f_i - \alpha_i` (``towards = -1``) for the whole period: that maximises (or
+    minimises) both the end position and the end velocity over every drift in the band.
+
+    Parameters
+    ----------
+    w : float, ndarray or cvxpy.Expression
+        Held transformed input.
+    s : LocalInfo
+    towards : float
+        +1.0 or -1.0.
+
+    Returns
+    -------
+    x1, x2
+        The worst-case end state.
+    """
+    return held_motion(s.x1, s.x2, w + s.f_hat + towards * s.alpha, s.dt, 0.5 * s.dt * s.dt)
+
+
+@jittable
+def sampled_velocity_cbf(w, s: LocalInfo):
+    r"""Velocity bound over one held period (§9, (S3)): both values ``>= 0``.
+
+    .. math::
+
+        v_i - \big(x_{i2} + (w_i + \hat f_i + \alpha_i)\Delta t\big), \qquad
+        v_i + \big(x_{i2} + (w_i + \hat f_i - \alpha_i)\Delta t\big)
+
+    The velocity is monotone over a period of constant acceleration and lies between its
+    two extreme courses, so bounding the ends bounds every instant.
+
+    Parameters
+    ----------
+    w : float, ndarray or cvxpy.Expression
+    s : LocalInfo
+
+    Returns
+    -------
+    upper, lower
+    """
+    _, x2_hi = worst_case_end(w, s, 1.0)
+    _, x2_lo = worst_case_end(w, s, -1.0)
+    return s.v - x2_hi, s.v + x2_lo
+
+
+@jittable
+def sampled_braking_plus(w, s: LocalInfo):
+    r"""Braking barrier towards :math:`+p` at the end of the held period (§9, (S1)): ``>= 0``.
+
+    .. math::
+
+        h^+\big(x^{\uparrow}_{i1}(\Delta t),\, x^{\uparrow}_{i2}(\Delta t);\;
+        \bar p_i, \gamma^s_i\big)
+
+    :func:`h_r_plus` with the sampled bound :math:`\bar p_i` and deceleration
+    :math:`\gamma^s_i`, at the worst-case end state (:func:`worst_case_end`). Concave in
+    ``w``, decreasing: its solution set is :math:`w \le` :func:`sampled_braking_plus_bound`.
+
+    Parameters
+    ----------
+    w : float, ndarray or cvxpy.Expression
+    s : LocalInfo
+
+    Returns
+    -------
+    float, ndarray or cvxpy.Expression (concave)
+    """
+    x1_hi, x2_hi = worst_case_end(w, s, 1.0)
+    return h_r_plus(x1_hi, x2_hi, sampled_position_bound(s), sampled_deceleration(s))
+
+
+@jittable
+def sampled_braking_minus(w, s: LocalInfo):
+    r"""Braking barrier towards :math:`-p` at the end of the held period (§9, (S2)): ``>= 0``.
+
+    :func:`h_r_minus` at the worst-case end state towards :math:`-p`. Concave in ``w``,
+    increasing: its solution set is :math:`w \ge` :func:`sampled_braking_minus_bound`.
+
+    Parameters
+    ----------
+    w : float, ndarray or cvxpy.Expression
+    s : LocalInfo
+
+    Returns
+    -------
+    float, ndarray or cvxpy.Expression (concave)
+    """
+    x1_lo, x2_lo = worst_case_end(w, s, -1.0)
+    return h_r_minus(x1_lo, x2_lo, sampled_position_bound(s), sampled_deceleration(s))
+
+
+@jittable
+def braking_end_velocity(room, dt, gamma):
+    r"""Largest end velocity :math:`y` of a period that leaves the braking barrier ``>= 0`` (§9).
+
+    Over a period of constant acceleration the position advances by
+    :math:`(x_2 + y)\Delta t/2`, so the barrier at the end is
+    :math:`R - y\,\Delta t/2 - \max(y, 0)^2/(2\gamma)` with
+    :math:`R = \bar p - x_1 - x_2\Delta t/2` (``room``), decreasing in ``y``. Its root is
+
+    .. math::
+
+        y^* = \frac{2R}{\Delta t/2 + \sqrt{\Delta t^2/4 + 2\max(R, 0)/\gamma}}
+
+    (for :math:`R \ge 0` the quadratic's positive root, rationalised; for :math:`R < 0` the
+    linear one, :math:`2R/\Delta t`).
+
+    Parameters
+    ----------
+    room, dt, gamma : float or ndarray
+
+    Returns
+    -------
+    float or ndarray
+    """
+    return 2 * room / (dt / 2 + np.sqrt(dt * dt / 4 + 2 * positive_part(room) / gamma))
+
+
+@jittable
+def sampled_braking_plus_bound(s: LocalInfo):
+    r"""Return the largest ``w`` that :func:`sampled_braking_plus` allows, in closed form (§9).
+
+    .. math::
+
+        w \le \frac{y^*(R^+) - x_{i2}}{\Delta t} - \hat f_i - \alpha_i, \qquad
+        R^+ = \bar p_i - x_{i1} - x_{i2}\Delta t/2
+
+    with :math:`y^*` of :func:`braking_end_velocity`.
+
+    Parameters
+    ----------
+    s : LocalInfo
+
+    Returns
+    -------
+    ndarray
+    """
+    room = sampled_position_bound(s) - s.x1 - s.x2 * s.dt / 2
+    y = braking_end_velocity(room, s.dt, sampled_deceleration(s))
+    return (y - s.x2) / s.dt - s.f_hat - s.alpha
+
+
+@jittable
+def sampled_braking_minus_bound(s: LocalInfo):
+    r"""Return the smallest ``w`` :func:`sampled_braking_minus` allows, in closed form (§9).
+
+    The mirror image of :func:`sampled_braking_plus_bound`:
+
+    .. math::
+
+        w \ge \frac{-y^*(R^-) - x_{i2}}{\Delta t} - \hat f_i + \alpha_i, \qquad
+        R^- = \bar p_i + x_{i1} + x_{i2}\Delta t/2
+
+    Parameters
+    ----------
+    s : LocalInfo
+
+    Returns
+    -------
+    ndarray
+    """
+    room = sampled_position_bound(s) + s.x1 + s.x2 * s.dt / 2
+    y = braking_end_velocity(room, s.dt, sampled_deceleration(s))
+    return (-y - s.x2) / s.dt - s.f_hat + s.alpha
+
+
+def sampling_bound(scenario) -> np.ndarray:
+    r"""Return the longest sampling period for which ``qp2_sd`` is guaranteed, per agent (§9).
+
+    .. math::
+
+        \Delta t_i^{\max} = \min\left(\frac{v_i}{a^{\max}_i + 2\alpha_i},\;
+        \sqrt{\frac{p_i}{a^{\max}_i/8 + a^{\max}_i + \alpha_i
+        + (a^{\max}_i + 2\alpha_i)^2/(2\gamma^s_i)}}\right)
+
+    with :math:`a^{\max}_i = q_i g_i + \alpha_i + \beta_i` and
+    :math:`\gamma^s_i = 0.999\,(q_i g_i - \alpha_i - \beta_i)`. For
+    :math:`\Delta t \le \Delta t_i^{\max}` some ``w`` satisfies every row of ``qp2_sd`` at
+    every state of the sampled safe set (the proof is in mathematics §9).
+
+    Parameters
+    ----------
+    scenario : Scenario
+
+    Returns
+    -------
+    ndarray, shape (N,)
+        The bound of each agent; the team's is the minimum.
+
+    Examples
+    --------
+    >>> from safecbf.scenarios import paper
+    >>> round(float(sampling_bound(paper("fig3")).min()), 3)
+    0.353
+    """
+    sc = scenario
+    a_max = sc.w_max + sc.alpha + sc.beta
+    gamma_s = SAMPLED_DECELERATION_FRACTION * sc.gamma
+    velocity = sc.v / (a_max + 2 * sc.alpha)
+    position = np.sqrt(sc.p / (a_max / 8 + a_max + sc.alpha
+                               + (a_max + 2 * sc.alpha) ** 2 / (2 * gamma_s)))
+    return np.minimum(velocity, position)
+
+
+def in_sampled_safe_set(s: LocalInfo) -> np.ndarray:
+    r"""Whether each state lies in the sampled safe set :math:`S_{\Delta t}` (§9).
+
+    .. math::
+
+        |x_{i2}| \le v_i, \qquad h^+(x_i; \bar p_i, \gamma^s_i) \ge 0, \qquad
+        h^-(x_i; \bar p_i, \gamma^s_i) \ge 0
+
+    Parameters
+    ----------
+    s : LocalInfo
+
+    Returns
+    -------
+    ndarray of bool
+    """
+    p_bar, gamma_s = sampled_position_bound(s), sampled_deceleration(s)
+    return ((np.abs(s.x2) <= s.v) & (h_r_plus(s.x1, s.x2, p_bar, gamma_s) >= 0)
+            & (h_r_minus(s.x1, s.x2, p_bar, gamma_s) >= 0))
 
 
 # --------------------------------------------------------------------------- Theorem 1

@@ -275,7 +275,7 @@ class StepController:
         rho1, rho2, rho3, rho4 = sc.rho
         self._const = dict(
             p=sc.p, v=sc.v, w_max=sc.w_max, alpha=sc.alpha, f_hat=sc.f_hat, gamma=sc.gamma,
-            lam=sc.lam, rho1=rho1, rho2=rho2, rho3=rho3, rho4=rho4,
+            lam=sc.lam, rho1=rho1, rho2=rho2, rho3=rho3, rho4=rho4, beta=sc.beta, dt=sc.dt,
         )
         self._per_agent = np.ascontiguousarray(
             np.broadcast_arrays(*(np.asarray(self._const[k], dtype=float)
@@ -537,8 +537,9 @@ def time_qps(scenario: Scenario, controller: str, solver: str = "exact",
     t = np.arange(n_steps + 1) * sc.dt
     lead_pos, lead_vel = sc.leader_state(t)
     used = lead_vel if sc.leader_velocity_known else np.zeros_like(t)
-    gain, drift = (np.ones(sc.n_agents), sc.f_hat) if sc.true_mass is None else (
-        1.0 / (sc.g * sc.true_mass), np.zeros(sc.n_agents))
+    from .disturbances import plant
+
+    the_plant = plant(sc)
     qp_time = np.empty((n_steps, sc.n_agents))
     step_time = np.empty(n_steps)
     pauses: list = []
@@ -559,7 +560,8 @@ def time_qps(scenario: Scenario, controller: str, solver: str = "exact",
             sol = ctrl.solve(t[k], x1, x2, lead_pos[k], used[k])
             step_time[k] = time.perf_counter() - t0
             qp_time[k] = sol.qp_time
-            x1, x2 = plant_step(x1, x2, gain * sol.w + drift, sc.dt, half_dt2)
+            accel = the_plant.gain * sol.w + the_plant.drift(t[k], x1, x2)
+            x1, x2 = plant_step(x1, x2, accel, sc.dt, half_dt2)
     finally:
         gc.callbacks.remove(on_gc)
     return {"qp_time": qp_time, "step_time": step_time, "gc_pauses": pauses,

@@ -22,7 +22,7 @@ paper's order, compiled from the same source,
 * :func:`safecbf.qp.solve_agent_qp`, the closed form that :func:`safecbf.qp.solve_exact`
   also applies, :func:`safecbf.control.fallback_input` and
   :func:`safecbf.control.implied_slack` (the infeasibility policies),
-* :func:`safecbf.simulate.plant_step` (the exact zero-order-hold update) and the metric
+* :func:`safecbf.constraints.held_motion` (the exact zero-order-hold update) and the metric
   accumulators of :mod:`safecbf.simulate`.
 
 **Compiled once per machine.** The compiled functions live in a module generated from
@@ -62,10 +62,10 @@ from .qp import CONTROLLERS, check_controller
 __all__ = ["CSR", "PER_AGENT", "SCALARS", "TEMPLATE", "cache_dir", "run_kernels",
            "source_key", "step_kernel"]
 
-#: Rows of the ``per_agent`` argument of a step kernel, shape (6, N).
-PER_AGENT = ("p", "v", "w_max", "alpha", "f_hat", "gamma")
-#: Entries of the ``scalars`` argument of a step kernel, shape (9,).
-SCALARS = ("k1", "k2", "eps", "lam", "rho1", "rho2", "rho3", "rho4", "slack_weight")
+#: Rows of the ``per_agent`` argument of a step kernel, shape (7, N).
+PER_AGENT = ("p", "v", "w_max", "alpha", "f_hat", "gamma", "beta")
+#: Entries of the ``scalars`` argument of a step kernel, shape (10,).
+SCALARS = ("k1", "k2", "eps", "lam", "rho1", "rho2", "rho3", "rho4", "slack_weight", "dt")
 #: Environment variable that overrides :func:`cache_dir`.
 CACHE_ENV = "SAFECBF_CACHE_DIR"
 
@@ -101,6 +101,7 @@ from numba import njit, prange, types  # noqa: F401
 from safecbf import constraints as C
 from safecbf import kernels as _kernels
 from safecbf.control import fallback_input, implied_slack
+from safecbf.disturbances import band_excess, drift_value
 from safecbf.qp import INFEASIBLE, OPTIMAL, solve_agent_qp
 from safecbf.simulate import (accumulate_input, accumulate_state, note_first_infeasible,
                               plant_step)
@@ -157,7 +158,8 @@ def rows_at(x1s, x2s, lead, lead_vel, csr, a0, per_agent, scalars):
 
 
 def _run(k0, k1, every, policy, n_blocks, xa, xb, lead_pos, used_vel, csr, a0, per_agent,
-         scalars, gain, drift, g, q, dt, half_dt2, rec_x1, rec_x2, rec_w, rec_delta,
+         scalars, gain, dkind, dparams, dtable, dhold, drift_now, band, g, q, dt, half_dt2,
+         rec_x1, rec_x2, rec_w, rec_delta,
          rec_status, full, rec_lower, rec_upper, rec_a, rec_b, w, delta, status, lower,
          upper, acc, first, series, progress):
     n = xa.shape[0]
@@ -167,6 +169,15 @@ def _run(k0, k1, every, policy, n_blocks, xa, xb, lead_pos, used_vel, csr, a0, p
     keep = rec_x1.shape[0] > 0  # record="summary" passes empty records
     for k in range(k0, k1):
         x01 = lead_pos[k]
+        if dkind != 0:  # a disturbance: evaluated at the sample, held, checked in its band
+            t_k = k * dt
+            for i in range(n):
+                d_i = drift_value(dkind, dparams, dtable, dhold, i, t_k, xa[i], xb[i])
+                drift_now[i] = d_i
+                if not band_excess(d_i, per_agent[4, i], per_agent[3, i]) <= 0.0:
+                    band[0] = i
+                    progress[0] = k
+                    return k
         # integer divisions once per step, not per agent
         j, j_next = k // every, (k + 1) // every
         record_step = keep and k - j * every == 0
@@ -247,7 +258,8 @@ SNIPPETS = {
 x_d2, xdot_d2 = C.desired_velocity(xi[i], xi_dot[i], scalars[0], scalars[1], scalars[2])
 s = C.LocalInfo(xa[i], xb[i], x_d2, xdot_d2, per_agent[0, i], per_agent[1, i],
                 per_agent[2, i], per_agent[3, i], per_agent[4, i], per_agent[5, i],
-                scalars[3], scalars[4], scalars[5], scalars[6], scalars[7])
+                scalars[3], scalars[4], scalars[5], scalars[6], scalars[7],
+                per_agent[6, i], scalars[9])
 clf_bi = C.clf_condition(0.0, s)
 clf_ai = C.clf_condition(1.0, s) - clf_bi
 at0, at1 = ROWS(0.0, s), ROWS(1.0, s)
@@ -263,7 +275,7 @@ if record_step:
     if full:
         rec_lower[j, i], rec_upper[j, i] = lower[i], upper[i]
 x1_old, x2_old = xa[i], xb[i]
-accel = gain[i] * w[i] + drift[i]
+accel = gain[i] * w[i] + drift_now[i]
 xa[i], xb[i] = plant_step(x1_old, x2_old, accel, dt, half_dt2)
 accumulate_input(i, w[i], status[i], g[i], q[i], x1_old, x2_old, xb[i], accel, p[i], acc)
 if record_next:
@@ -394,14 +406,17 @@ def source_key(rows) -> str:
     """
     import importlib
 
-    control, qp, simulate = (importlib.import_module(f"safecbf.{m}")
-                             for m in ("control", "qp", "simulate"))
-    out = [TEMPLATE, Path(__file__).read_text(), sys.version, np.__version__, numba.__version__]
+    control, qp, simulate, dist = (importlib.import_module(f"safecbf.{m}")
+                                   for m in ("control", "qp", "simulate", "disturbances"))
+    # the whole of constraints.py too: its compiled primitives (positive_part's Numba
+    # implementation) are registered there and reached by no function's globals
+    out = [TEMPLATE, Path(__file__).read_text(), Path(C.__file__).read_text(), sys.version,
+           np.__version__, numba.__version__]
     seen: set = set()
     roots = (rows, C.consensus_errors_csr, C.desired_velocity, C.clf_condition, C.LocalInfo,
              qp.solve_agent_qp, control.fallback_input, control.implied_slack,
              simulate.plant_step, simulate.accumulate_state, simulate.accumulate_input,
-             simulate.note_first_infeasible)
+             simulate.note_first_infeasible, dist.drift_value, dist.band_excess)
     for fn in roots:
         _collect(fn, seen, out)
     return hashlib.sha256("\n\0".join(out).encode()).hexdigest()[:24]
@@ -505,8 +520,8 @@ def step_kernel(controller: str):
     -------
     callable
         ``step(xi, xi_dot, x1, x2, per_agent, scalars)``, all C-contiguous float64 arrays:
-        ``xi, xi_dot, x1, x2`` of shape (N,), ``per_agent`` of shape (6, N) (rows
-        :data:`PER_AGENT`) and ``scalars`` of shape (9,) (:data:`SCALARS`). It returns
+        ``xi, xi_dot, x1, x2`` of shape (N,), ``per_agent`` of shape (7, N) (rows
+        :data:`PER_AGENT`) and ``scalars`` of shape (10,) (:data:`SCALARS`). It returns
         ``clf_a, clf_b`` (N,), ``a, b`` (R, N), ``w, delta`` (N,), ``status`` (N,) int8 and
         ``lower, upper`` (N,).
 

@@ -48,6 +48,8 @@ __all__ = [
     "clf_rows",
     "qp1_rows",
     "qp2_rows",
+    "qp2_sd_conditions",
+    "qp2_sd_rows",
     "ROUNDING_ALLOWANCE",
     "row_allowance",
     "solve_agent_qp",
@@ -116,19 +118,74 @@ def qp2_rows(w, s: C.LocalInfo):
             upper, lower)
 
 
+@C.jittable
+def qp2_sd_rows(w, s: C.LocalInfo):
+    """Rows of the sampled-data QP2 (mathematics §9), each affine in ``w``: (S1)-(S3), (9).
+
+    The braking rows (S1), (S2) are stated here by their solution sets, ``w`` at most
+    :func:`~safecbf.constraints.sampled_braking_plus_bound` and at least
+    :func:`~safecbf.constraints.sampled_braking_minus_bound` (closed form), so that the
+    closed-form QP and the compiled run serve them; :func:`qp2_sd_conditions` states the same
+    rows as the conditions themselves, concave in ``w``, for cvxpy + Clarabel.
+
+    Parameters
+    ----------
+    w : ndarray, float or cvxpy.Expression
+        Transformed input.
+    s : LocalInfo
+        Local information (with ``beta`` and ``dt``).
+
+    Returns
+    -------
+    tuple
+        Six rows, each ``>= 0``.
+    """
+    upper, lower = C.input_bound(w, s)
+    v_upper, v_lower = C.sampled_velocity_cbf(w, s)
+    return (C.sampled_braking_plus_bound(s) - w, w - C.sampled_braking_minus_bound(s),
+            v_upper, v_lower, upper, lower)
+
+
+def qp2_sd_conditions(w, s: C.LocalInfo):
+    """Return the rows of :func:`qp2_sd_rows` as the conditions of mathematics §9 (for cvxpy).
+
+    Parameters
+    ----------
+    w : cvxpy.Expression, ndarray or float
+        Transformed input.
+    s : LocalInfo
+        One agent's local information.
+
+    Returns
+    -------
+    tuple
+        Six expressions, each ``>= 0``: (S1) and (S2) concave in ``w``, the others affine.
+    """
+    upper, lower = C.input_bound(w, s)
+    v_upper, v_lower = C.sampled_velocity_cbf(w, s)
+    return (C.sampled_braking_plus(w, s), C.sampled_braking_minus(w, s), v_upper, v_lower,
+            upper, lower)
+
+
 class Controller(NamedTuple):
     """A controller's CBF and input rows (the CLF row (7) is common to all).
 
     Attributes
     ----------
     rows : callable
-        ``rows(w, s) -> tuple`` of the rows' left-hand sides, each ``>= 0``.
+        ``rows(w, s) -> tuple`` of the rows' left-hand sides, each ``>= 0`` and affine in
+        ``w`` (the closed form and the compiled run need that).
     row_names : tuple of str
         One name per row, in the paper's numbering.
+    conditions : callable, optional
+        ``conditions(w, s) -> tuple``: the same rows as conditions that need not be affine in
+        ``w``, only concave (each ``>= 0``), with the same solution set; the cvxpy
+        reference (:func:`cvxpy_problem`) states these. ``None``: the rows themselves.
     """
 
     rows: object
     row_names: tuple
+    conditions: object = None
 
 
 #: The three controllers of the paper.
@@ -138,6 +195,11 @@ CONTROLLERS = {
                                  "input (16) upper", "input (16) lower")),
     "qp2": Controller(qp2_rows, ("braking CBF h+ (18)", "braking CBF h- (19)",
                                  "velocity CBF (20)", "input (21) upper", "input (21) lower")),
+    # beyond the paper: QP2 for a held input and every drift in the band (mathematics §9)
+    "qp2_sd": Controller(qp2_sd_rows, ("sampled braking h+ (S1)", "sampled braking h- (S2)",
+                                       "sampled velocity (S3) upper",
+                                       "sampled velocity (S3) lower", "input (9) upper",
+                                       "input (9) lower"), qp2_sd_conditions),
 }
 
 #: ``QPSolution.status`` codes.
@@ -512,6 +574,8 @@ EQUATIONS = {
     "qp1": ("(7)/(13)", ("(10)/(14)", "(8)/(15)", "(9)/(16) upper", "(9)/(16) lower")),
     "qp2": ("(7)/(17)", ("(11)/(18)", "(12)/(19)", "(8)/(20)", "(9)/(21) upper",
                          "(9)/(21) lower")),
+    "qp2_sd": ("(7)", ("(S1)", "(S2)", "(S3) upper", "(S3) lower", "(9) upper",
+                       "(9) lower")),
 }
 _BUILT_IN = dict(CONTROLLERS)
 
@@ -641,6 +705,19 @@ def _affine_row(expr, name: str, controller: str, w):
     return expr
 
 
+def _concave_row(expr, name: str, controller: str, w):
+    """Check that a condition ``expr >= 0`` is convex to impose: ``expr`` concave in ``w``."""
+    import cvxpy as cp
+
+    if not isinstance(expr, cp.Expression):
+        return cp.Constant(float(expr))
+    if not expr.is_concave():
+        raise ScenarioError(
+            f"controller {controller!r}: condition {name!r} is not concave in w ({expr}), so "
+            "'>= 0' is not a convex constraint cvxpy can state", parameter="controller")
+    return expr
+
+
 def cvxpy_problem(scenario, controller: str, agent: int, x1, x2, t: float = 0.0):
     r"""One agent's QP built from the constraint families themselves, as a cvxpy problem.
 
@@ -653,8 +730,10 @@ def cvxpy_problem(scenario, controller: str, agent: int, x1, x2, t: float = 0.0)
     controller's row function) called with ``w`` a :class:`cvxpy.Variable` and the agent's
     local information at ``(t, x1, x2)``, one constraint per paper equation
     (:func:`constraint_names`). cvxpy's curvature analysis checks that each is affine in
-    ``w``. Solve it with ``problem.solve(solver="CLARABEL")``; only status ``"optimal"`` is a
-    solution.
+    ``w``. A controller with ``conditions`` (``"qp2_sd"``) states those instead, each
+    concave in ``w`` (a second-order cone constraint for Clarabel), while ``coefficients``
+    and ``print`` show the affine rows the closed form solves. Solve it with
+    ``problem.solve(solver="CLARABEL")``; only status ``"optimal"`` is a solution.
 
     Parameters
     ----------
@@ -715,9 +794,18 @@ def cvxpy_problem(scenario, controller: str, agent: int, x1, x2, t: float = 0.0)
                             f"{len(values) - 1} rows for {len(names) - 1} row names",
                             parameter="controller")
     exprs = [_affine_row(v, name, controller, w) for v, name in zip(values, names, strict=True)]
-    cons = [exprs[0] <= delta] + [e >= 0 for e in exprs[1:]]
     coefficients = {name: _affine_coefficients(e, w) for name, e in zip(names, exprs,
                                                                          strict=True)}
+    conditions = CONTROLLERS[controller].conditions
+    if conditions is not None:  # the same rows stated as the conditions (concave in w)
+        stated = tuple(conditions(w, info))
+        if len(stated) != len(names) - 1:
+            raise ScenarioError(f"controller {controller!r}: its conditions function returned "
+                                f"{len(stated)} rows for {len(names) - 1} row names",
+                                parameter="controller")
+        exprs = exprs[:1] + [_concave_row(v, name, controller, w)
+                             for v, name in zip(stated, names[1:], strict=True)]
+    cons = [exprs[0] <= delta] + [e >= 0 for e in exprs[1:]]
     c = scenario.slack_weight
     header = (f"{controller.upper()} of agent {agent + 1} at t = {t:g} s, "
               f"x1 = {_num(x1[agent])}, x2 = {_num(x2[agent])}")

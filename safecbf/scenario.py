@@ -444,6 +444,14 @@ class Scenario:
         Parameter name -> ``"paper"`` or ``"reconstructed"`` (any JSON data is accepted;
         numpy scalars and arrays are converted to numbers and lists here, so that a result
         can always be saved).
+    disturbance : callable, optional
+        The plant's unknown drift :math:`f_i` as ``disturbance(t, x1, x2) -> (N,)``,
+        evaluated at each sample and held over the period: :math:`\dot x_{i2} = d_i + g_i u_i`
+        (mathematics §9). It must stay in the band :math:`|d_i - \hat f_i| \le \alpha_i`;
+        checked here at the initial state and at every step of a simulation. Ready-made
+        adversaries are in :mod:`safecbf.disturbances` (they also run compiled). ``None``
+        (default): the plant of ``true_mass``. The two describe the same unknown drift, so
+        at most one may be given.
 
     Raises
     ------
@@ -481,6 +489,7 @@ class Scenario:
     dt: float = 1e-3
     name: str = "custom"
     provenance: Mapping[str, str] = field(default_factory=dict)
+    disturbance: Callable | None = None
 
     # ------------------------------------------------------------------ validation
     def __post_init__(self):
@@ -555,6 +564,7 @@ class Scenario:
             )
         self._check_true_mass()
         self._check_leader()
+        self._check_disturbance()
         self._check_initial_state()
 
     @staticmethod
@@ -655,6 +665,29 @@ class Scenario:
                 f"controller is robust to): raise alpha[{i}] to at least {drift[i]:.6g} or "
                 "bring g closer to 1/true_mass", parameter="true_mass", agent=i,
             )
+
+    def _check_disturbance(self) -> None:
+        d = self.disturbance
+        if d is None:
+            return
+        if not callable(d):
+            raise ScenarioError(f"disturbance = {_show(d)}, expected a callable "
+                                "disturbance(t, x1, x2) -> (N,) or None",
+                                parameter="disturbance")
+        if self.true_mass is not None:
+            raise ScenarioError(
+                "true_mass and disturbance both describe the plant's unknown drift; give one "
+                "(true_mass=None with a disturbance: its value is the whole drift f_i)",
+                parameter="disturbance")
+        from .disturbances import DisturbanceError, check_band
+
+        try:
+            value = d(0.0, np.array(self.x1_0, dtype=float), np.array(self.x2_0, dtype=float))
+        except Exception as exc:
+            raise DisturbanceError(
+                f"disturbance(0, x1_0, x2_0) raised {type(exc).__name__}: {exc}; expected an "
+                f"array of {self.n_agents} drifts", time=0.0) from exc
+        check_band(self, 0.0, value)
 
     # ------------------------------------------------------------------ the leader
     def leader_state(self, t):
@@ -841,9 +874,10 @@ class Scenario:
             "edges": [[int(i), int(j), float(w)]
                       for i, j, w in zip(coo.row, coo.col, coo.data, strict=True)],
             "leader": repr(self.leader),
+            "disturbance": None if self.disturbance is None else repr(self.disturbance),
         }
         for f in dataclasses.fields(self):
-            if f.name in ("adjacency", "leader", "name"):
+            if f.name in ("adjacency", "leader", "name", "disturbance"):
                 continue
             val = getattr(self, f.name)
             if isinstance(val, np.ndarray):

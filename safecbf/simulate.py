@@ -29,6 +29,7 @@ from numba.extending import register_jitable
 
 from . import constraints as C
 from .control import POLICIES, StepController, check_arguments, infeasible_message
+from .disturbances import DisturbanceError, plant
 from .errors import InfeasibleStepError, ResultFileError, ScenarioError
 from .qp import INFEASIBLE, SOLVER_FAILURE, active_rows, row_names
 from .scenario import (
@@ -72,30 +73,9 @@ def _versions() -> dict:
 
 
 # --------------------------------------------------------------------------- shared pieces
-@C.jittable
-def plant_step(x1, x2, acc, dt, half_dt2):
-    r"""Return the exact zero-order-hold update over one period with constant acceleration ``acc``.
-
-    .. math::
-
-        x_1^+ = x_1 + x_2\,\Delta t + a\,\tfrac{1}{2}\Delta t^2, \qquad
-        x_2^+ = x_2 + a\,\Delta t
-
-    Parameters
-    ----------
-    x1, x2 : float or ndarray
-        State at :math:`t_k`.
-    acc : float or ndarray
-        Acceleration held over the period, ``gain * w + drift``.
-    dt, half_dt2 : float
-        The period and :math:`\Delta t^2/2` (computed once per run).
-
-    Returns
-    -------
-    x1, x2 : float or ndarray
-        State at :math:`t_{k+1}`.
-    """
-    return x1 + x2 * dt + acc * half_dt2, x2 + acc * dt
+#: The exact zero-order-hold update over one period of constant acceleration:
+#: :func:`safecbf.constraints.held_motion`, the same function the sampled-data rows use.
+plant_step = C.held_motion
 
 
 @C.jittable
@@ -1023,7 +1003,9 @@ def _scenario_from_dict(d: dict) -> Scenario:
     i, j = edges[:, 0].astype(int), edges[:, 1].astype(int)
     adj = sp.coo_array((np.concatenate([edges[:, 2], edges[:, 2]]),
                         (np.concatenate([i, j]), np.concatenate([j, i]))), shape=(n, n)).tocsr()
-    skip = {"name", "n_agents", "edges", "leader", "provenance"}
+    # the leader and a disturbance are recorded by their repr only; neither is needed to
+    # recompute the rows from recorded states
+    skip = {"name", "n_agents", "edges", "leader", "provenance", "disturbance"}
     fields = {k: (tuple(v) if k == "rho" else v) for k, v in d.items() if k not in skip}
     fields.update(x1_0=0.0, x2_0=0.0)  # validated against the bounds; never used here
     return Scenario(adjacency=adj, leader=_StillLeader(), name=d.get("name", "custom"),
@@ -1046,7 +1028,8 @@ def _kernel_constants(sc: Scenario) -> dict:
     rho1, rho2, rho3, rho4 = sc.rho
     const = dict(p=sc.p, v=sc.v, w_max=sc.w_max, alpha=sc.alpha, f_hat=sc.f_hat,
                  gamma=sc.gamma, k1=sc.k1, k2=sc.k2, eps=sc.eps, lam=sc.lam, rho1=rho1,
-                 rho2=rho2, rho3=rho3, rho4=rho4, slack_weight=sc.slack_weight)
+                 rho2=rho2, rho3=rho3, rho4=rho4, slack_weight=sc.slack_weight, beta=sc.beta,
+                 dt=sc.dt)
     from .kernels import PER_AGENT, SCALARS
 
     per_agent = np.ascontiguousarray(np.broadcast_arrays(
@@ -1431,10 +1414,16 @@ def simulate(
         raise ScenarioError(f"compiled = {compiled!r}, expected None, True or False",
                             parameter="compiled")
     check_arguments(scenario, controller, solver, on_infeasible)
-    use_compiled = solver == "exact" and compiled is not False
+    the_plant = plant(scenario)
+    use_compiled = solver == "exact" and compiled is not False and the_plant.compiled
     if compiled and solver != "exact":
         raise ScenarioError(f"compiled = True needs solver='exact', not {solver!r}",
                             parameter="compiled")
+    if compiled and not the_plant.compiled:
+        raise ScenarioError(
+            f"compiled = True: the disturbance {scenario.disturbance!r} is not one of "
+            "safecbf.disturbances' ready-made ones, so it runs step by step only; use "
+            "compiled=None", parameter="compiled")
     n_threads = _choose_threads(threads, scenario.n_agents)
     sc = scenario
     n_total = sc.n_steps
@@ -1446,6 +1435,8 @@ def simulate(
         n_total = int(steps)
     if controller == "qp1":
         _check_qp1_initial(scenario)
+    if controller == "qp2_sd":
+        _check_sampled_initial(scenario)
     n = sc.n_agents
     n_rows = len(row_names(controller))
     _check_recording_memory(sc, n_total, n_rows, record, every, solver)
@@ -1488,10 +1479,7 @@ def simulate(
     metrics = new_accumulators(n, n_total + 1)
 
     # Plant: acceleration = gain * w + drift, constant over each period.
-    if sc.true_mass is None:
-        gain, drift = np.ones(n), np.array(sc.f_hat, dtype=float)
-    else:
-        gain, drift = 1.0 / (sc.g * sc.true_mass), np.zeros(n)
+    gain = the_plant.gain
     dt = sc.dt
     half_dt2 = 0.5 * dt * dt
     bar = _Progress(n_total, f"{sc.name} {controller}", progress)
@@ -1548,7 +1536,7 @@ def simulate(
     try:
         if use_compiled:
             done = _run_compiled(mod, sc, n_total, every, POLICIES.index(on_infeasible),
-                                 n_threads, xa, xb, lead_pos, used_vel, gain, drift, dt,
+                                 n_threads, xa, xb, lead_pos, used_vel, the_plant, dt,
                                  half_dt2, x1, x2, w, delta, status, full, lower, upper, rows_a,
                                  rows_b, step_time, metrics, sampled, bar, info, controller,
                                  t_grid)
@@ -1564,7 +1552,7 @@ def simulate(
                 sol = solve(t_grid[k], xa, xb, lead_pos[k], used_vel[k])
                 elapsed = perf() - t0
                 wk = sol.w
-                accel = gain * wk + drift
+                accel = gain * wk + the_plant.drift(t_grid[k], xa, xb)
                 x1_new, x2_new = plant_step(xa, xb, accel, dt, half_dt2)
                 mod.input_metrics(k, wk, sol.status, g, q, xa, xb, x2_new, accel, bounds[0],
                                   acc, first)
@@ -1622,7 +1610,7 @@ def kernels_for_metrics(controller: str):
 
 
 def _run_compiled(mod, sc, n_total, every, policy, n_threads, xa, xb, lead_pos, used_vel,
-                  gain, drift, dt, half_dt2, x1, x2, w, delta, status, full, lower, upper,
+                  the_plant, dt, half_dt2, x1, x2, w, delta, status, full, lower, upper,
                   rows_a, rows_b, step_time, metrics, sampled, bar, info, controller,
                   t_grid) -> int:
     """Run the compiled loop chunk by chunk; return the number of steps completed."""
@@ -1638,6 +1626,9 @@ def _run_compiled(mod, sc, n_total, every, policy, n_threads, xa, xb, lead_pos, 
                np.empty(n)]
     progress = np.zeros(2, dtype=np.int64)
     progress[1] = -1
+    pl = the_plant
+    drift_now = np.array(pl.params[0], dtype=float)  # the constant drift, or overwritten
+    band = np.full(1, -1, dtype=np.int64)  # the agent whose disturbance left its band
     info["_progress"] = progress
     kernel = mod.run_parallel if n_threads > 1 else mod.run_serial
     blocks = n_threads if n_threads > 1 else 1
@@ -1645,7 +1636,8 @@ def _run_compiled(mod, sc, n_total, every, policy, n_threads, xa, xb, lead_pos, 
 
     def call(k0, k1):
         return kernel(k0, k1, every, policy, blocks, xa, xb, lead_pos, used_vel, csr,
-                      const["a0"], const["per_agent"], const["scalars"], gain, drift, g, q,
+                      const["a0"], const["per_agent"], const["scalars"], pl.gain, pl.kind,
+                      pl.params, pl.table, pl.hold, drift_now, band, g, q,
                       dt, half_dt2, x1, x2, w, delta, status, full, lower, upper, rows_a,
                       rows_b, *scratch, metrics["acc"], metrics["first"], metrics["series"],
                       progress)
@@ -1669,6 +1661,12 @@ def _run_compiled(mod, sc, n_total, every, policy, n_threads, xa, xb, lead_pos, 
             if reached > k:  # spread the chunk's time over its recorded steps
                 j0, j1 = (k + every - 1) // every, (reached + every - 1) // every
                 step_time[j0:j1] = elapsed / (reached - k)
+            if band[0] >= 0:  # a disturbance left its band at step `stopped`
+                t = float(t_grid[stopped])
+                pl.drift(t, xa, xb)  # raises DisturbanceError, with the value
+                raise DisturbanceError(f"agent {band[0] + 1} (index {band[0]}) at t = {t:g} s: "
+                                       "the disturbance left its band", agent=int(band[0]),
+                                       time=t)
             if stopped < k1:  # the raise policy stopped the run at step `stopped`
                 bad = np.flatnonzero(scratch[2] != 0).tolist()
                 t = float(t_grid[stopped])
@@ -1703,6 +1701,20 @@ def _check_recording_memory(sc, n_total, n_rows, record, every, solver) -> None:
         "most about {fit} fit), a shorter T or a larger dt",
         "T", unit_bytes=per_step,
     )
+
+
+def _check_sampled_initial(sc: Scenario) -> None:
+    r"""``qp2_sd`` is guaranteed from the sampled safe set :math:`S_{\Delta t}` (mathematics §9)."""
+    s = StepController(sc, "qp2", compile_step=False).local_info(
+        np.array(sc.x1_0, dtype=float), np.array(sc.x2_0, dtype=float), 0.0, 0.0)
+    bad = np.flatnonzero(~C.in_sampled_safe_set(s))
+    if bad.size:
+        i = int(bad[0])
+        raise ScenarioError(
+            f"agent {i + 1} (index {i}): the initial state (x1, x2) = ({sc.x1_0[i]:g}, "
+            f"{sc.x2_0[i]:g}) is outside the sampled safe set of qp2_sd at dt = {sc.dt:g} "
+            "(|x2| <= v and both braking barriers >= 0 with p - a_max dt^2/8 and 0.999 gamma); "
+            "expected a state the guarantee starts from", parameter="x1_0", agent=i)
 
 
 def _check_qp1_initial(sc: Scenario) -> None:
