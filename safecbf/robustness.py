@@ -30,8 +30,9 @@ from .errors import SafeCBFError
 from .scenario import CosineLeader
 
 __all__ = [
-    "CLAIM_KEYS", "FEATURES", "GRAPHS", "INFLUENCE_BINS", "INFLUENCE_RULE", "MOST_AT", "RANGES",
-    "REASONS", "ROBUST_AT", "RUNS", "VERDICTS", "VERDICT_RULE", "Draw", "RobustnessError",
+    "CLAIM_KEYS", "FEATURES", "FEATURE_TEXT", "GRAPHS", "INFLUENCE_BINS", "INFLUENCE_RULE",
+    "MOST_AT", "RANGES", "REASONS", "ROBUST_AT", "RUNS", "VERDICTS", "VERDICT_RULE", "Draw",
+    "RobustnessError",
     "claim_values", "draw_scenarios", "influence", "judge_table", "range_lines", "run_draws",
     "study", "summarize", "summary_lines", "verdict", "verdicts_of",
 ]
@@ -129,7 +130,7 @@ INFLUENCE_RULE = (f"A parameter's influence on a claim is the largest difference
                   f"claim's failure rate between the {INFLUENCE_BINS} quantile bins of the "
                   f"parameter (its categories, for a graph or a count with at most "
                   f"{INFLUENCE_BINS} values): 0 when the failures do not depend on it, 1 when "
-                  "it decides them.")
+                  "it decides them; ties go to the parameter listed first.")
 
 
 class RobustnessError(SafeCBFError, ValueError):
