@@ -78,6 +78,9 @@ WHY_NOT = {
 }
 
 
+#: The studies beyond the paper the index shows, in order (``record_study`` keys).
+STUDIES = ("sampled-data", "robustness")
+
 class ReportError(SafeCBFError):
     """The report could not be built; the previous report, if any, is untouched.
 
@@ -379,7 +382,8 @@ def render_index(record_dir, timings: dict | None = None, pages: dict | None = N
     Raises
     ------
     ReportError
-        If a claim, a figure, the safety records or the solvers' agreement were not recorded.
+        If a claim, a figure, the safety records, the solvers' agreement or a study of
+        :data:`STUDIES` were not recorded.
     """
     record_dir = Path(record_dir)
     timings, pages = dict(timings or {}), dict(pages or {})
@@ -402,10 +406,33 @@ def render_index(record_dir, timings: dict | None = None, pages: dict | None = N
                         "caption": CAPTIONS[name],
                         "png": base64.b64encode(png.read_bytes()).decode()})
 
+    studies = {r["key"]: r for r in _read(record_dir, "study-*.json")}
+    missing = [k for k in STUDIES if k not in studies]
+    if missing:
+        raise ReportError(f"no notebook recorded the stud{'y' if len(missing) == 1 else 'ies'} "
+                          f"{missing} of the section Beyond the paper")
+    shown = set()  # figures a study shows
+    beyond = []
+    for key in STUDIES:
+        rec = dict(studies[key])
+        figs = []
+        for name in rec.get("figures", []):
+            png = record_dir / f"figure-{name}.png"
+            if not png.exists():
+                raise ReportError(f"study {key!r} shows figure {name!r}, which no notebook "
+                                  "recorded")
+            meta = record_dir / f"figure-{name}.json"
+            caption = json.loads(meta.read_text())["caption"] if meta.exists() else ""
+            figs.append({"name": name, "caption": caption,
+                         "png": base64.b64encode(png.read_bytes()).decode()})
+            shown.add(name)
+        rec["figure_list"] = figs
+        beyond.append(rec)
+
     extra = []  # figures the notebooks recorded beyond the paper's six
     for rec in _read(record_dir, "figure-*.json"):
         png = record_dir / f"figure-{rec['name']}.png"
-        if rec["name"] not in FIGURES and png.exists():
+        if rec["name"] not in FIGURES and rec["name"] not in shown and png.exists():
             extra.append({"name": rec["name"], "caption": rec["caption"],
                           "png": base64.b64encode(png.read_bytes()).decode()})
 
@@ -416,6 +443,8 @@ def render_index(record_dir, timings: dict | None = None, pages: dict | None = N
     ledger = [dict(claims[c], href=href(claims[c]["notebook"], claims[c]["section"]))
               for c in CLAIMS]
     findings = [dict(f, href=href(f["notebook"])) for f in _read(record_dir, "finding-*.json")]
+    for rec in beyond:
+        rec["href"] = href(rec["notebook"])
     explanations = [dict(claims[c], why=WHY_NOT.get(c, "")) for c in CLAIMS
                     if claims[c]["verdict"] != "reproduced"]
     environment = [(k, str(v)) for k, v in versions().items()]
@@ -433,6 +462,7 @@ def render_index(record_dir, timings: dict | None = None, pages: dict | None = N
         pages=page_list, summary=_summary(claims, safety, measurements["solver-agreement"]),
         claims=ledger, safety=safety, agreement=measurements["solver-agreement"]["text"],
         parameters=_parameters(), figures=figures, extra_figures=extra, findings=findings,
+        studies=beyond,
         explanations=explanations, environment=environment)
 
 
