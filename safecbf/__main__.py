@@ -84,7 +84,7 @@ def _build_parser() -> argparse.ArgumentParser:
         description="Simulate one of the paper's scenarios and print a summary; with --out, "
                     "save the result (or, if the run stops early, the steps it completed).")
     sim.add_argument("scenario", choices=FIGURES)
-    sim.add_argument("--controller", choices=("clf", "qp1", "qp2"),
+    sim.add_argument("--controller", choices=("clf", "qp1", "qp2", "qp2_sd"),
                      help="default: the controller of the paper's figure")
     sim.add_argument("--solver", choices=("exact", "clarabel"), default="exact",
                      help="exact: the closed form (fast); clarabel: cvxpy + Clarabel reference")

@@ -35,7 +35,7 @@ def feasible_region(scenario: Scenario, controller: str, agent: int, x1, x2) -> 
     ----------
     scenario : Scenario
         Supplies the agent's bounds and rates.
-    controller : {"clf", "qp1", "qp2"}
+    controller : {"clf", "qp1", "qp2", "qp2_sd"}
         Which rows.
     agent : int
         Zero-based agent index.

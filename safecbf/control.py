@@ -232,7 +232,7 @@ class StepController:
     ----------
     scenario : Scenario
         The scenario (graph, bounds, gains).
-    controller : {"clf", "qp1", "qp2"}
+    controller : {"clf", "qp1", "qp2", "qp2_sd"}
         Which QP.
     solver : {"exact", "clarabel"}
         Closed-form solver or the cvxpy + Clarabel reference.
@@ -445,7 +445,7 @@ def solve_step(
     ----------
     scenario : Scenario
         The scenario; its leader gives :math:`x_{01}(t)` and, if known, :math:`x_{02}(t)`.
-    controller : {"clf", "qp1", "qp2"}
+    controller : {"clf", "qp1", "qp2", "qp2_sd"}
         Which QP.
     t : float
         Time in seconds.

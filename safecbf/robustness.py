@@ -228,7 +228,7 @@ def draw_scenarios(n: int, seed: int = 0, T: float = T) -> list[Draw]:
         If ``T`` is not a valid horizon.
     """
     from .scenarios import ALPHA, M_HAT, paper
-    from .simulate import _check_qp1_initial
+    from .simulate import check_initial_state
 
     n = _count("n", n)
     seed = _count("seed", seed, minimum=0)
@@ -265,7 +265,7 @@ def draw_scenarios(n: int, seed: int = 0, T: float = T) -> list[Draw]:
             runs[run] = common.replace(p=np.asarray(p, dtype=float) * np.ones(agents),
                                        name=f"robustness-{k}-{run}")
             if controller == "qp1":
-                _check_qp1_initial(runs[run])
+                check_initial_state(runs[run], "qp1")
         parameters = {
             "authority": authority, "v": v, "graph": kind, "leader_seers": seers,
             "leader_weight": float(leader_weights[who].mean()), "amplitude": amplitude,

@@ -1360,7 +1360,7 @@ def simulate(
     ----------
     scenario : Scenario
         What to simulate.
-    controller : {"clf", "qp1", "qp2"}
+    controller : {"clf", "qp1", "qp2", "qp2_sd"}
         Which QP each agent solves (or a controller registered in ``qp.CONTROLLERS``).
     solver : {"exact", "clarabel"}
         Closed-form solver (fast) or cvxpy + Clarabel (reference).
@@ -1433,10 +1433,7 @@ def simulate(
             raise ScenarioError(f"steps = {steps!r}, expected an integer in [0, {n_total}] "
                                 f"(T / dt = {n_total} sampling periods)", parameter="steps")
         n_total = int(steps)
-    if controller == "qp1":
-        _check_qp1_initial(scenario)
-    if controller == "qp2_sd":
-        _check_sampled_initial(scenario)
+    check_initial_state(scenario, controller)
     n = sc.n_agents
     n_rows = len(row_names(controller))
     _check_recording_memory(sc, n_total, n_rows, record, every, solver)
@@ -1701,6 +1698,29 @@ def _check_recording_memory(sc, n_total, n_rows, record, every, solver) -> None:
         "most about {fit} fit), a shorter T or a larger dt",
         "T", unit_bytes=per_step,
     )
+
+
+def check_initial_state(scenario: Scenario, controller: str) -> None:
+    r"""Check the initial state a controller's guarantee starts from (QP1's, ``qp2_sd``'s).
+
+    Every controller needs the initial state inside the safe set (the scenario checks that);
+    QP1 also needs :math:`\dot h_r(0) + \rho_2 h_r(0) > 0`, and ``qp2_sd`` a state of the
+    sampled safe set of mathematics §9.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    controller : str
+
+    Raises
+    ------
+    ScenarioError
+        Naming the agent and the condition.
+    """
+    if controller == "qp1":
+        _check_qp1_initial(scenario)
+    elif controller == "qp2_sd":
+        _check_sampled_initial(scenario)
 
 
 def _check_sampled_initial(sc: Scenario) -> None:

@@ -11,7 +11,7 @@ import pytest
 from safecbf import claims, robustness, simulate
 from safecbf.robustness import RobustnessError
 from safecbf.scenario import MASS_RTOL, Scenario
-from safecbf.simulate import _check_qp1_initial
+from safecbf.simulate import check_initial_state
 
 T, AFTER = 3.0, 1.5  # short runs: the tests check the plumbing, not the conclusions
 
@@ -58,7 +58,7 @@ def test_every_draw_is_valid_and_in_its_ranges(draws):
             assert np.all(sc.alpha + sc.beta < sc.q * sc.g)
             assert np.all(np.abs(sc.x1_0) < sc.p) and np.all(np.abs(sc.x2_0) < sc.v)
             if controller == "qp1":
-                _check_qp1_initial(sc)
+                check_initial_state(sc, "qp1")
         np.testing.assert_array_equal(d.runs["clf"].x1_0, d.runs["qp2_fig6"].x1_0)
         assert d.runs["clf"].adjacency.nnz == d.runs["qp2_fig6"].adjacency.nnz
     assert graphs == set(robustness.GRAPHS)
