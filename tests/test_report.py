@@ -300,3 +300,25 @@ def test_report_renders_in_headless_chromium(report):
         browser.close()
     assert not errors, (errors, failed)
     assert not failed, failed  # nothing fetched from the network or missing
+
+
+def test_beyond_the_paper_shows_both_studies_from_their_records(report):
+    html = report.read_text()
+    records = report.parent / "records"
+    for key in ("sampled-data", "robustness"):
+        rec = json.loads((records / f"study-{key}.json").read_text())
+        section = re.search(rf'<h3 id="study-{key}">(.*?)(?=<h3 )', html, re.S).group(1)
+        assert rec["text"] and rec["figures"] and rec["tables"], key
+        for para in rec["text"]:
+            assert str(escape(para)) in section, (key, para[:60])
+        for name in rec["figures"]:
+            assert f'<figure id="figure-{name}">' in section, (key, name)
+        assert section.count("<table") == len(rec["tables"])
+
+
+def test_a_missing_study_stops_the_index(report, tmp_path):
+    records = tmp_path / "records"
+    shutil.copytree(report.parent / "records", records)
+    (records / "study-robustness.json").unlink()
+    with pytest.raises(ReportError, match=r"no notebook recorded the study \['robustness'\]"):
+        render_index(records)
