@@ -778,7 +778,11 @@ def sampled_braking_plus_bound(s: LocalInfo):
         w \le \frac{y^*(R^+) - x_{i2}}{\Delta t} - \hat f_i - \alpha_i, \qquad
         R^+ = \bar p_i - x_{i1} - x_{i2}\Delta t/2
 
-    with :math:`y^*` of :func:`braking_end_velocity`.
+    with :math:`y^*` of :func:`braking_end_velocity`. The difference :math:`y^* - x_{i2}`
+    carries a rounding error of about :math:`u\,|x_{i2}|` (:math:`u = 2^{-53}`), so the bound
+    is good to about :math:`u\,v_i/\Delta t`; the margin of :data:`SAMPLED_DECELERATION_FRACTION`
+    (:math:`10^{-3}\gamma_i`) covers it as long as :math:`\gamma_i\,\Delta t \gg 10^{-12} v_i`
+    (mathematics §9).
 
     Parameters
     ----------

@@ -166,6 +166,11 @@ class Disturbance:
         """Return every agent's drift at time ``t`` and state ``(x1, x2)``, shape (N,)."""
         x1 = np.ascontiguousarray(x1, dtype=float)
         x2 = np.ascontiguousarray(x2, dtype=float)
+        n = self.params.shape[1]
+        if x1.shape != (n,) or x2.shape != (n,):
+            raise ScenarioError(f"{self!r} was built for {n} agents, got states of shape "
+                                f"{x1.shape} and {x2.shape}, expected ({n},)",
+                                parameter="disturbance")
         return _values(self.kind, self.params, self.table, float(self.hold), float(t), x1, x2)
 
     def __repr__(self) -> str:
@@ -401,7 +406,11 @@ def plant(scenario) -> Plant:
         if sc.true_mass is None:
             params[0] = sc.f_hat
         return Plant(sc, gain, CONSTANT, params, np.zeros((1, n)), 1.0)
-    if isinstance(d, Disturbance) and d.params.shape == (4, n):
+    if isinstance(d, Disturbance):
+        if d.params.shape != (4, n):
+            raise ScenarioError(f"disturbance {d!r} was built for a team of "
+                                f"{d.params.shape[1]} agents, the scenario has {n}; build it "
+                                "from this scenario", parameter="disturbance")
         return Plant(sc, gain, d.kind, np.ascontiguousarray(d.params, dtype=float),
                      np.ascontiguousarray(d.table, dtype=float), float(d.hold))
     return Plant(sc, gain, None, np.zeros((4, n)), np.zeros((1, n)), 1.0)

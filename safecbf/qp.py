@@ -349,6 +349,9 @@ def build_qp(controller: str, s: C.LocalInfo, slack_weight: float, w01=_W01) -> 
         Rows of every agent.
     """
     ctrl = CONTROLLERS[check_controller(controller)]
+    if ctrl.rows is qp2_sd_rows and not np.all(np.asarray(s.dt) > 0):
+        raise ScenarioError(f"controller 'qp2_sd' needs the sampling period: LocalInfo.dt = "
+                            f"{s.dt!r}, expected > 0", parameter="dt")
     clf = C.clf_condition(w01, s)  # shape (2, N): values at w = 0 and w = 1
     v = np.array(np.broadcast_arrays(*ctrl.rows(w01, s)))  # (R, 2, N)
     b = v[:, 0]
@@ -832,7 +835,10 @@ class ClarabelQP:
     not allow, so cvxpy would compile the problem again at every solve: about 9 ms per QP
     against about 1 ms (measured on this project's machine; see the report). The problem is
     DPP; its one compilation happens here, at construction (:attr:`compile_seconds`), not in
-    the first timed solve. Only status ``optimal`` is accepted as a solution: cvxpy can
+    the first timed solve. For ``qp2_sd`` the Parameters carry the affine rows whose bounds
+    the closed form computes (:func:`qp2_sd_rows`), so this checks the QP's solution, not the
+    closed-form braking bounds: :func:`cvxpy_problem` states those conditions themselves.
+    Only status ``optimal`` is accepted as a solution: cvxpy can
     report ``user_limit`` or ``optimal_inaccurate`` with a value filled in that is not the
     optimum.
 

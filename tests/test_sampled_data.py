@@ -401,3 +401,49 @@ def test_simulate_with_clarabel_agrees_with_exact_on_qp2_sd():
     np.testing.assert_array_equal(a.status, b.status)
     assert np.max(np.abs(a.x1 - b.x1)) < 1e-6
     assert math.isfinite(float(np.max(b.w)))
+
+
+@pytest.mark.parametrize("fraction", [1.0, 0.3])
+def test_qp2_sd_is_feasible_on_the_boundary_of_the_sampled_safe_set(fraction):
+    """States exactly on h+ = 0 (moving towards +p), with the drift's bound at f_hat = beta:
+    there full braking holds h+ exactly in place without the 0.999 margin."""
+    from safecbf.qp import build_qp, solve_exact
+
+    rng = np.random.default_rng(12)
+    n = 50_000
+    st = random_info(rng, n, 1.0)
+    st["f_hat"] = st["beta"] * rng.choice([-1.0, 1.0], n)
+    a_max = st["w_max"] + st["alpha"] + st["beta"]
+    gamma_s = 0.999 * st["gamma"]
+    st["dt"] = fraction * np.minimum(st["v"] / (a_max + 2 * st["alpha"]), np.sqrt(
+        st["p"] / (a_max / 8 + a_max + st["alpha"] + (a_max + 2 * st["alpha"]) ** 2
+                   / (2 * gamma_s))))
+    p_bar = st["p"] - a_max * st["dt"] ** 2 / 8
+    x2 = rng.uniform(0, 1, n) * np.minimum(st["v"], np.sqrt(2 * gamma_s * 2 * p_bar))
+    st["x2"], st["x1"] = x2, p_bar - x2**2 / (2 * gamma_s)
+    st["x2"][:100], st["x1"][:100] = 0.0, p_bar[:100]  # at rest on the wall
+    s = C.LocalInfo(**st)
+    assert np.all(np.abs(C.sampled_braking_plus(np.zeros(n), s)
+                         - transcription(st, np.zeros(n))[0]) < 1e-9)
+    status = solve_exact(build_qp("qp2_sd", s, 1.0))[2]
+    assert np.all(status == 0), np.flatnonzero(status)[:5]
+
+
+def test_a_hand_built_local_info_without_dt_is_refused_for_qp2_sd():
+    from safecbf.qp import build_qp
+
+    st = random_info(np.random.default_rng(1), 3, 0.0)
+    with pytest.raises(ScenarioError, match="controller 'qp2_sd' needs the sampling period"):
+        build_qp("qp2_sd", C.LocalInfo(**st), 1.0)
+
+
+def test_a_disturbance_built_for_another_team_is_refused():
+    sc = mixed_team()
+    d = D.outward(sc)
+    with pytest.raises(ScenarioError, match=r"built for 5 agents, got states of shape \(7,\)"):
+        d(0.0, np.zeros(7), np.zeros(7))
+    small = paper("fig3").replace(true_mass=None, adjacency=np.array(
+        [[0, 1, 0], [1, 0, 1], [0, 1, 0]]), leader_weights=[1, 0, 0], p=3.0, v=2.5, q=6.0,
+        g=0.25, alpha=0.5, beta=0.0, f_hat=0.0, x1_0=[0, 0.1, 0.2], x2_0=0.0)
+    with pytest.raises(ScenarioError, match="built for"):
+        small.replace(disturbance=d)
