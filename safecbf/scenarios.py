@@ -130,11 +130,7 @@ def ring_adjacency(n: int) -> sp.csr_array:
     if n == 1:
         return sp.csr_array((1, 1))
     i = np.arange(n)
-    j = (i + 1) % n
-    rows, cols = np.concatenate([i, j]), np.concatenate([j, i])
-    adj = sp.coo_array((np.ones(2 * n), (rows, cols)), shape=(n, n)).tocsr()
-    adj.data[:] = 1.0  # n = 2: the two directed copies of the single edge are summed
-    return adj
+    return _edges_adjacency(n, i, (i + 1) % n)  # n = 2: the one edge, listed twice
 
 
 def _edges_adjacency(n: int, rows, cols) -> sp.csr_array:
@@ -142,7 +138,7 @@ def _edges_adjacency(n: int, rows, cols) -> sp.csr_array:
     rows, cols = np.asarray(rows, dtype=int), np.asarray(cols, dtype=int)
     both_r, both_c = np.concatenate([rows, cols]), np.concatenate([cols, rows])
     adj = sp.coo_array((np.ones(both_r.size), (both_r, both_c)), shape=(n, n)).tocsr()
-    adj.data[:] = 1.0
+    adj.data[:] = 1.0  # an edge listed twice (both ways) is summed: weight 1 again
     return adj
 
 

@@ -317,12 +317,9 @@ def excess_between_samples(res, sc, n_sub=9):
             float(np.max(np.abs(res.u) - sc.q * (1 + 1e-12))))
 
 
-@pytest.mark.parametrize("dt", DTS)
-@pytest.mark.parametrize("name", PAPER)
-def test_qp2_sd_is_safe_between_samples_on_every_paper_scenario_under_every_adversary(name,
-                                                                                         dt):
-    base = paper(name).replace(true_mass=None, dt=dt)
-    assert dt < C.sampling_bound(base).min()
+def assert_safe_under_every_adversary(base):
+    """qp2_sd under each ready-made adversary: no infeasible step, no excess at any instant."""
+    assert base.dt < C.sampling_bound(base).min()
     for adversary in D.ADVERSARIES:
         sc = with_adversary(base, adversary)
         res = simulate(sc, "qp2_sd")
@@ -334,16 +331,16 @@ def test_qp2_sd_is_safe_between_samples_on_every_paper_scenario_under_every_adve
 
 
 @pytest.mark.parametrize("dt", DTS)
+@pytest.mark.parametrize("name", PAPER)
+def test_qp2_sd_is_safe_between_samples_on_every_paper_scenario_under_every_adversary(name,
+                                                                                         dt):
+    assert_safe_under_every_adversary(paper(name).replace(true_mass=None, dt=dt))
+
+
+@pytest.mark.parametrize("dt", DTS)
 @pytest.mark.parametrize("seed", range(3))
 def test_qp2_sd_is_safe_between_samples_on_random_heterogeneous_teams(seed, dt):
-    base = random_team(seed, dt=dt)
-    assert dt < C.sampling_bound(base).min()
-    for adversary in D.ADVERSARIES:
-        sc = with_adversary(base, adversary)
-        res = simulate(sc, "qp2_sd")
-        assert res.infeasible_steps()["count"] == 0, adversary
-        pos, vel, inp = excess_between_samples(res, sc)
-        assert pos <= 0 and vel <= 0 and inp <= 0, (adversary, pos, vel, inp)
+    assert_safe_under_every_adversary(random_team(seed, dt=dt))
 
 
 def test_qp2_leaves_the_box_under_the_outward_adversary_at_10_ms():
