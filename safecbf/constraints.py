@@ -68,7 +68,9 @@ def positive_part(x):
 
 @overload(positive_part)
 def _positive_part_compiled(x):
-    return lambda x: np.maximum(x, 0.0)
+    # np.maximum's NaN (NaN in, NaN out), written as a branch: the ufunc on a float costs a
+    # call per use in the compiled run
+    return lambda x: x if (x > 0.0 or x != x) else 0.0
 
 __all__ = [
     "LocalInfo",

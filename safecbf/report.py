@@ -472,7 +472,7 @@ def _progress(line: str) -> None:
 
 
 def _build_into(tmp: Path, notebooks: list[Path], timeout: int, edition: str,
-                start: float) -> None:
+                start: float, executed: dict | None = None) -> None:
     records = tmp / "records"
     records.mkdir()
     env = _jinja()
@@ -487,6 +487,8 @@ def _build_into(tmp: Path, notebooks: list[Path], timeout: int, edition: str,
         except NotebookError as exc:
             raise ReportError(str(exc), exc.notebook, exc.cell) from None
         timings[path.stem] = time.perf_counter() - t0
+        if executed is not None:
+            executed[path.stem] = nb
         html = _notebook_html(nb, path.stem, _nav(env, page_list, k), edition)
         (tmp / pages[path.stem]).write_text(html, encoding="utf-8")
         _progress(f"[{k + 1}/{len(notebooks)}] {path.stem:{width}s} {timings[path.stem]:5.1f} s")
@@ -500,7 +502,8 @@ def _build_into(tmp: Path, notebooks: list[Path], timeout: int, edition: str,
 
 
 def build_report(out="reports/build", notebooks: list[Path] | None = None,
-                 timeout: int = 600, edition: str = "student") -> Path:
+                 timeout: int = 600, edition: str = "student",
+                 executed: dict | None = None) -> Path:
     """Execute the notebooks, convert them, and write the report to ``out``.
 
     Parameters
@@ -514,6 +517,9 @@ def build_report(out="reports/build", notebooks: list[Path] | None = None,
         Seconds allowed per cell.
     edition : {"student", "teacher"}
         ``"student"`` removes the exercise answers; ``"teacher"`` shows them.
+    executed : dict, optional
+        Receives each executed notebook, stem -> notebook (with its outputs), for a caller
+        that inspects them: the tests check the notebooks of the very build they check.
 
     Returns
     -------
@@ -550,7 +556,7 @@ def build_report(out="reports/build", notebooks: list[Path] | None = None,
         os.umask(umask)
         os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; a report is for reading
         try:
-            _build_into(tmp, notebooks, timeout, edition, start)
+            _build_into(tmp, notebooks, timeout, edition, start, executed)
             _swap(tmp, out)
         except KeyboardInterrupt:
             print(f"interrupted: the report in {out} was not changed", file=sys.stderr,

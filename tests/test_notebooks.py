@@ -19,12 +19,17 @@ def test_there_are_notebooks():
 
 @pytest.mark.notebook
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_executes_cleanly_and_records_its_claims(path, tmp_path):
-    """Figures rendered by the inline backend; no error output, no stderr, anywhere."""
-    nb = run_notebook(path, record_dir=tmp_path, timeout=300)
+def test_notebook_executes_cleanly_and_records_its_claims(path, built_report):
+    """Figures rendered by the inline backend; no error output, no stderr, anywhere.
+
+    The notebook ran in the session's report build (tests/conftest.py), through
+    :func:`safecbf.execute.run_notebook`, which fails on any error output or stderr.
+    """
+    index, executed = built_report
+    nb, records = executed[path.stem], index.parent / "records"
     mine = [c for c in CLAIMS.values() if c.notebook == path.stem]
     for claim in mine:
-        rec = json.loads((tmp_path / f"claim-{claim.key}.json").read_text())
+        rec = json.loads((records / f"claim-{claim.key}.json").read_text())
         assert rec["verdict"] == judge(claim.key, rec["values"])  # judged, not asserted
         assert rec["criterion"] == claim.criterion and rec["measured"]
         assert f'id="{claim.section}"' in "".join(c.source for c in nb.cells), claim.section

@@ -29,9 +29,8 @@ EXPECTED_VERDICTS = {
 
 
 @pytest.fixture(scope="module")
-def report(tmp_path_factory):
-    out = tmp_path_factory.mktemp("report") / "build"
-    return build_report(out)
+def report(built_report):
+    return built_report[0]  # the session's build (tests/conftest.py)
 
 
 def pages(report):
