@@ -10,7 +10,10 @@ Prints, row by row as each is measured:
 2. the per-QP peers: the exact solver's time per agent-step against cvxpy + Clarabel (the
    reference of :class:`~safecbf.qp.ClarabelQP`) and against Clarabel called directly with one
    solver reused for every QP (only its data updated);
-3. :func:`safecbf.sweep` of paper-size scenarios with one worker and with every core.
+3. :func:`safecbf.sweep` of paper-size scenarios with one worker and with every core (new
+   workers, and the same workers kept for a second sweep);
+4. at the start and at the end, a machine reference: a fixed compiled loop's time per
+   element, so that runs on different days can be compared by their ratio to it.
 
 Nothing is asserted: the speed goals are read off this output, not enforced by flaky tests.
 The machine's load is printed first; other processes on a shared machine change every number.
@@ -27,6 +30,7 @@ import sys
 import time
 
 import numpy as np
+from numba import njit
 
 from .errors import SafeCBFError
 from .qp import row_names
@@ -213,11 +217,13 @@ def qp_peers(n_qps: int = 300) -> dict:
 def sweep_speedup(n_scenarios: int) -> dict:
     """Wall time of :func:`safecbf.sweep` of paper-size scenarios, one worker and all cores.
 
-    A sweep with several workers pays a fixed start-up (each spawned process imports safecbf
-    and loads the compiled code from the disk cache, about a second), which a short sweep
-    cannot amortise. It is measured on its own (a sweep of one very short scenario per
-    worker), so that the projection to 1000 scenarios is start-up + 1000 x time per scenario
-    rather than a short sweep scaled up.
+    The local workers start once (each spawned process imports safecbf and loads the
+    compiled code from the disk cache, a second or two) and are kept for later sweeps
+    (:func:`safecbf.sweep.close_workers`). So the sweep with every core is timed twice: with
+    new workers (``cold``: what a first sweep costs) and with the workers kept from it
+    (``warm``: every later sweep in the process, as the robustness study's second and third).
+    Their difference is the start-up, and the projection to 1000 scenarios is start-up +
+    1000 x the warm time per scenario, rather than a short sweep scaled up.
 
     Parameters
     ----------
@@ -227,12 +233,12 @@ def sweep_speedup(n_scenarios: int) -> dict:
     Returns
     -------
     dict
-        ``n``, ``workers``, ``one_s``, ``all_s``, ``speedup`` (measured on ``n``),
-        ``startup_s`` (the workers' start-up), and ``one_1000_s``, ``all_1000_s``,
-        ``speedup_1000`` (projected to 1000 scenarios).
+        ``n``, ``workers``, ``one_s``, ``cold_s``, ``warm_s`` (measured on ``n``),
+        ``startup_s``, and ``one_1000_s``, ``cold_1000_s``, ``warm_1000_s`` with the
+        speed-ups ``speedup_cold_1000``, ``speedup_warm_1000`` (projected to 1000 scenarios).
     """
     from .scenarios import paper, vary
-    from .sweep import sweep
+    from .sweep import close_workers, sweep
 
     scenarios = vary(paper("fig3"), n=n_scenarios, seed=0, p=(2.5, 5.0))
     workers = os.cpu_count() or 1
@@ -240,18 +246,54 @@ def sweep_speedup(n_scenarios: int) -> dict:
     start = time.perf_counter()
     sweep(scenarios, workers=1)
     one = time.perf_counter() - start
-    start = time.perf_counter()
-    sweep(scenarios, workers=workers)
-    every = time.perf_counter() - start
-    tiny = [sc.replace(T=1e-3, name=f"startup-{k}") for k, sc in enumerate(scenarios[:workers])]
-    start = time.perf_counter()
-    sweep(tiny, workers=workers)
-    startup = time.perf_counter() - start if workers > 1 else 0.0
-    one_1000 = one * 1000 / n_scenarios
-    all_1000 = startup + max(every - startup, 0.0) * 1000 / n_scenarios
-    return {"n": n_scenarios, "workers": workers, "one_s": one, "all_s": every,
-            "speedup": one / every, "startup_s": startup, "one_1000_s": one_1000,
-            "all_1000_s": all_1000, "speedup_1000": one_1000 / all_1000}
+    close_workers()
+    times = []
+    for _ in range(2):  # new workers, then the same workers again
+        start = time.perf_counter()
+        sweep(scenarios, workers=workers)
+        times.append(time.perf_counter() - start)
+    close_workers()
+    cold, warm = times
+    startup = max(cold - warm, 0.0) if workers > 1 else 0.0
+    scale = 1000 / n_scenarios
+    out = {"n": n_scenarios, "workers": workers, "one_s": one, "cold_s": cold,
+           "warm_s": warm, "startup_s": startup, "one_1000_s": one * scale,
+           "cold_1000_s": startup + warm * scale, "warm_1000_s": warm * scale}
+    out["speedup_cold_1000"] = out["one_1000_s"] / out["cold_1000_s"]
+    out["speedup_warm_1000"] = out["one_1000_s"] / out["warm_1000_s"]
+    return out
+
+
+@njit(cache=False)
+def _reference(x, reps):
+    total = 0.0
+    for _ in range(reps):
+        for i in range(x.shape[0]):
+            xi = x[i]
+            total += np.tanh(xi) + np.tanh(xi * 10.0) + 1.0 / (1.5 + xi * xi)
+    return total
+
+
+def machine_reference() -> float:
+    """Nanoseconds per element of a fixed compiled loop (two tanh and a division).
+
+    Not the mathematics: a yardstick of this machine's speed right now, printed next to the
+    measurements, so that runs on different days (the same virtual machine has measured
+    twice as slow from one day to the next) can be compared by their ratio to it.
+
+    Returns
+    -------
+    float
+        The best of five timings of 10^6 elements.
+    """
+    x = np.linspace(-2.0, 2.0, 10_000)
+    _reference(x, 1)
+    best = np.inf
+    for _ in range(5):
+        start = time.perf_counter()
+        _reference(x, 100)
+        best = min(best, time.perf_counter() - start)
+    return best / 1e6 * 1e9
 
 
 def _size(text: str) -> int:
@@ -312,6 +354,9 @@ def _print_table(args) -> None:
     out(f"safecbf benchmark  python {v['python']}  numpy {v['numpy']}  numba {v['numba']}  "
         f"{platform.machine()}  {os.cpu_count()} cores  load average {load[0]:.2f} "
         f"{load[1]:.2f} {load[2]:.2f} (other processes slow every number)")
+    out(f"machine reference at the start: {machine_reference():.1f} ns per element of a fixed "
+        "compiled loop (two tanh and a division; not the mathematics: compare runs on "
+        "different days by their ratio to it)")
     runs = LONG_RUNS if args.long else RUNS
     head = (f"{'run':>22} | {'ns/agent-step':>13} | {'B/agent-step':>12} | {'cold s':>7} | "
             f"{'warm s':>7} | {'peak MB':>8} | threads | load")
@@ -341,11 +386,15 @@ def _print_table(args) -> None:
         f"({peers['clarabel_direct_s'] / exact:.0f}x)")
     n_sweep = args.sweep_scenarios or (1000 if args.long else 40)
     sw = sweep_speedup(n_sweep)
+    k = sw["workers"]
     out(f"sweep of {sw['n']} paper-size scenarios (T = 50 s, dt = 1e-3): 1 worker "
-        f"{sw['one_s']:.1f} s, {sw['workers']} workers {sw['all_s']:.1f} s, speed-up "
-        f"{sw['speedup']:.2f}x; workers' start-up {sw['startup_s']:.1f} s; 1000 scenarios "
-        f"projected: 1 worker {sw['one_1000_s']:.0f} s, {sw['workers']} workers "
-        f"{sw['all_1000_s']:.0f} s, {sw['speedup_1000']:.2f}x (target <= 60 s and >= 1.7x)  "
+        f"{sw['one_s']:.1f} s; {k} new workers {sw['cold_s']:.1f} s, the same {k} workers "
+        f"again {sw['warm_s']:.1f} s (start-up {sw['startup_s']:.1f} s)  load {_load()}")
+    out(f"  1000 scenarios projected: 1 worker {sw['one_1000_s']:.0f} s; {k} new workers "
+        f"{sw['cold_1000_s']:.0f} s ({sw['speedup_cold_1000']:.2f}x); {k} kept workers "
+        f"{sw['warm_1000_s']:.0f} s ({sw['speedup_warm_1000']:.2f}x)  "
+        "(target <= 60 s and >= 1.7x)")
+    out(f"machine reference at the end: {machine_reference():.1f} ns per element  "
         f"load {_load()}")
 
 

@@ -11,19 +11,21 @@ Each scenario is simulated exactly as :func:`safecbf.simulate` would (one thread
 
 from __future__ import annotations
 
+import atexit
 import math
 import multiprocessing
 import os
 import pickle
 import time
 from collections.abc import Iterable
+from pathlib import Path
 
 import numpy as np
 
 from .errors import ScenarioError
 from .scenario import Scenario
 
-__all__ = ["COLUMNS", "run_one", "sweep", "varying_parameters"]
+__all__ = ["COLUMNS", "close_workers", "run_one", "sweep", "varying_parameters"]
 
 #: The metric columns of a sweep's table, after the scenario's name and varying parameters.
 #: Each equals what :func:`safecbf.simulate` and the :class:`~safecbf.SimulationResult`
@@ -161,6 +163,62 @@ def _check_picklable(index: int, sc: Scenario) -> None:
             parameter="leader") from None
 
 
+# --------------------------------------------------------------------------- worker pool
+#: The local worker processes, kept between sweeps: ``(workers, code stamp, executor)``.
+_POOL: list = []
+
+
+def _code_stamp() -> tuple:
+    """Size and modification time of every module of the package (workers run this code)."""
+    here = Path(__file__).parent
+    return tuple((f.name, f.stat().st_mtime_ns, f.stat().st_size)
+                 for f in sorted(here.glob("*.py")))
+
+
+def _worker_pool(workers: int):
+    """Return the pool of ``workers`` local processes, started once and reused by later sweeps.
+
+    Starting a worker costs a second or two (a new interpreter imports safecbf and loads the
+    compiled run from the disk cache), which a sweep would otherwise pay every call: the
+    robustness study makes one sweep per controller. The pool is replaced when the number of
+    workers changes or when a module of the package changed on disk since it started (its
+    workers would run the old code), and closed at exit or by :func:`close_workers`.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+
+    stamp = _code_stamp()
+    if _POOL:
+        count, started_with, pool = _POOL[0]
+        if count == workers and started_with == stamp and not getattr(pool, "_broken", False):
+            return pool
+        close_workers()
+    pool = ProcessPoolExecutor(max_workers=workers,
+                               mp_context=multiprocessing.get_context("spawn"))
+    _POOL.append((workers, stamp, pool))
+    return pool
+
+
+def close_workers() -> None:
+    """Stop the worker processes that :func:`sweep` keeps between calls (if any).
+
+    They stop by themselves when this process exits; call this to release their memory
+    earlier (each holds an interpreter with safecbf and its compiled code, some 200 MB).
+    """
+    _close_pool(terminate=False)
+
+
+def _close_pool(terminate: bool) -> None:
+    while _POOL:
+        _, _, pool = _POOL.pop()
+        if terminate:  # Ctrl-C reaches a notebook's kernel, not the workers: stop them now
+            for process in list((getattr(pool, "_processes", None) or {}).values()):
+                process.terminate()
+        pool.shutdown(wait=not terminate, cancel_futures=True)
+
+
+atexit.register(close_workers)
+
+
 def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = "exact",
           record: str = "summary", workers: int | None = None, client=None,
           progress: bool | None = None, chunk_size: int | None = None,
@@ -179,7 +237,9 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
     workers : int, optional
         Local processes (default: every core; 1 runs in this process). Workers are started
         with the ``spawn`` method (never ``fork``: a process that has started Numba's threads
-        must not be forked); each loads the compiled code from the disk cache.
+        must not be forked); each loads the compiled code from the disk cache. They are kept
+        for the next sweep with as many workers (no second start-up) until this process
+        exits or :func:`close_workers` is called, and restarted if safecbf's code changed.
     client : dask.distributed.Client, optional
         Run on this Dask cluster instead: chunks of scenarios per task, results streamed
         back as they finish (Dask's dashboard shows the cluster's side).
@@ -251,23 +311,22 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
                     done += 1
                 bar.update(done)
         else:
-            from concurrent.futures import ProcessPoolExecutor, as_completed
+            from concurrent.futures import as_completed
 
             for i, sc in enumerate(items):
                 _check_picklable(i, sc)
-            context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=min(workers, len(chunks)),
-                                     mp_context=context) as pool:
-                futures = [pool.submit(_run_chunk, chunk, controller, solver, record,
-                                       after)
-                           for chunk in chunks]
-                for future in as_completed(futures):
-                    for i, row in future.result():
-                        rows[i] = row
-                        done += 1
-                    bar.update(done)
+            pool = _worker_pool(workers)
+            futures = [pool.submit(_run_chunk, chunk, controller, solver, record, after)
+                       for chunk in chunks]
+            for future in as_completed(futures):
+                for i, row in future.result():
+                    rows[i] = row
+                    done += 1
+                bar.update(done)
     except BaseException:
         bar.close(completed=False)
+        if client is None and workers > 1 and n > 1:
+            _close_pool(terminate=True)  # Ctrl-C or a broken pool: no busy or dead workers
         raise
     bar.close()
     table = {"name": [sc.name for sc in items]}

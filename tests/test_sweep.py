@@ -94,6 +94,43 @@ def test_sweep_on_two_local_processes(scenarios):
     check_rows(table, scenarios)
 
 
+def _worker_pids():
+    from safecbf.sweep import _POOL
+    return sorted(_POOL[0][2]._processes) if _POOL else []
+
+
+def test_workers_are_kept_for_the_next_sweep_and_restarted_when_the_code_changes(
+        scenarios, monkeypatch):
+    import importlib
+
+    sweep_module = importlib.import_module("safecbf.sweep")  # safecbf.sweep is the function
+    first = sweep(scenarios, workers=2)
+    pids = _worker_pids()
+    assert len(pids) == 2
+    again = sweep(scenarios, workers=2)
+    assert _worker_pids() == pids  # no second start-up
+    pd.testing.assert_frame_equal(first.drop(columns="wall_s"), again.drop(columns="wall_s"))
+    # an edited module of the package: the old workers would run the old code
+    stamp = sweep_module._code_stamp()
+    monkeypatch.setattr(sweep_module, "_code_stamp", lambda: stamp + (("edited.py", 1, 1),))
+    check_rows(sweep(scenarios, workers=2), scenarios)
+    fresh = _worker_pids()
+    assert fresh and not set(fresh) & set(pids)
+    # a worker that died (killed, out of memory) is replaced, not reused
+    from safecbf.sweep import _POOL
+    next(iter(_POOL[0][2]._processes.values())).kill()
+    for _ in range(2):  # the first may still find the pool marked healthy, and fail
+        try:
+            table = sweep(scenarios, workers=2)
+            break
+        except Exception as exc:  # BrokenProcessPool, after which the pool is dropped
+            assert "terminated abruptly" in str(exc)
+            assert not _POOL
+    check_rows(table, scenarios)
+    sweep_module.close_workers()
+    assert _worker_pids() == []
+
+
 def test_a_failing_scenario_is_an_error_row(scenarios):
     bad = paper("fig2").replace(T=13.0)
     # a controller the scenario cannot run: qp1 needs hdot_r(0) + rho2 h_r(0) > 0
