@@ -105,6 +105,7 @@ from safecbf.disturbances import band_excess, drift_value
 from safecbf.qp import INFEASIBLE, OPTIMAL, solve_agent_qp
 from safecbf.simulate import (accumulate_input, accumulate_state, note_first_infeasible,
                               plant_step)
+from numba.np.unsafe.ndarray import to_fixed_tuple
 
 _SPEC = _kernels._PENDING[__name__]
 ROWS, N_ROWS, CACHE = _SPEC.rows, _SPEC.n_rows, _SPEC.cache
@@ -188,7 +189,7 @@ def _run(k0, k1, every, policy, n_blocks, xa, xb, lead_pos, used_vel, csr, a0, p
         for blk in RANGE(n_blocks):
             col_a, col_b = cols[blk, 0], cols[blk, 1]
             for i in range(blk * n // n_blocks, (blk + 1) * n // n_blocks):
-                accumulate_state(i, xa[i], xb[i], x01, p[i], v[i], gamma[i], acc)
+                ACCUMULATE_STATE(xa[i], xb[i], x01, p[i], v[i], gamma[i])
                 AGENT_QP
                 lower[i], upper[i] = lo, up
                 status[i] = OPTIMAL if ok else INFEASIBLE
@@ -229,7 +230,7 @@ def sample_metrics(k, xa, xb, x01, p, v, gamma, acc, series):
     """Accumulate sample ``k``'s state into ``acc`` and ``series`` (the step-by-step path)."""
     total_leader, total_reach = 0.0, 0.0
     for i in range(xa.shape[0]):
-        accumulate_state(i, xa[i], xb[i], x01, p[i], v[i], gamma[i], acc)
+        ACCUMULATE_STATE(xa[i], xb[i], x01, p[i], v[i], gamma[i])
         total_leader += acc[18, i]
         total_reach += acc[19, i]
     series[0, k], series[1, k] = total_leader, total_reach
@@ -240,8 +241,8 @@ def input_metrics(k, w, status, g, q, x1_old, x2_old, x2_new, accel, p, acc, fir
     """Accumulate step ``k``'s inputs into ``acc`` and ``first`` (the step-by-step path)."""
     n = w.shape[0]
     for i in range(n):
-        accumulate_input(i, w[i], status[i], g[i], q[i], x1_old[i], x2_old[i], x2_new[i],
-                         accel[i], p[i], acc)
+        ACCUMULATE_INPUT(w[i], status[i], g[i], q[i], x1_old[i], x2_old[i], x2_new[i],
+                         accel[i], p[i])
     note_first_infeasible(k, status, acc, first)
 '''
 
@@ -266,7 +267,9 @@ at0, at1 = ROWS(0.0, s), ROWS(1.0, s)
 for r in range(N_ROWS):
     col_b[r] = at0[r]
     col_a[r] = at1[r] - at0[r]
-wi, di, ok, lo, up, _ = solve_agent_qp(clf_ai, clf_bi, col_a, col_b, scalars[8])
+# as tuples: an array passed to a compiled call costs two atomic reference counts
+wi, di, ok, lo, up, _ = solve_agent_qp(clf_ai, clf_bi, to_fixed_tuple(col_a, N_ROWS),
+                                       to_fixed_tuple(col_b, N_ROWS), scalars[8])
 """,
     # record agent i's step, apply its input to the plant, fold it into the metrics
     "APPLY_AGENT": """\
@@ -277,24 +280,55 @@ if record_step:
 x1_old, x2_old = xa[i], xb[i]
 accel = gain[i] * w[i] + drift_now[i]
 xa[i], xb[i] = plant_step(x1_old, x2_old, accel, dt, half_dt2)
-accumulate_input(i, w[i], status[i], g[i], q[i], x1_old, x2_old, xb[i], accel, p[i], acc)
+ACCUMULATE_INPUT(w[i], status[i], g[i], q[i], x1_old, x2_old, xb[i], accel, p[i])
 if record_next:
     rec_x1[j_next, i], rec_x2[j_next, i] = xa[i], xb[i]
 """,
 }
 
 
+def _accumulate(function: str, rows: tuple, prefix: str, args: str) -> str:
+    """Return the code of ``ACCUMULATE_STATE(args)`` or ``ACCUMULATE_INPUT(args)``.
+
+    Agent i's accumulators of ``rows`` are read into a tuple, updated by ``function``
+    (numbers in, numbers out, so that no array crosses a compiled call) and written back.
+    """
+    read = ", ".join(f"acc[{r}, i]" for r in rows)
+    lines = [f"{prefix}_old = ({read})\n", f"{prefix}_new = {function}({prefix}_old, {args})\n"]
+    lines += [f"acc[{r}, i] = {prefix}_new[{k}]\n" for k, r in enumerate(rows)]
+    return "".join(lines)
+
+
+def _macro(line: str) -> str | None:
+    from .simulate import INPUT_ROWS, STATE_ROWS
+
+    text = line.strip()
+    for name, function, rows, prefix in (
+            ("ACCUMULATE_STATE(", "accumulate_state", STATE_ROWS, "st"),
+            ("ACCUMULATE_INPUT(", "accumulate_input", INPUT_ROWS, "inp")):
+        if text.startswith(name) and text.endswith(")"):
+            return _accumulate(function, rows, prefix, text[len(name):-1])
+    return SNIPPETS.get(text)
+
+
 def _expand(text: str) -> str:
-    """Replace each line that is a key of :data:`SNIPPETS` by that snippet, indented alike."""
+    """Replace each snippet line (:data:`SNIPPETS`, the accumulator lines) by its code.
+
+    ``ACCUMULATE_STATE(...)`` and ``ACCUMULATE_INPUT(...)`` lines become the code of
+    :func:`_accumulate`; the replacement is indented as the line it replaces.
+    """
     out = []
-    for line in text.splitlines(keepends=True):
-        snippet = SNIPPETS.get(line.strip())
+    lines = iter(text.splitlines(keepends=True))
+    for line in lines:
+        while line.lstrip().startswith("ACCUMULATE_") and line.count("(") > line.count(")"):
+            line = line.rstrip() + " " + next(lines).strip() + "\n"  # a call over lines
+        snippet = _macro(line)
         if snippet is None:
             out.append(line)
             continue
         indent = line[: len(line) - len(line.lstrip())]
         out.extend(indent + part if part.strip() else part
-                   for part in snippet.splitlines(keepends=True))
+                   for part in _expand(snippet).splitlines(keepends=True))
     return "".join(out)
 
 
@@ -389,7 +423,9 @@ def _reach(value, name, names, seen, out) -> None:
 def source_key(rows) -> str:
     """Hash of the source of every function the kernel module for ``rows`` compiles.
 
-    The template, this module's source, and, recursively from the controller's rows function
+    The template, the module generated from it (the accumulator code of
+    :data:`~safecbf.simulate.STATE_ROWS` and :data:`~safecbf.simulate.INPUT_ROWS` included),
+    this module's source, and, recursively from the controller's rows function
     and the shared functions the template calls, every function, class and constant reached
     through their globals (a function without source counts by its bytecode), together with
     the versions of Python, numpy and Numba.
@@ -410,8 +446,8 @@ def source_key(rows) -> str:
                                    for m in ("control", "qp", "simulate", "disturbances"))
     # the whole of constraints.py too: its compiled primitives (positive_part's Numba
     # implementation) are registered there and reached by no function's globals
-    out = [TEMPLATE, Path(__file__).read_text(), Path(C.__file__).read_text(), sys.version,
-           np.__version__, numba.__version__]
+    out = [TEMPLATE, _module_source(), Path(__file__).read_text(), Path(C.__file__).read_text(),
+           sys.version, np.__version__, numba.__version__]
     seen: set = set()
     roots = (rows, C.consensus_errors_csr, C.desired_velocity, C.clf_condition, C.LocalInfo,
              qp.solve_agent_qp, control.fallback_input, control.implied_slack,

@@ -465,31 +465,39 @@ def solve_agent_qp(clf_a, clf_b, a, b, slack_weight):
         False where a row with :math:`a_k = 0` has :math:`b_k < 0`.
     """
     lower, upper, rows_hold = -np.inf, np.inf, True
-    lower_relaxed, upper_relaxed = -np.inf, np.inf  # the bounds widened by sigma_k
     finite = clf_a == clf_a and clf_b == clf_b  # False for a NaN coefficient
     for k in range(len(a)):
         ak, bk = a[k], b[k]
         if not (ak == ak and bk == bk):  # a NaN coefficient
             finite = False
         elif ak > 0.0:
-            wk = -bk / ak
-            lower = max(lower, wk)
-            relaxed = wk - row_allowance(ak, bk, wk) / ak
-            lower_relaxed = max(lower_relaxed, relaxed if relaxed == relaxed else wk)
+            lower = max(lower, -bk / ak)
         elif ak < 0.0:
-            wk = -bk / ak
-            upper = min(upper, wk)
-            relaxed = wk - row_allowance(ak, bk, wk) / ak
-            upper_relaxed = min(upper_relaxed, relaxed if relaxed == relaxed else wk)
+            upper = min(upper, -bk / ak)
         elif bk < 0.0:
             rows_hold = False
     c = slack_weight
     w0 = -c * clf_a * clf_b / (1.0 + c * clf_a * clf_a) if clf_b > 0.0 else 0.0
     w = min(max(w0, lower), upper)
     delta = max(0.0, clf_a * w + clf_b)
-    feasible = rows_hold and finite and lower_relaxed <= upper_relaxed
+    feasible = rows_hold and finite
+    if feasible and not lower <= upper:
+        # Only an interval that looks empty needs the allowance: widening by sigma_k >= 0
+        # never empties one (each widened bound is at or beyond its bound), so elsewhere the
+        # verdict is the same without the second division per row.
+        lower_relaxed, upper_relaxed = -np.inf, np.inf
+        for k in range(len(a)):
+            ak, bk = a[k], b[k]
+            if ak > 0.0:
+                wk = -bk / ak
+                relaxed = wk - row_allowance(ak, bk, wk) / ak
+                lower_relaxed = max(lower_relaxed, relaxed if relaxed == relaxed else wk)
+            elif ak < 0.0:
+                wk = -bk / ak
+                relaxed = wk - row_allowance(ak, bk, wk) / ak
+                upper_relaxed = min(upper_relaxed, relaxed if relaxed == relaxed else wk)
+        feasible = lower_relaxed <= upper_relaxed
     return w, delta, feasible, lower, upper, rows_hold
-
 
 @njit(cache=True)
 def _solve_columns(clf_a, clf_b, a, b, slack_weight):

@@ -131,54 +131,66 @@ def new_accumulators(n_agents: int, n_samples: int) -> dict:
             "first": np.full(1, -1, dtype=np.int64)}
 
 
-@register_jitable
-def accumulate_state(i, a, b, x01, p, v, gamma, acc):
-    """Fold agent ``i``'s state at a sample into the accumulators (maxima, minima, errors).
+#: The accumulator rows a sample updates, in the order :func:`accumulate_state` reads and
+#: returns them.
+STATE_ROWS = (0, 1, 3, 4, 5, 6, 7, 18, 19)
+#: The accumulator rows a step's input updates, in the order of :func:`accumulate_input`.
+INPUT_ROWS = (2, 8, 9, 10, 11, 12, 13, 14, 15)
 
-    Only ``acc`` is an array, and the compiled run makes a plain call (no
-    ``inline="always"``): Numba counts references, per agent and step, to every array an
-    inlined function receives, which was a good part of the compiled run's time.
+
+@register_jitable
+def accumulate_state(old, a, b, x01, p, v, gamma):
+    """Return one agent's :data:`STATE_ROWS` accumulators after a sample (maxima, minima, errors).
+
+    A function of numbers only, returning numbers: the compiled run reads the agent's
+    accumulators into a tuple, calls this and writes the result back (code generated from
+    :data:`STATE_ROWS`, :mod:`safecbf.kernels`). Passing the accumulator array itself would
+    cost, per agent and step, Numba's reference counting of it (two atomic operations, a
+    tenth of the compiled run's time).
 
     Parameters
     ----------
-    i : int
-        Agent.
+    old : tuple of float
+        The agent's accumulators of :data:`STATE_ROWS` so far.
     a, b : float
         Its position and velocity at the sample.
     x01 : float
         Leader position.
     p, v, gamma : float
         Its bounds and guaranteed deceleration.
-    acc : ndarray, shape (len(ACC_ROWS), N)
-        Accumulators, updated in place (rows 18, 19: the sample's squared tracking errors,
-        which the caller sums into the per-sample series).
+
+    Returns
+    -------
+    tuple of float
+        The updated accumulators (the last two: the sample's squared tracking errors, which
+        the caller sums into the per-sample series).
     """
-    acc[0, i] = max(acc[0, i], abs(a) - p)
-    acc[1, i] = max(acc[1, i], abs(b) - v)
-    acc[3, i] = min(acc[3, i], C.h_r_plus(a, b, p, gamma))
-    acc[4, i] = min(acc[4, i], C.h_r_minus(a, b, p, gamma))
-    acc[5, i] = min(acc[5, i], C.velocity_barrier(b, v))
-    acc[6, i] = min(acc[6, i], C.position_barrier(a, p))
-    acc[7, i] = max(acc[7, i], abs(a))
     e = a - x01
     r = a - reachable_position(x01, p)
-    acc[18, i] = e * e
-    acc[19, i] = r * r
+    return (max(old[0], abs(a) - p),
+            max(old[1], abs(b) - v),
+            min(old[2], C.h_r_plus(a, b, p, gamma)),
+            min(old[3], C.h_r_minus(a, b, p, gamma)),
+            min(old[4], C.velocity_barrier(b, v)),
+            min(old[5], C.position_barrier(a, p)),
+            max(old[6], abs(a)),
+            e * e,
+            r * r)
 
 
 @register_jitable
-def accumulate_input(i, w, status, g, q, x1_old, x2_old, x2_new, accel, p, acc):
-    """Fold agent ``i``'s input of one step into the accumulators.
+def accumulate_input(old, w, status, g, q, x1_old, x2_old, x2_new, accel, p):
+    """Return one agent's :data:`INPUT_ROWS` accumulators after a step's input.
 
     Input excess, infeasible counts, total variation and reversals of ``u = w / g``, and
     the position's extremum between the samples: over a held period the velocity is
     monotone, so the position's only interior extremum is where it crosses zero, at
-    :math:`x_1 - x_2^2/(2a)`.
+    :math:`x_1 - x_2^2/(2a)`. Numbers in, numbers out, as :func:`accumulate_state`.
 
     Parameters
     ----------
-    i : int
-        Agent.
+    old : tuple of float
+        The agent's accumulators of :data:`INPUT_ROWS` so far.
     w : float
         Applied transformed input.
     status : int
@@ -191,27 +203,31 @@ def accumulate_input(i, w, status, g, q, x1_old, x2_old, x2_new, accel, p, acc):
         Acceleration held over the period.
     p : float
         Position bound.
-    acc : ndarray, shape (len(ACC_ROWS), N)
-        Accumulators, updated in place.
+
+    Returns
+    -------
+    tuple of float
+        The updated accumulators.
     """
+    excess, infeasible, failures, variation, reversals, previous_u, last_sign, has_previous, \
+        between = old
     u = w / g
-    acc[2, i] = max(acc[2, i], abs(u) - q)
+    excess = max(excess, abs(u) - q)
     if status != 0:
-        acc[8, i] += 1.0
+        infeasible += 1.0
         if status == 2:
-            acc[9, i] += 1.0
-    if acc[14, i] > 0.0:
-        du = u - acc[12, i]
-        acc[10, i] += abs(du)
+            failures += 1.0
+    if has_previous > 0.0:
+        du = u - previous_u
+        variation += abs(du)
         if abs(du) > REVERSAL_ATOL:
             sign = 1.0 if du > 0.0 else -1.0
-            if acc[13, i] != 0.0 and sign != acc[13, i]:
-                acc[11, i] += 1.0
-            acc[13, i] = sign
-    acc[12, i] = u
-    acc[14, i] = 1.0
+            if last_sign != 0.0 and sign != last_sign:
+                reversals += 1.0
+            last_sign = sign
     if x2_old * x2_new < 0.0 and accel != 0.0:
-        acc[15, i] = max(acc[15, i], abs(x1_old - x2_old * x2_old / (2.0 * accel)) - p)
+        between = max(between, abs(x1_old - x2_old * x2_old / (2.0 * accel)) - p)
+    return (excess, infeasible, failures, variation, reversals, u, last_sign, 1.0, between)
 
 
 @C.jittable
