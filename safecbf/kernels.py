@@ -23,7 +23,15 @@ paper's order, compiled from the same source,
   also applies, :func:`safecbf.control.fallback_input` and
   :func:`safecbf.control.implied_slack` (the infeasibility policies),
 * :func:`safecbf.constraints.held_motion` (the exact zero-order-hold update) and the metric
-  accumulators of :mod:`safecbf.simulate`.
+  accumulators :func:`safecbf.simulate.accumulate_state` and
+  :func:`~safecbf.simulate.accumulate_input`.
+
+**No array crosses a compiled call in the per-agent loop.** Numba counts the references of
+every array passed to a function it does not inline, two atomic operations per call, which
+per agent and step cost as much as a QP. So the closed form receives its rows as tuples, and
+the accumulators are functions of numbers: the agent's accumulators are read into a tuple,
+updated, and written back by code generated here from
+:data:`~safecbf.simulate.STATE_ROWS` and :data:`~safecbf.simulate.INPUT_ROWS`.
 
 **Compiled once per machine.** The compiled functions live in a module generated from
 :data:`TEMPLATE` into a cache directory (:func:`cache_dir`: ``$SAFECBF_CACHE_DIR``, else
