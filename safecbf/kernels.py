@@ -27,11 +27,12 @@ paper's order, compiled from the same source,
   :func:`~safecbf.simulate.accumulate_input`.
 
 **No array crosses a compiled call in the per-agent loop.** Numba counts the references of
-every array passed to a function it does not inline, two atomic operations per call, which
-per agent and step cost as much as a QP. So the closed form receives its rows as tuples, and
-the accumulators are functions of numbers: the agent's accumulators are read into a tuple,
-updated, and written back by code generated here from
-:data:`~safecbf.simulate.STATE_ROWS` and :data:`~safecbf.simulate.INPUT_ROWS`.
+every array passed to a function it does not inline, two atomic operations per array and
+call. So the closed form receives its rows as tuples, and the accumulators are functions of
+numbers: the agent's accumulators are read into a tuple, updated, and written back by code
+generated here from :data:`~safecbf.simulate.STATE_ROWS` and
+:data:`~safecbf.simulate.INPUT_ROWS` (measured with the closed form's allowance computed
+only where an interval looks empty: 14 % off fig3's run, 23 % off a ring of 10^4 agents).
 
 **Compiled once per machine.** The compiled functions live in a module generated from
 :data:`TEMPLATE` into a cache directory (:func:`cache_dir`: ``$SAFECBF_CACHE_DIR``, else
@@ -256,9 +257,10 @@ def input_metrics(k, w, status, g, q, x1_old, x2_old, x2_new, accel, p, acc, fir
 
 
 #: Code the template's lines ``AGENT_QP`` and ``APPLY_AGENT`` stand for, pasted there (at the
-#: line's indentation) when the module is generated. They were inlined functions; pasted text
-#: compiles to the same arithmetic without the reference counting Numba adds, per agent, for
-#: every array an inlined function receives (measured on fig3: the run took 4x longer).
+#: line's indentation) when the module is generated. They were functions inlined by Numba
+#: (``inline="always"``); pasted text compiles to the same arithmetic without the reference
+#: counting Numba adds, per agent, for every array such a function receives, as for every
+#: array passed to a call it does not inline (measured on fig3: the run took 4x longer).
 SNIPPETS = {
     # agent i's QP: local information, the rows at w = 0 and w = 1, the closed form. Reads
     # i, xi, xi_dot, xa, xb, per_agent, scalars; writes col_a, col_b (the rows' a and b) and

@@ -499,6 +499,7 @@ def solve_agent_qp(clf_a, clf_b, a, b, slack_weight):
         feasible = lower_relaxed <= upper_relaxed
     return w, delta, feasible, lower, upper, rows_hold
 
+
 @njit(cache=True)
 def _solve_columns(clf_a, clf_b, a, b, slack_weight):
     m = clf_a.shape[0]

@@ -14,8 +14,12 @@ from __future__ import annotations
 import atexit
 import math
 import multiprocessing
+import multiprocessing.connection
 import os
 import pickle
+import signal
+import sys
+import threading
 import time
 from collections.abc import Iterable
 from pathlib import Path
@@ -164,59 +168,101 @@ def _check_picklable(index: int, sc: Scenario) -> None:
 
 
 # --------------------------------------------------------------------------- worker pool
-#: The local worker processes, kept between sweeps: ``(workers, code stamp, executor)``.
+#: The local worker processes kept between sweeps: ``(workers, code stamp, executor)``.
 _POOL: list = []
+#: Held while a sweep uses the workers: sweeps from several threads take turns.
+_POOL_LOCK = threading.RLock()
 
 
 def _code_stamp() -> tuple:
-    """Size and modification time of every module of the package (workers run this code)."""
+    """Return what kept workers must share with this process.
+
+    safecbf's modules on disk (size and modification time), the Numba and safecbf settings
+    of the environment, and ``sys.path``.
+    """
     here = Path(__file__).parent
-    return tuple((f.name, f.stat().st_mtime_ns, f.stat().st_size)
-                 for f in sorted(here.glob("*.py")))
+    files = tuple((f.name, f.stat().st_mtime_ns, f.stat().st_size)
+                  for f in sorted(here.glob("*.py")))
+    settings = tuple(sorted((k, v) for k, v in os.environ.items()
+                            if k.startswith(("NUMBA_", "SAFECBF_"))))
+    return files, settings, tuple(sys.path)
+
+
+def _worker_start() -> None:
+    """Start a worker: deaf to Ctrl-C, and gone as soon as its parent is.
+
+    The parent stops its workers itself when interrupted (a terminal's Ctrl-C reaches the
+    whole process group, a notebook's only the kernel), and a kept worker whose parent was
+    killed (out of memory, SIGKILL) must not live on holding its memory.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    parent = multiprocessing.parent_process()
+    if parent is not None:
+        def watch():
+            multiprocessing.connection.wait([parent.sentinel])
+            os._exit(1)
+
+        threading.Thread(target=watch, name="safecbf-parent-watch", daemon=True).start()
+
+
+def _healthy(pool) -> bool:
+    if getattr(pool, "_broken", False):
+        return False
+    return all(p.is_alive() for p in (getattr(pool, "_processes", None) or {}).values())
 
 
 def _worker_pool(workers: int):
-    """Return the pool of ``workers`` local processes, started once and reused by later sweeps.
+    """Return ``(pool, kept)``: a pool of ``workers`` local processes, and whether it is kept.
 
     Starting a worker costs a second or two (a new interpreter imports safecbf and loads the
     compiled run from the disk cache), which a sweep would otherwise pay every call: the
-    robustness study makes one sweep per controller. The pool is replaced when the number of
-    workers changes or when a module of the package changed on disk since it started (its
-    workers would run the old code), and closed at exit or by :func:`close_workers`.
+    robustness study makes one sweep per controller. So the main process keeps its pool for
+    the next sweep, replaced when the number of workers or :func:`_code_stamp` changed or a
+    worker died, and closed at exit or by :func:`close_workers`. Any other process (a worker
+    of some pool itself) gets a pool of its own for this sweep only: multiprocessing joins a
+    child's children before its exit hooks run, so a kept pool would never let it exit.
     """
     from concurrent.futures import ProcessPoolExecutor
 
-    stamp = _code_stamp()
-    if _POOL:
+    kept = multiprocessing.parent_process() is None
+    stamp = _code_stamp() if kept else None
+    if kept and _POOL:
         count, started_with, pool = _POOL[0]
-        if count == workers and started_with == stamp and not getattr(pool, "_broken", False):
-            return pool
-        close_workers()
-    pool = ProcessPoolExecutor(max_workers=workers,
+        if count == workers and started_with == stamp and _healthy(pool):
+            return pool, True
+        _close_pool(terminate=not _healthy(pool))
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=_worker_start,
                                mp_context=multiprocessing.get_context("spawn"))
-    _POOL.append((workers, stamp, pool))
-    return pool
+    if kept:
+        _POOL.append((workers, stamp, pool))
+    return pool, kept
 
 
 def close_workers() -> None:
     """Stop the worker processes that :func:`sweep` keeps between calls (if any).
 
-    They stop by themselves when this process exits; call this to release their memory
+    They also stop when this process exits, or is killed; call this to release their memory
     earlier (each holds an interpreter with safecbf and its compiled code, some 200 MB).
     """
-    _close_pool(terminate=False)
+    with _POOL_LOCK:
+        _close_pool(terminate=False)
+
+
+def _stop(pool, terminate: bool) -> None:
+    if terminate:  # Ctrl-C, or a worker died: stop the others now, not after their chunks
+        for process in list((getattr(pool, "_processes", None) or {}).values()):
+            process.terminate()
+    pool.shutdown(wait=not terminate, cancel_futures=True)
 
 
 def _close_pool(terminate: bool) -> None:
     while _POOL:
-        _, _, pool = _POOL.pop()
-        if terminate:  # Ctrl-C reaches a notebook's kernel, not the workers: stop them now
-            for process in list((getattr(pool, "_processes", None) or {}).values()):
-                process.terminate()
-        pool.shutdown(wait=not terminate, cancel_futures=True)
+        _stop(_POOL.pop()[2], terminate)
 
 
 atexit.register(close_workers)
+# a forked child must not use its parent's pool (its manager thread is not in the child)
+os.register_at_fork(after_in_child=_POOL.clear)
 
 
 def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = "exact",
@@ -237,9 +283,10 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
     workers : int, optional
         Local processes (default: every core; 1 runs in this process). Workers are started
         with the ``spawn`` method (never ``fork``: a process that has started Numba's threads
-        must not be forked); each loads the compiled code from the disk cache. They are kept
-        for the next sweep with as many workers (no second start-up) until this process
-        exits or :func:`close_workers` is called, and restarted if safecbf's code changed.
+        must not be forked); each loads the compiled code from the disk cache. The main
+        process keeps them for its next sweep with as many workers (no second start-up)
+        until it exits or :func:`close_workers` is called; they are restarted if safecbf's
+        code or settings changed or one died. Sweeps from several threads take turns.
     client : dask.distributed.Client, optional
         Run on this Dask cluster instead: chunks of scenarios per task, results streamed
         back as they finish (Dask's dashboard shows the cluster's side).
@@ -285,6 +332,9 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
                               or not math.isfinite(after) or after < 0):
         raise ScenarioError(f"after = {after!r}, expected a finite number of seconds >= 0 "
                             "or None (the second half)", parameter="after")
+    if client is None and workers > 1 and len(items) > 1:
+        for i, sc in enumerate(items):
+            _check_picklable(i, sc)
     n = len(items)
     slots = workers if client is None else max(1, len(client.scheduler_info()["workers"]))
     size = chunk_size or max(1, math.ceil(n / (4 * slots)))
@@ -313,20 +363,26 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
         else:
             from concurrent.futures import as_completed
 
-            for i, sc in enumerate(items):
-                _check_picklable(i, sc)
-            pool = _worker_pool(workers)
-            futures = [pool.submit(_run_chunk, chunk, controller, solver, record, after)
-                       for chunk in chunks]
-            for future in as_completed(futures):
-                for i, row in future.result():
-                    rows[i] = row
-                    done += 1
-                bar.update(done)
+            with _POOL_LOCK:
+                pool, kept = _worker_pool(workers)
+                try:
+                    futures = [pool.submit(_run_chunk, chunk, controller, solver, record,
+                                           after) for chunk in chunks]
+                    for future in as_completed(futures):
+                        for i, row in future.result():
+                            rows[i] = row
+                            done += 1
+                        bar.update(done)
+                except BaseException:  # Ctrl-C or a dead worker: no busy or broken workers
+                    if kept:
+                        _close_pool(terminate=True)
+                    else:
+                        _stop(pool, terminate=True)
+                    raise
+                if not kept:
+                    pool.shutdown(wait=True)
     except BaseException:
         bar.close(completed=False)
-        if client is None and workers > 1 and n > 1:
-            _close_pool(terminate=True)  # Ctrl-C or a broken pool: no busy or dead workers
         raise
     bar.close()
     table = {"name": [sc.name for sc in items]}

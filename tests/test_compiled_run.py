@@ -253,3 +253,22 @@ def test_an_unwritable_cache_is_not_an_error(tmp_path):
     out = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True,
                          text=True, env=env, check=True).stdout.split()
     assert out == ["10", "True"]
+
+
+def test_the_accumulator_functions_return_one_value_per_row_they_update():
+    # the compiled run writes the k-th value back to the k-th row: a function returning
+    # fewer values than its rows would leave rows unwritten without any error
+    from safecbf.simulate import (
+        ACC_ROWS,
+        INPUT_ROWS,
+        STATE_ROWS,
+        accumulate_input,
+        accumulate_state,
+    )
+
+    state = accumulate_state((0.0,) * len(STATE_ROWS), 0.5, -0.25, 0.3, 2.0, 1.0, 0.7)
+    inputs = accumulate_input((0.0,) * len(INPUT_ROWS), 0.4, 0, 2.0, 1.0, 0.5, 0.2, -0.1,
+                              -0.3, 2.0)
+    assert len(state) == len(STATE_ROWS) and len(inputs) == len(INPUT_ROWS)
+    assert not set(STATE_ROWS) & set(INPUT_ROWS)
+    assert max(STATE_ROWS + INPUT_ROWS) < len(ACC_ROWS)

@@ -99,36 +99,87 @@ def _worker_pids():
     return sorted(_POOL[0][2]._processes) if _POOL else []
 
 
-def test_workers_are_kept_for_the_next_sweep_and_restarted_when_the_code_changes(
-        scenarios, monkeypatch):
+@pytest.fixture
+def sweep_module():
     import importlib
 
-    sweep_module = importlib.import_module("safecbf.sweep")  # safecbf.sweep is the function
+    module = importlib.import_module("safecbf.sweep")  # safecbf.sweep is the function
+    yield module
+    module.close_workers()  # whatever the test left, even when it failed
+
+
+def test_workers_are_kept_for_the_next_sweep_and_restarted_when_the_code_changes(
+        scenarios, monkeypatch, sweep_module):
     first = sweep(scenarios, workers=2)
     pids = _worker_pids()
     assert len(pids) == 2
     again = sweep(scenarios, workers=2)
     assert _worker_pids() == pids  # no second start-up
     pd.testing.assert_frame_equal(first.drop(columns="wall_s"), again.drop(columns="wall_s"))
+    # a scenario refused before anything runs leaves the workers as they were
+    with pytest.raises(ScenarioError, match="cannot be pickled"):
+        sweep([scenarios[0], scenarios[1].replace(leader=lambda t: (0 * t, 0 * t))],
+              workers=2)
+    assert _worker_pids() == pids
     # an edited module of the package: the old workers would run the old code
     stamp = sweep_module._code_stamp()
     monkeypatch.setattr(sweep_module, "_code_stamp", lambda: stamp + (("edited.py", 1, 1),))
     check_rows(sweep(scenarios, workers=2), scenarios)
     fresh = _worker_pids()
     assert fresh and not set(fresh) & set(pids)
-    # a worker that died (killed, out of memory) is replaced, not reused
-    from safecbf.sweep import _POOL
-    next(iter(_POOL[0][2]._processes.values())).kill()
-    for _ in range(2):  # the first may still find the pool marked healthy, and fail
-        try:
-            table = sweep(scenarios, workers=2)
-            break
-        except Exception as exc:  # BrokenProcessPool, after which the pool is dropped
-            assert "terminated abruptly" in str(exc)
-            assert not _POOL
-    check_rows(table, scenarios)
+    # a worker that died (killed, out of memory) is replaced before the next sweep
+    dead = next(iter(sweep_module._POOL[0][2]._processes.values()))
+    dead.kill()
+    dead.join(timeout=30)
+    check_rows(sweep(scenarios, workers=2), scenarios)
+    assert not set(_worker_pids()) & set(fresh)
     sweep_module.close_workers()
     assert _worker_pids() == []
+
+
+def test_ctrl_c_stops_the_workers_at_once(scenarios, monkeypatch, sweep_module):
+    import importlib
+
+    progress = importlib.import_module("safecbf.simulate")._Progress
+    sweep(scenarios[:2], workers=2)
+    processes = list(sweep_module._POOL[0][2]._processes.values())
+
+    def interrupt(self, done):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(progress, "update", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        sweep(scenarios, workers=2)
+    assert not sweep_module._POOL
+    for process in processes:
+        process.join(timeout=30)
+        assert not process.is_alive()
+
+
+def _sweep_in_a_child(queue):
+    from safecbf import sweep
+    from safecbf.scenarios import paper
+
+    table = sweep([paper("fig3").replace(T=0.05, name=f"s{k}") for k in range(2)],
+                  workers=2)
+    queue.put(len(table))
+
+
+def test_a_child_process_that_sweeps_exits():
+    # multiprocessing joins a child's children before its exit hooks: kept workers in a
+    # child would never let it exit, so a child's sweep gets workers for that sweep only
+    import multiprocessing
+
+    context = multiprocessing.get_context("spawn")
+    queue = context.Queue()
+    child = context.Process(target=_sweep_in_a_child, args=(queue,))
+    child.start()
+    child.join(timeout=240)
+    alive = child.is_alive()
+    if alive:
+        child.kill()
+    assert not alive and child.exitcode == 0
+    assert queue.get(timeout=10) == 2
 
 
 def test_a_failing_scenario_is_an_error_row(scenarios):
