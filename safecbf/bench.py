@@ -44,6 +44,10 @@ RUNS = {1000: (1000, "states"), 10_000: (1000, "states"), 100_000: (1000, "summa
 #: With ``--long``: the issue's full targets.
 LONG_RUNS = {1000: (1000, "states"), 10_000: (1000, "states"), 100_000: (10_000, "summary")}
 
+#: Runs of at most this many agent-steps time their warm run three times (the median): one
+#: run of a few seconds on this kind of shared machine can take twice as long as the next.
+WARM_REPEAT_AGENT_STEPS = 10**7
+
 _CHILD = r"""
 import json, resource, sys, time
 t0 = time.perf_counter()
@@ -55,9 +59,12 @@ sc = paper("fig3") if n == 5 else ring(n, T=steps * 1e-3)
 imported = time.perf_counter() - t0
 res = simulate(sc, "qp2", record=record, steps=steps)
 cold = time.perf_counter() - t0
-t1 = time.perf_counter()
-res = simulate(sc, "qp2", record=record, steps=steps)
-warm = time.perf_counter() - t1
+walls = []
+for _ in range(int(sys.argv[4])):
+    t1 = time.perf_counter()
+    res = simulate(sc, "qp2", record=record, steps=steps)
+    walls.append(time.perf_counter() - t1)
+warm = sorted(walls)[len(walls) // 2]
 stored = sum(res.stored(k).nbytes for k in res._ARRAYS
              if res.stored(k) is not None and k not in ("p", "v", "q", "gamma"))
 print(json.dumps({"import_s": imported, "cold_s": cold, "warm_s": warm,
@@ -113,12 +120,14 @@ def measure_run(n: int, steps: int, record: str) -> dict:
     Returns
     -------
     dict
-        ``import_s``, ``cold_s`` (import and first run), ``warm_s`` (second run),
+        ``import_s``, ``cold_s`` (import and first run), ``warm_s`` (the median of three
+        further runs, one above :data:`WARM_REPEAT_AGENT_STEPS` agent-steps),
         ``kernel_s`` (the compiled loop alone), ``threads``, ``stored_bytes``, ``peak_mb``,
         ``ns_per_agent_step``, ``bytes_per_agent_step``.
     """
-    out = subprocess.run([sys.executable, "-c", _CHILD, str(n), str(steps), record],
-                         capture_output=True, text=True, check=True).stdout
+    repeats = 3 if n * steps <= WARM_REPEAT_AGENT_STEPS else 1
+    out = subprocess.run([sys.executable, "-c", _CHILD, str(n), str(steps), record,
+                          str(repeats)], capture_output=True, text=True, check=True).stdout
     row = json.loads(out.strip().splitlines()[-1])
     row.update(n=n, steps=steps, record=record,
                ns_per_agent_step=row["warm_s"] / (n * steps) * 1e9,
