@@ -488,14 +488,16 @@ def solve_agent_qp(clf_a, clf_b, a, b, slack_weight):
         lower_relaxed, upper_relaxed = -np.inf, np.inf
         for k in range(len(a)):
             ak, bk = a[k], b[k]
+            if not (ak > 0.0 or ak < 0.0):  # a_k = 0 (judged above); no NaN gets here
+                continue
+            wk = -bk / ak
+            relaxed = wk - row_allowance(ak, bk, wk) / ak
+            if relaxed != relaxed:
+                relaxed = wk
             if ak > 0.0:
-                wk = -bk / ak
-                relaxed = wk - row_allowance(ak, bk, wk) / ak
-                lower_relaxed = max(lower_relaxed, relaxed if relaxed == relaxed else wk)
-            elif ak < 0.0:
-                wk = -bk / ak
-                relaxed = wk - row_allowance(ak, bk, wk) / ak
-                upper_relaxed = min(upper_relaxed, relaxed if relaxed == relaxed else wk)
+                lower_relaxed = max(lower_relaxed, relaxed)
+            else:
+                upper_relaxed = min(upper_relaxed, relaxed)
         feasible = lower_relaxed <= upper_relaxed
     return w, delta, feasible, lower, upper, rows_hold
 

@@ -205,10 +205,12 @@ def _worker_start() -> None:
         threading.Thread(target=watch, name="safecbf-parent-watch", daemon=True).start()
 
 
+def _processes(pool) -> list:
+    return list((getattr(pool, "_processes", None) or {}).values())
+
+
 def _healthy(pool) -> bool:
-    if getattr(pool, "_broken", False):
-        return False
-    return all(p.is_alive() for p in (getattr(pool, "_processes", None) or {}).values())
+    return not getattr(pool, "_broken", False) and all(p.is_alive() for p in _processes(pool))
 
 
 def _worker_pool(workers: int):
@@ -228,9 +230,10 @@ def _worker_pool(workers: int):
     stamp = _code_stamp() if kept else None
     if kept and _POOL:
         count, started_with, pool = _POOL[0]
-        if count == workers and started_with == stamp and _healthy(pool):
+        healthy = _healthy(pool)
+        if count == workers and started_with == stamp and healthy:
             return pool, True
-        _close_pool(terminate=not _healthy(pool))
+        _close_pool(terminate=not healthy)
     pool = ProcessPoolExecutor(max_workers=workers, initializer=_worker_start,
                                mp_context=multiprocessing.get_context("spawn"))
     if kept:
@@ -250,7 +253,7 @@ def close_workers() -> None:
 
 def _stop(pool, terminate: bool) -> None:
     if terminate:  # Ctrl-C, or a worker died: stop the others now, not after their chunks
-        for process in list((getattr(pool, "_processes", None) or {}).values()):
+        for process in _processes(pool):
             process.terminate()
     pool.shutdown(wait=not terminate, cancel_futures=True)
 
