@@ -1333,10 +1333,11 @@ def recording_bytes(n_agents: int, n_steps: int, n_rows: int, record: str = "ful
 CHUNK_SECONDS = 0.25
 #: Agent-steps of the first chunk (before the speed of this run is known).
 FIRST_CHUNK_AGENT_STEPS = 200_000
-#: Teams of at least this many agents use every core by default (measured with
-#: ``python -m safecbf.bench``; below it the threads' start-up per step costs more than
-#: they save).
-THREAD_MIN_AGENTS = 50_000
+#: Teams of at least this many agents use every core by default. Measured on 2 cores, rings
+#: of QP2, medians of 7-15 interleaved runs each: two threads ran 0.88-1.26x as fast as one
+#: at 100-500 agents (their start-up every step costs about what they save), 1.16-1.33x at
+#: 1000 and 1.25-1.49x from 2000 to 10^5 agents. The result is the same bits either way.
+THREAD_MIN_AGENTS = 2000
 
 
 def _choose_threads(threads, n_agents: int) -> int:

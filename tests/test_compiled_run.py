@@ -176,8 +176,23 @@ def test_threads_give_the_same_bits():
     for name in ("x1", "x2", "w", "status"):
         np.testing.assert_array_equal(getattr(one, name), getattr(two, name))
     assert one.tracking_rms() == two.tracking_rms()
+    # decimated full records: each version counts samples and phases itself
+    one, two = (simulate(sc, "qp1", threads=t, record="full", record_every=3) for t in (1, 2))
+    for name in ("x1", "x2", "w", "status", "rows_a", "rows_b", "lower", "upper"):
+        np.testing.assert_array_equal(getattr(one, name), getattr(two, name))
     with pytest.raises(ValueError, match="threads = 0"):
         simulate(sc, "qp2", threads=0)
+
+
+def test_large_teams_use_every_core_by_default():
+    import numba
+
+    from safecbf.simulate import THREAD_MIN_AGENTS
+
+    cores = numba.config.NUMBA_NUM_THREADS
+    for n, expected in ((THREAD_MIN_AGENTS - 1, 1), (THREAD_MIN_AGENTS, cores)):
+        res = simulate(ring(n, T=0.003), "qp2")
+        assert res.metadata["threads"] == expected, n
 
 
 # --------------------------------------------------------------------------- disk cache
