@@ -11,9 +11,10 @@ Prints, row by row as each is measured:
    reference of :class:`~safecbf.qp.ClarabelQP`) and against Clarabel called directly with one
    solver reused for every QP (only its data updated);
 3. :func:`safecbf.sweep` of paper-size scenarios with one worker and with every core (new
-   workers, and the same workers kept for a second sweep);
-4. at the start and at the end, a machine reference: a fixed compiled loop's time per
-   element, so that runs on different days can be compared by their ratio to it.
+   workers, and the same workers kept for later sweeps; medians of alternated sweeps);
+4. a machine reference, a fixed compiled loop's time per element, at the start and at the
+   end, and in each run's process just before its warm runs: the column ``x ref`` is the
+   run's time over it, comparable between days and between minutes of a shared machine.
 
 Nothing is asserted: the speed goals are read off this output, not enforced by flaky tests.
 The machine's load is printed first; other processes on a shared machine change every number.
@@ -44,6 +45,10 @@ RUNS = {1000: (1000, "states"), 10_000: (1000, "states"), 100_000: (1000, "summa
 #: With ``--long``: the issue's full targets.
 LONG_RUNS = {1000: (1000, "states"), 10_000: (1000, "states"), 100_000: (10_000, "summary")}
 
+#: Sweeps with one worker and with the kept workers, each timed this many times (alternated):
+#: their speed-up measured 1.5x in one run of the bench and 2.3x in another the same day.
+SWEEP_REPEATS = 3
+
 #: Runs of at most this many agent-steps time their warm run three times (the median): one
 #: run of a few seconds on this kind of shared machine can take twice as long as the next.
 WARM_REPEAT_AGENT_STEPS = 10**7
@@ -53,21 +58,24 @@ import json, resource, sys, time
 t0 = time.perf_counter()
 import safecbf
 from safecbf import simulate
+from safecbf.bench import machine_reference
 from safecbf.scenarios import paper, ring
 n, steps, record = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
 sc = paper("fig3") if n == 5 else ring(n, T=steps * 1e-3)
 imported = time.perf_counter() - t0
 res = simulate(sc, "qp2", record=record, steps=steps)
 cold = time.perf_counter() - t0
-walls = []
+walls, references = [], []
 for _ in range(int(sys.argv[4])):
+    references.append(machine_reference(best_of=1))  # this process, just before each run
     t1 = time.perf_counter()
     res = simulate(sc, "qp2", record=record, steps=steps)
     walls.append(time.perf_counter() - t1)
 warm = sorted(walls)[len(walls) // 2]
+reference = sorted(references)[len(references) // 2]
 stored = sum(res.stored(k).nbytes for k in res._ARRAYS
              if res.stored(k) is not None and k not in ("p", "v", "q", "gamma"))
-print(json.dumps({"import_s": imported, "cold_s": cold, "warm_s": warm,
+print(json.dumps({"import_s": imported, "cold_s": cold, "warm_s": warm, "reference_ns": reference,
                   "kernel_s": res.metadata["wall_time_s"], "threads": res.metadata["threads"],
                   "stored_bytes": stored,
                   "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
@@ -123,7 +131,9 @@ def measure_run(n: int, steps: int, record: str) -> dict:
         ``import_s``, ``cold_s`` (import and first run), ``warm_s`` (the median of three
         further runs, one above :data:`WARM_REPEAT_AGENT_STEPS` agent-steps),
         ``kernel_s`` (the compiled loop alone), ``threads``, ``stored_bytes``, ``peak_mb``,
-        ``ns_per_agent_step``, ``bytes_per_agent_step``.
+        ``ns_per_agent_step``, ``bytes_per_agent_step``, ``reference_ns``
+        (the median of :func:`machine_reference`, one timing each, measured in that process
+        just before each warm run) and ``reference_ratio`` (ns per agent-step over it).
     """
     repeats = 3 if n * steps <= WARM_REPEAT_AGENT_STEPS else 1
     out = subprocess.run([sys.executable, "-c", _CHILD, str(n), str(steps), record,
@@ -132,10 +142,11 @@ def measure_run(n: int, steps: int, record: str) -> dict:
     row.update(n=n, steps=steps, record=record,
                ns_per_agent_step=row["warm_s"] / (n * steps) * 1e9,
                bytes_per_agent_step=row["stored_bytes"] / (n * steps))
+    row["reference_ratio"] = row["ns_per_agent_step"] / row["reference_ns"]
     return row
 
 
-def paper_warm(repeats: int = 5) -> float:
+def paper_warm(repeats: int = 5) -> tuple[float, float]:
     """Median wall time of the full fig3 QP2 run in this process (after one run to load).
 
     Parameters
@@ -145,20 +156,22 @@ def paper_warm(repeats: int = 5) -> float:
 
     Returns
     -------
-    float
-        Seconds.
+    seconds, reference_ns : float
+        The median, and that of :func:`machine_reference` (one timing each) measured just
+        before each timed run.
     """
     from .scenarios import paper
     from .simulate import simulate
 
     sc = paper("fig3")
     simulate(sc, "qp2")
-    walls = []
+    walls, references = [], []
     for _ in range(repeats):
+        references.append(machine_reference(best_of=1))
         start = time.perf_counter()
         simulate(sc, "qp2")
         walls.append(time.perf_counter() - start)
-    return float(np.median(walls))
+    return float(np.median(walls)), float(np.median(references))
 
 
 def qp_peers(n_qps: int = 300) -> dict:
@@ -232,7 +245,9 @@ def sweep_speedup(n_scenarios: int) -> dict:
     new workers (``cold``: what a first sweep costs) and with the workers kept from it
     (``warm``: every later sweep in the process, as the robustness study's second and third).
     Their difference is the start-up, and the projection to 1000 scenarios is start-up +
-    1000 x the warm time per scenario, rather than a short sweep scaled up.
+    1000 x the warm time per scenario, rather than a short sweep scaled up. The sweeps with
+    one worker and with the kept workers are alternated :data:`SWEEP_REPEATS` times and
+    their medians taken.
 
     Parameters
     ----------
@@ -242,7 +257,8 @@ def sweep_speedup(n_scenarios: int) -> dict:
     Returns
     -------
     dict
-        ``n``, ``workers``, ``one_s``, ``cold_s``, ``warm_s`` (measured on ``n``),
+        ``n``, ``workers``, ``one_s``, ``cold_s``, ``warm_s`` (measured on ``n``; ``one_s``
+        and ``warm_s`` medians),
         ``startup_s``, and ``one_1000_s``, ``cold_1000_s``, ``warm_1000_s`` with the
         speed-ups ``speedup_cold_1000``, ``speedup_warm_1000`` (projected to 1000 scenarios).
     """
@@ -252,17 +268,20 @@ def sweep_speedup(n_scenarios: int) -> dict:
     scenarios = vary(paper("fig3"), n=n_scenarios, seed=0, p=(2.5, 5.0))
     workers = os.cpu_count() or 1
     sweep(scenarios[:2], workers=1)  # load the compiled code in this process
-    start = time.perf_counter()
-    sweep(scenarios, workers=1)
-    one = time.perf_counter() - start
     close_workers()
-    times = []
-    for _ in range(2):  # new workers, then the same workers again
+
+    def timed(k: int) -> float:
         start = time.perf_counter()
-        sweep(scenarios, workers=workers)
-        times.append(time.perf_counter() - start)
+        sweep(scenarios, workers=k)
+        return time.perf_counter() - start
+
+    cold = timed(workers)  # new workers
+    ones, warms = [], []
+    for _ in range(SWEEP_REPEATS):  # alternated, so that a slow minute slows both
+        ones.append(timed(1))
+        warms.append(timed(workers))  # the same workers again
     close_workers()
-    cold, warm = times
+    one, warm = float(np.median(ones)), float(np.median(warms))
     startup = max(cold - warm, 0.0) if workers > 1 else 0.0
     scale = 1000 / n_scenarios
     out = {"n": n_scenarios, "workers": workers, "one_s": one, "cold_s": cold,
@@ -283,22 +302,27 @@ def _reference(x, reps):
     return total
 
 
-def machine_reference() -> float:
+def machine_reference(best_of: int = 5) -> float:
     """Nanoseconds per element of a fixed compiled loop (two tanh and a division).
 
     Not the mathematics: a yardstick of this machine's speed right now, printed next to the
     measurements, so that runs on different days (the same virtual machine has measured
     twice as slow from one day to the next) can be compared by their ratio to it.
 
+    Parameters
+    ----------
+    best_of : int
+        Timings of 10^6 elements (a few tens of milliseconds each) to take the best of.
+
     Returns
     -------
     float
-        The best of five timings of 10^6 elements.
+        The best of ``best_of`` timings.
     """
     x = np.linspace(-2.0, 2.0, 10_000)
     _reference(x, 1)
     best = np.inf
-    for _ in range(5):
+    for _ in range(best_of):
         start = time.perf_counter()
         _reference(x, 100)
         best = min(best, time.perf_counter() - start)
@@ -365,10 +389,12 @@ def _print_table(args) -> None:
         f"{load[1]:.2f} {load[2]:.2f} (other processes slow every number)")
     out(f"machine reference at the start: {machine_reference():.1f} ns per element of a fixed "
         "compiled loop (two tanh and a division; not the mathematics: compare runs on "
-        "different days by their ratio to it)")
+        "different days by their ratio to it, the column 'x ref': each row's ns per "
+        "agent-step over the median reference measured in its own process just before each "
+        "of its warm runs, one thread's)")
     runs = LONG_RUNS if args.long else RUNS
-    head = (f"{'run':>22} | {'ns/agent-step':>13} | {'B/agent-step':>12} | {'cold s':>7} | "
-            f"{'warm s':>7} | {'peak MB':>8} | threads | load")
+    head = (f"{'run':>22} | {'ns/agent-step':>13} | {'x ref':>5} | {'B/agent-step':>12} | "
+            f"{'cold s':>7} | {'warm s':>7} | {'peak MB':>8} | threads | load")
     out(head)
     out("-" * len(head))
     start = time.perf_counter()
@@ -376,8 +402,9 @@ def _print_table(args) -> None:
     out(f"{'(priming the cache)':>22} | first process on this machine compiles; this one took "
         f"{time.perf_counter() - start:.1f} s")
     paper = measure_run(5, 50_000, "states")
-    paper["warm_s"] = paper_warm()
+    paper["warm_s"], paper["reference_ns"] = paper_warm()
     paper["ns_per_agent_step"] = paper["warm_s"] / 250_000 * 1e9
+    paper["reference_ratio"] = paper["ns_per_agent_step"] / paper["reference_ns"]
     rows = [("paper fig3 5 x 50000", paper)]
     out(_line(*rows[0]))
     for n in args.sizes:
@@ -408,7 +435,8 @@ def _print_table(args) -> None:
 
 
 def _line(label: str, r: dict) -> str:
-    return (f"{label:>22} | {r['ns_per_agent_step']:13.1f} | {r['bytes_per_agent_step']:12.1f} | "
+    return (f"{label:>22} | {r['ns_per_agent_step']:13.1f} | {r['reference_ratio']:5.2f} | "
+            f"{r['bytes_per_agent_step']:12.1f} | "
             f"{r['cold_s']:7.2f} | {r['warm_s']:7.3f} | {r['peak_mb']:8.0f} | {r['threads']:>7} | "
             f"{_load()}")
 

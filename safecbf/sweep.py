@@ -167,6 +167,13 @@ def _check_picklable(index: int, sc: Scenario) -> None:
             parameter="leader") from None
 
 
+#: Tasks per worker a sweep is cut into by default. Tasks go to whichever worker is free, so a
+#: sweep ends at most about one task after its first worker is idle: with 4 tasks per worker
+#: 80 paper-size scenarios on 2 workers kept them busy 86-95 % of the sweep's time, with
+#: tasks of 1-3 scenarios 93-95 %. A task costs a millisecond or two of sending.
+CHUNKS_PER_WORKER = 16
+
+
 # --------------------------------------------------------------------------- worker pool
 #: The local worker processes kept between sweeps: ``(workers, code stamp, executor)``.
 _POOL: list = []
@@ -296,7 +303,7 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
     progress : bool, optional
         Report the scenarios done on stderr (default: in a terminal).
     chunk_size : int, optional
-        Scenarios per task (default: about four tasks per worker).
+        Scenarios per task (default: about :data:`CHUNKS_PER_WORKER` tasks per worker).
     after : float, optional
         Start of the window of the tracking columns (default: each run's second half).
 
@@ -310,9 +317,9 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
     Raises
     ------
     ScenarioError
-        If an item is not a Scenario, ``workers`` is not a whole number >= 1, ``after`` is
-        not a finite number >= 0, or a scenario cannot be sent to a worker process (a lambda
-        leader), all before anything runs.
+        If an item is not a Scenario, ``workers`` or ``chunk_size`` is not a whole number
+        >= 1, ``after`` is not a finite number >= 0, or a scenario cannot be sent to a worker
+        process (a lambda leader), all before anything runs.
     """
     import pandas as pd
 
@@ -331,6 +338,10 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ScenarioError(f"workers = {workers!r}, expected a whole number >= 1",
                             parameter="workers")
+    if chunk_size is not None and (isinstance(chunk_size, bool)
+                                   or not isinstance(chunk_size, int) or chunk_size < 1):
+        raise ScenarioError(f"chunk_size = {chunk_size!r}, expected a whole number >= 1 or "
+                            "None (automatic)", parameter="chunk_size")
     if after is not None and (isinstance(after, bool) or not isinstance(after, int | float)
                               or not math.isfinite(after) or after < 0):
         raise ScenarioError(f"after = {after!r}, expected a finite number of seconds >= 0 "
@@ -340,7 +351,7 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
             _check_picklable(i, sc)
     n = len(items)
     slots = workers if client is None else max(1, len(client.scheduler_info()["workers"]))
-    size = chunk_size or max(1, math.ceil(n / (4 * slots)))
+    size = chunk_size or max(1, math.ceil(n / (CHUNKS_PER_WORKER * slots)))
     chunks = [list(enumerate(items))[k:k + size] for k in range(0, n, size)]
     rows: list = [None] * n
     bar = _Progress(n, "sweep", progress)

@@ -70,6 +70,12 @@ def test_after_must_be_a_time():
         sweep([paper("fig3").replace(T=0.1)], workers=1, after=-1.0)
 
 
+@pytest.mark.parametrize("bad", [0, -3, 1.5, True, "2"])
+def test_chunk_size_must_be_a_whole_number(bad):
+    with pytest.raises(ScenarioError, match=f"chunk_size = {bad!r}, expected a whole number"):
+        sweep([paper("fig3").replace(T=0.1)], workers=1, chunk_size=bad)
+
+
 def test_vary_grid_and_draws():
     base = paper("fig3")
     grid = vary(base, p=[2.0, 3.0], k1=[1.0, 2.0, 3.0])
