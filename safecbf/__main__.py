@@ -276,11 +276,21 @@ def _check_table_name(out: str) -> str | None:
     return None
 
 
-def _write_table(table, out: str) -> None:
-    if out.lower().endswith(".parquet"):
-        table.to_parquet(out)
-    else:
-        table.to_csv(out, index=False)
+def _write_table(table, out: str, complete: bool = True) -> None:
+    """Write ``table`` to ``out`` atomically (a partial one with its scenarios' positions)."""
+    import os
+    from pathlib import Path
+
+    path = Path(out)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        if out.lower().endswith(".parquet"):
+            table.to_parquet(tmp, index=not complete)
+        else:
+            table.to_csv(tmp, index=not complete, index_label=None if complete else "scenario")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _sweep(args) -> int:
@@ -293,8 +303,16 @@ def _sweep(args) -> int:
         return 2
     spec = read_sweep_file(args.file)
     workers = args.workers or spec["workers"]
-    table = sweep(spec["scenarios"], spec["controller"], spec["solver"], workers=workers,
-                  progress=args.progress)
+    try:
+        table = sweep(spec["scenarios"], spec["controller"], spec["solver"], workers=workers,
+                      progress=args.progress)
+    except BaseException as exc:  # Ctrl-C included: keep the finished rows
+        part = getattr(exc, "partial_result", None)
+        if part is not None and len(part):
+            _write_table(part, out, complete=False)
+            print(f"{len(part)} of {len(spec['scenarios'])} scenarios finished, saved to {out} "
+                  "(column 'scenario': their positions in the sweep)", file=sys.stderr)
+        raise
     _write_table(table, out)
     failed = int(table["error"].notna().sum())
     print(f"wrote {out}: {len(table)} scenarios ({failed} failed) in "

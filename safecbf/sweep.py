@@ -6,12 +6,15 @@
 
 Each scenario is simulated exactly as :func:`safecbf.simulate` would (one thread per run,
 ``record="summary"`` by default, so a run keeps only its metrics), and becomes one row of a
-:class:`pandas.DataFrame`. A scenario that fails becomes a row with its error message.
+:class:`pandas.DataFrame`. A scenario that fails becomes a row with its error message, and
+so does one whose worker process dies running it; an interrupted sweep keeps its finished
+rows (``exc.partial_result``).
 """
 
 from __future__ import annotations
 
 import atexit
+import contextlib
 import math
 import multiprocessing
 import multiprocessing.connection
@@ -19,6 +22,7 @@ import os
 import pickle
 import signal
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterable
@@ -119,8 +123,36 @@ def run_one(scenario: Scenario, controller: str = "qp2", solver: str = "exact",
     return row
 
 
-def _run_chunk(items, controller, solver, record, after=None):
-    return [(i, run_one(sc, controller, solver, record, after)) for i, sc in items]
+def _run_chunk(items, controller, solver, record, after=None, marks=None):
+    """Rows of ``items`` (index, scenario); a local worker first notes each index in ``marks``.
+
+    ``marks`` is a directory where the file named after this process's pid holds the index
+    of the scenario it is running, so that the parent can tell which scenario a worker that
+    died was running.
+    """
+    out = []
+    for i, sc in items:
+        if marks is not None:
+            mark = Path(marks) / str(os.getpid())
+            tmp = mark.with_suffix(".tmp")
+            tmp.write_text(str(i))
+            os.replace(tmp, mark)
+        out.append((i, run_one(sc, controller, solver, record, after)))
+    return out
+
+
+def _died_row(code) -> dict:
+    """Return the row of a scenario whose worker process died while running it."""
+    how = f"exit code {code}"
+    if isinstance(code, int) and code < 0:
+        with contextlib.suppress(ValueError):
+            how += f", {signal.Signals(-code).name}"
+        if code == -signal.SIGKILL:
+            how += ": killed, for example by the out-of-memory killer"
+    row = {k: math.nan for k in COLUMNS}
+    row["error"] = (f"WorkerDied: the worker process running this scenario ended ({how}); "
+                    "the rest of the sweep ran on new workers")
+    return row
 
 
 def _describe(value):
@@ -312,20 +344,37 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
     pandas.DataFrame
         One row per scenario, in the given order: ``name``, the parameters that vary
         (:func:`varying_parameters`), then :data:`COLUMNS`. Every row equals what
-        :func:`safecbf.simulate` gives for that scenario alone.
+        :func:`safecbf.simulate` gives for that scenario alone. A scenario that fails is a
+        row with its ``error``; so is one whose local worker process died running it (killed,
+        out of memory: it is run once more alone first), while the other scenarios go on on
+        new workers. ``attrs``: ``wall_s``, ``workers``, ``complete`` (True).
 
     Raises
     ------
     ScenarioError
         If an item is not a Scenario, ``workers`` or ``chunk_size`` is not a whole number
         >= 1, ``after`` is not a finite number >= 0, or a scenario cannot be sent to a worker
-        process (a lambda leader), all before anything runs.
+        process (a lambda leader), all before anything runs; or if called while a worker
+        process imports the main script (a script's sweep not under
+        ``if __name__ == "__main__":``).
+    SafeCBFError
+        If the local workers die twice before running any scenario (the parent's side of
+        the unguarded script).
+    BaseException
+        Whatever stops the sweep (``KeyboardInterrupt`` included) is re-raised with the rows
+        finished so far as ``exc.partial_result``: the same columns, indexed by the
+        scenarios' positions, ``attrs["complete"]`` False.
     """
     import pandas as pd
 
     from .control import check_arguments
     from .simulate import _Progress
 
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        raise ScenarioError(
+            "sweep was called while a worker process was importing the main script: call "
+            "sweep under 'if __name__ == \"__main__\":' in a script that uses workers > 1 "
+            "(each worker starts by importing the script)", parameter="workers")
     items = list(scenarios)
     for i, sc in enumerate(items):
         if not isinstance(sc, Scenario):
@@ -357,53 +406,147 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
     bar = _Progress(n, "sweep", progress)
     done = 0
     start = time.perf_counter()
+
+    def take(pairs) -> None:
+        nonlocal done
+        for i, row in pairs:
+            rows[i] = row
+            done += 1
+        bar.update(done)
+
+    def table(complete: bool):  # the columns of the whole sweep, the rows that ran
+        kept_rows = [k for k in range(n) if rows[k] is not None]
+        out = {"name": [items[k].name for k in kept_rows]}
+        out.update({key: [values[k] for k in kept_rows]
+                    for key, values in varying_parameters(items).items()})
+        for col in COLUMNS:
+            out[col] = [rows[k][col] for k in kept_rows]
+        df = pd.DataFrame(out, index=kept_rows if not complete else None)
+        df.attrs.update(wall_s=time.perf_counter() - start, complete=complete,
+                        workers=workers if client is None else slots)
+        return df
+
+    args = (controller, solver, record, after)
     try:
         if client is not None:
             from distributed import as_completed
 
-            futures = [client.submit(_run_chunk, chunk, controller, solver, record,
-                                     after, pure=False) for chunk in chunks]
+            futures = [client.submit(_run_chunk, chunk, *args, pure=False)
+                       for chunk in chunks]
             for future in as_completed(futures):
-                for i, row in future.result():
-                    rows[i] = row
-                    done += 1
-                bar.update(done)
+                take(future.result())
         elif workers == 1 or n <= 1:
             for chunk in chunks:
-                for i, row in _run_chunk(chunk, controller, solver, record, after):
-                    rows[i] = row
-                    done += 1
-                bar.update(done)
+                take(_run_chunk(chunk, *args))
         else:
-            from concurrent.futures import as_completed
-
-            with _POOL_LOCK:
-                pool, kept = _worker_pool(workers)
-                try:
-                    futures = [pool.submit(_run_chunk, chunk, controller, solver, record,
-                                           after) for chunk in chunks]
-                    for future in as_completed(futures):
-                        for i, row in future.result():
-                            rows[i] = row
-                            done += 1
-                        bar.update(done)
-                except BaseException:  # Ctrl-C or a dead worker: no busy or broken workers
-                    if kept:
-                        _close_pool(terminate=True)
-                    else:
-                        _stop(pool, terminate=True)
-                    raise
-                if not kept:
-                    pool.shutdown(wait=True)
-    except BaseException:
+            _run_on_workers(chunks, workers, args, take)
+    except BaseException as exc:  # Ctrl-C included: the rows so far go with the exception
         bar.close(completed=False)
+        with contextlib.suppress(Exception):
+            exc.partial_result = table(complete=False)
         raise
     bar.close()
-    table = {"name": [sc.name for sc in items]}
-    table.update(varying_parameters(items))
-    for col in COLUMNS:
-        table[col] = [r[col] for r in rows]
-    df = pd.DataFrame(table)
-    df.attrs["wall_s"] = time.perf_counter() - start
-    df.attrs["workers"] = workers if client is None else slots
-    return df
+    return table(complete=True)
+
+
+def _discard(pool, kept: bool) -> None:
+    """Stop a pool's workers now (Ctrl-C, or a worker died: no busy or broken workers)."""
+    if kept:
+        _close_pool(terminate=True)
+    else:
+        _stop(pool, terminate=True)
+
+
+def _running(marks: str, processes, finished: set) -> dict:
+    """Scenario index -> exit code, for each dead worker's scenario that did not finish."""
+    out = {}
+    for process in processes:
+        process.join(timeout=30)
+        with contextlib.suppress(OSError, ValueError):
+            i = int((Path(marks) / str(process.pid)).read_text())
+            if i not in finished:
+                out[i] = process.exitcode
+    return out
+
+
+def _run_alone(item, args, marks: str) -> dict:
+    """Run one scenario in a worker of its own: its row, or the row saying its worker died."""
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    pool = ProcessPoolExecutor(max_workers=1, initializer=_worker_start,
+                               mp_context=multiprocessing.get_context("spawn"))
+    try:
+        future = pool.submit(_run_chunk, [item], *args, marks)
+        processes = _processes(pool)
+        try:
+            return future.result()[0][1]
+        except BrokenProcessPool:
+            for process in processes:
+                process.join(timeout=30)
+            return _died_row(processes[0].exitcode if processes else None)
+    except BaseException:
+        _stop(pool, terminate=True)
+        raise
+    finally:
+        pool.shutdown(wait=True)
+
+
+def _run_on_workers(chunks, workers: int, args, take) -> None:
+    """Run ``chunks`` on local worker processes, passing each finished chunk's rows to ``take``.
+
+    A worker that dies (killed, out of memory, a crash in compiled code) breaks its pool: every
+    unfinished task fails. The rows finished so far are kept; each scenario a dead worker was
+    running is run again alone, in a worker of its own, and becomes a row saying its worker
+    died if that one dies too; the rest go to new workers. Each break thus settles at least
+    one scenario. Workers that die before running any scenario get one second start; then
+    the sweep stops with an error (its rows so far attached, as for any error).
+    """
+    from concurrent.futures import as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    from .errors import SafeCBFError
+
+    size = len(chunks[0])
+    todo = [item for chunk in chunks for item in chunk]
+    finished: set = set()
+    restarts = 0
+    with tempfile.TemporaryDirectory(prefix="safecbf-sweep-") as marks, _POOL_LOCK:
+        while todo:
+            pool, kept = _worker_pool(workers)
+            broken = False
+            try:
+                futures = [pool.submit(_run_chunk, todo[k:k + size], *args, marks)
+                           for k in range(0, len(todo), size)]
+                processes = _processes(pool)
+                for future in as_completed(futures):
+                    try:
+                        pairs = future.result()
+                    except BrokenProcessPool:
+                        broken = True
+                        continue
+                    finished.update(i for i, _ in pairs)
+                    take(pairs)
+            except BaseException:
+                _discard(pool, kept)
+                raise
+            if not broken:
+                if not kept:
+                    pool.shutdown(wait=True)
+                return
+            _discard(pool, kept)
+            running = _running(marks, processes, finished)
+            if not running:
+                restarts += 1
+                if restarts > 1:
+                    codes = sorted({p.exitcode for p in processes}, key=str)
+                    raise SafeCBFError(
+                        f"sweep: the worker processes ended before running any scenario "
+                        f"(exit codes {codes}); a script that calls sweep with workers > 1 "
+                        "must call it under 'if __name__ == \"__main__\":' (each worker "
+                        "starts by importing the script), or use workers=1")
+            for item in todo:
+                if item[0] in running:
+                    take([(item[0], _run_alone(item, args, marks))])
+                    finished.add(item[0])
+            todo = [item for item in todo if item[0] not in finished]

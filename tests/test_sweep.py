@@ -1,6 +1,8 @@
 """Sweeps: rows equal single runs, locally and on a Dask LocalCluster; failures are rows."""
 
 import math
+import os
+import signal
 import subprocess
 import sys
 
@@ -8,8 +10,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from safecbf import ScenarioError, simulate, sweep
+from safecbf import CosineLeader, ScenarioError, simulate, sweep
 from safecbf.scenarios import paper, vary
+from safecbf.sweep import COLUMNS
 
 
 @pytest.fixture(scope="module")
@@ -143,6 +146,31 @@ def test_workers_are_kept_for_the_next_sweep_and_restarted_when_the_code_changes
     assert _worker_pids() == []
 
 
+class DyingLeader:
+    """A leader whose evaluation kills the worker process evaluating it (as the OOM killer)."""
+
+    def __call__(self, t):
+        import multiprocessing
+
+        if multiprocessing.parent_process() is not None:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return CosineLeader()(t)
+
+
+def test_a_scenario_that_kills_its_worker_becomes_a_row(scenarios, sweep_module):
+    dying = scenarios[1].replace(leader=DyingLeader(), name="dies")
+    items = [scenarios[0], dying, *scenarios[2:]]
+    table = sweep(items, workers=2, chunk_size=1)
+    assert list(table["name"]) == [sc.name for sc in items] and table.attrs["complete"]
+    error = table.loc[1, "error"]
+    assert error.startswith("WorkerDied: ") and "SIGKILL" in error and "out-of-memory" in error
+    assert table.loc[1, [c for c in COLUMNS if c != "error"]].isna().all()
+    healthy = [sc for sc in items if sc is not dying]
+    check_rows(table.drop(index=1), healthy)
+    check_rows(sweep(healthy, workers=2), healthy)  # the next sweep gets healthy workers
+    sweep_module.close_workers()
+
+
 def test_ctrl_c_stops_the_workers_at_once(scenarios, monkeypatch, sweep_module):
     import importlib
 
@@ -154,9 +182,14 @@ def test_ctrl_c_stops_the_workers_at_once(scenarios, monkeypatch, sweep_module):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(progress, "update", interrupt)
-    with pytest.raises(KeyboardInterrupt):
-        sweep(scenarios, workers=2)
+    with pytest.raises(KeyboardInterrupt) as stopped:
+        sweep(scenarios, workers=2, chunk_size=1)
     assert not sweep_module._POOL
+    monkeypatch.undo()
+    partial = stopped.value.partial_result  # the scenario finished first is kept
+    assert len(partial) == 1 and not partial.attrs["complete"]
+    k = int(partial.index[0])
+    check_rows(partial, [scenarios[k]])
     for process in processes:
         process.join(timeout=30)
         assert not process.is_alive()
@@ -186,6 +219,22 @@ def test_a_child_process_that_sweeps_exits():
         child.kill()
     assert not alive and child.exitcode == 0
     assert queue.get(timeout=10) == 2
+
+
+def test_a_script_without_a_main_guard_gets_one_clear_error(tmp_path):
+    # spawned workers import the main script: an unguarded sweep there cannot start them
+    script = tmp_path / "unguarded.py"
+    script.write_text("from safecbf import sweep\nfrom safecbf.scenarios import paper\n"
+                      "sweep([paper('fig3').replace(T=0.05, name=f's{k}') for k in range(2)],"
+                      " workers=2)\n")
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         timeout=600)
+    assert run.returncode == 1
+    last = run.stderr.strip().splitlines()[-1]
+    assert last.startswith("safecbf.errors.SafeCBFError: sweep: the worker processes ended "
+                           "before running any scenario"), last
+    assert "if __name__ == \"__main__\":" in last
+    assert "ScenarioError: sweep was called while a worker process was importing" in run.stderr
 
 
 def test_a_failing_scenario_is_an_error_row(scenarios):
@@ -227,6 +276,32 @@ def test_cli_sweep_writes_a_table(tmp_path):
 
     table = pd.read_csv(out)
     assert len(table) == 3 and table["p"].between(2.5, 4.0).all()
+    assert [f.name for f in tmp_path.iterdir() if f.name.startswith(".")] == []  # no temp file
     r = subprocess.run([sys.executable, "-m", "safecbf", "sweep", str(spec), "--out",
                         str(tmp_path / "t.parquet")], capture_output=True, text=True)
     assert r.returncode in (0, 2) and "Traceback" not in r.stderr
+
+
+def test_cli_sweep_interrupted_keeps_the_finished_rows(tmp_path, monkeypatch, capsys):
+    import importlib
+
+    from safecbf.__main__ import main
+
+    spec = tmp_path / "sweep.toml"
+    spec.write_text('base = "fig3"\nn = 3\nseed = 2\nworkers = 1\n[overrides]\nT = 0.5\n'
+                    '[ranges]\np = [2.5, 4.0]\n')
+    out = tmp_path / "table.csv"
+    progress = importlib.import_module("safecbf.simulate")._Progress
+    calls = []
+
+    def interrupt_on_second(self, done):
+        calls.append(done)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(progress, "update", interrupt_on_second)
+    assert main(["sweep", str(spec), "--out", str(out)]) == 130
+    err = capsys.readouterr().err
+    assert "1 of 3 scenarios finished, saved to" in err and err.strip().endswith("interrupted")
+    table = pd.read_csv(out)
+    assert list(table["scenario"]) == [0] and pd.isna(table["error"][0])
