@@ -6,6 +6,7 @@ import argparse
 import signal
 import sys
 import traceback
+from pathlib import Path
 
 from .errors import SafeCBFError
 
@@ -279,7 +280,6 @@ def _check_table_name(out: str) -> str | None:
 def _write_table(table, out: str, complete: bool = True) -> None:
     """Write ``table`` to ``out`` atomically (a partial one with its scenarios' positions)."""
     import os
-    from pathlib import Path
 
     path = Path(out)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -308,10 +308,13 @@ def _sweep(args) -> int:
                       progress=args.progress)
     except BaseException as exc:  # Ctrl-C included: keep the finished rows
         part = getattr(exc, "partial_result", None)
-        if part is not None and len(part):
-            _write_table(part, out, complete=False)
-            print(f"{len(part)} of {len(spec['scenarios'])} scenarios finished, saved to {out} "
-                  "(column 'scenario': their positions in the sweep)", file=sys.stderr)
+        if part is not None and len(part):  # next to the table, never over a complete one
+            path = Path(out)
+            partial = str(path.with_name(f"{path.stem}.partial{path.suffix}"))
+            _write_table(part, partial, complete=False)
+            print(f"{len(part)} of {len(spec['scenarios'])} scenarios finished, saved to "
+                  f"{partial} (column 'scenario': their positions in the sweep)",
+                  file=sys.stderr)
         raise
     _write_table(table, out)
     failed = int(table["error"].notna().sum())

@@ -58,13 +58,13 @@ import json, resource, sys, time
 t0 = time.perf_counter()
 import safecbf
 from safecbf import simulate
-from safecbf.bench import machine_reference
 from safecbf.scenarios import paper, ring
 n, steps, record = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
 sc = paper("fig3") if n == 5 else ring(n, T=steps * 1e-3)
 imported = time.perf_counter() - t0
 res = simulate(sc, "qp2", record=record, steps=steps)
 cold = time.perf_counter() - t0
+from safecbf.bench import machine_reference  # after the cold run, which it must not slow
 walls, references = [], []
 for _ in range(int(sys.argv[4])):
     references.append(machine_reference(best_of=1))  # this process, just before each run

@@ -1338,6 +1338,9 @@ FIRST_CHUNK_AGENT_STEPS = 200_000
 #: at 100-500 agents (their start-up every step costs about what they save), 1.16-1.33x at
 #: 1000 and 1.25-1.49x from 2000 to 10^5 agents. The result is the same bits either way.
 THREAD_MIN_AGENTS = 2000
+#: ... and at most one thread per this many agents (a machine of many cores gives each thread
+#: a block of agents as large as that measurement's).
+AGENTS_PER_THREAD = THREAD_MIN_AGENTS // 2
 
 
 def _choose_threads(threads, n_agents: int) -> int:
@@ -1345,7 +1348,9 @@ def _choose_threads(threads, n_agents: int) -> int:
 
     available = numba.config.NUMBA_NUM_THREADS
     if threads is None:
-        return available if n_agents >= THREAD_MIN_AGENTS else 1
+        if n_agents < THREAD_MIN_AGENTS:
+            return 1
+        return max(1, min(available, n_agents // AGENTS_PER_THREAD))
     if (isinstance(threads, bool | np.bool_) or not isinstance(threads, int | np.integer)
             or threads < 1):
         raise ScenarioError(f"threads = {threads!r}, expected None (automatic) or a whole "
@@ -1402,7 +1407,8 @@ def simulate(
         Keep every k-th sample and step (the metrics still see every step).
     threads : int, optional
         Threads over the agents for the compiled run; default: every core for teams of at
-        least :data:`THREAD_MIN_AGENTS` agents, one thread below. The result is the same bits
+        least :data:`THREAD_MIN_AGENTS` agents (at most one per :data:`AGENTS_PER_THREAD`),
+        one thread below. The result is the same bits
         whatever the number.
     compiled : bool, optional
         ``None`` (default): the compiled run for ``solver="exact"``; ``False``: one

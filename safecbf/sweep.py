@@ -370,11 +370,6 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
     from .control import check_arguments
     from .simulate import _Progress
 
-    if getattr(multiprocessing.current_process(), "_inheriting", False):
-        raise ScenarioError(
-            "sweep was called while a worker process was importing the main script: call "
-            "sweep under 'if __name__ == \"__main__\":' in a script that uses workers > 1 "
-            "(each worker starts by importing the script)", parameter="workers")
     items = list(scenarios)
     for i, sc in enumerate(items):
         if not isinstance(sc, Scenario):
@@ -387,6 +382,12 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ScenarioError(f"workers = {workers!r}, expected a whole number >= 1",
                             parameter="workers")
+    if (client is None and workers > 1 and len(items) > 1
+            and getattr(multiprocessing.current_process(), "_inheriting", False)):
+        raise ScenarioError(
+            "sweep was called while a worker process was importing the main script: call "
+            "sweep under 'if __name__ == \"__main__\":' in a script that uses workers > 1 "
+            "(each worker starts by importing the script)", parameter="workers")
     if chunk_size is not None and (isinstance(chunk_size, bool)
                                    or not isinstance(chunk_size, int) or chunk_size < 1):
         raise ScenarioError(f"chunk_size = {chunk_size!r}, expected a whole number >= 1 or "
@@ -421,7 +422,7 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
                     for key, values in varying_parameters(items).items()})
         for col in COLUMNS:
             out[col] = [rows[k][col] for k in kept_rows]
-        df = pd.DataFrame(out, index=kept_rows if not complete else None)
+        df = pd.DataFrame(out, index=None if complete else pd.Index(kept_rows, name="scenario"))
         df.attrs.update(wall_s=time.perf_counter() - start, complete=complete,
                         workers=workers if client is None else slots)
         return df
@@ -433,8 +434,13 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
 
             futures = [client.submit(_run_chunk, chunk, *args, pure=False)
                        for chunk in chunks]
-            for future in as_completed(futures):
-                take(future.result())
+            try:
+                for future in as_completed(futures):
+                    take(future.result())
+            except BaseException:  # leave no task of this sweep on the cluster
+                with contextlib.suppress(Exception):
+                    client.cancel(futures)
+                raise
         elif workers == 1 or n <= 1:
             for chunk in chunks:
                 take(_run_chunk(chunk, *args))
@@ -495,12 +501,15 @@ def _run_alone(item, args, marks: str) -> dict:
 def _run_on_workers(chunks, workers: int, args, take) -> None:
     """Run ``chunks`` on local worker processes, passing each finished chunk's rows to ``take``.
 
-    A worker that dies (killed, out of memory, a crash in compiled code) breaks its pool: every
-    unfinished task fails. The rows finished so far are kept; each scenario a dead worker was
-    running is run again alone, in a worker of its own, and becomes a row saying its worker
-    died if that one dies too; the rest go to new workers. Each break thus settles at least
-    one scenario. Workers that die before running any scenario get one second start; then
-    the sweep stops with an error (its rows so far attached, as for any error).
+    A worker that dies (killed, out of memory, a crash in compiled code) breaks its pool:
+    the executor stops the other workers (SIGTERM) and every unfinished task fails. The rows
+    finished so far are kept. The scenario a worker was running when it died (its exit code
+    not SIGTERM's) is run again alone, in a worker of its own, and becomes a row saying its
+    worker died if that one dies too; the rest go to new workers. When no worker's death can
+    be told from the others', each scenario they were running is run alone. Each break thus
+    settles at least one scenario; breaks that settle none (workers dying before any
+    scenario) get one second start, then the sweep stops with an error (its rows so far
+    attached, as for any error).
     """
     from concurrent.futures import as_completed
     from concurrent.futures.process import BrokenProcessPool
@@ -510,14 +519,17 @@ def _run_on_workers(chunks, workers: int, args, take) -> None:
     size = len(chunks[0])
     todo = [item for chunk in chunks for item in chunk]
     finished: set = set()
-    restarts = 0
+    idle_breaks = 0  # consecutive breaks that settled no scenario
     with tempfile.TemporaryDirectory(prefix="safecbf-sweep-") as marks, _POOL_LOCK:
         while todo:
             pool, kept = _worker_pool(workers)
-            broken = False
+            broken, processes, futures = False, [], []
             try:
-                futures = [pool.submit(_run_chunk, todo[k:k + size], *args, marks)
-                           for k in range(0, len(todo), size)]
+                try:
+                    for k in range(0, len(todo), size):
+                        futures.append(pool.submit(_run_chunk, todo[k:k + size], *args, marks))
+                except BrokenProcessPool:  # it broke while the tasks were being sent
+                    broken = True
                 processes = _processes(pool)
                 for future in as_completed(futures):
                     try:
@@ -536,17 +548,26 @@ def _run_on_workers(chunks, workers: int, args, take) -> None:
                 return
             _discard(pool, kept)
             running = _running(marks, processes, finished)
-            if not running:
-                restarts += 1
-                if restarts > 1:
+            died = {i: code for i, code in running.items() if code != -signal.SIGTERM}
+            alone = died or running  # the culprits, or everyone who might be one
+            if not alone:
+                idle_breaks += 1
+                if idle_breaks > 1:
                     codes = sorted({p.exitcode for p in processes}, key=str)
+                    if not finished:
+                        raise SafeCBFError(
+                            f"sweep: the worker processes ended before running any scenario "
+                            f"(exit codes {codes}); a script that calls sweep with workers > "
+                            "1 must call it under 'if __name__ == \"__main__\":' (each worker "
+                            "starts by importing the script), or use workers=1")
                     raise SafeCBFError(
-                        f"sweep: the worker processes ended before running any scenario "
-                        f"(exit codes {codes}); a script that calls sweep with workers > 1 "
-                        "must call it under 'if __name__ == \"__main__\":' (each worker "
-                        "starts by importing the script), or use workers=1")
+                        f"sweep: the worker processes ended twice without finishing a "
+                        f"scenario (exit codes {codes}); {len(todo)} scenarios did not run "
+                        "(the rows finished are in the error's partial_result)")
+                continue
+            idle_breaks = 0
             for item in todo:
-                if item[0] in running:
+                if item[0] in alone:
                     take([(item[0], _run_alone(item, args, marks))])
                     finished.add(item[0])
             todo = [item for item in todo if item[0] not in finished]

@@ -184,15 +184,23 @@ def test_threads_give_the_same_bits():
         simulate(sc, "qp2", threads=0)
 
 
-def test_large_teams_use_every_core_by_default():
+def test_large_teams_use_every_core_by_default(monkeypatch):
+    import importlib
+
     import numba
 
-    from safecbf.simulate import THREAD_MIN_AGENTS
-
+    module = importlib.import_module("safecbf.simulate")
     cores = numba.config.NUMBA_NUM_THREADS
-    for n, expected in ((THREAD_MIN_AGENTS - 1, 1), (THREAD_MIN_AGENTS, cores)):
+    for n, expected in ((module.THREAD_MIN_AGENTS - 1, 1), (module.THREAD_MIN_AGENTS, 2)):
         res = simulate(ring(n, T=0.003), "qp2")
-        assert res.metadata["threads"] == expected, n
+        assert res.metadata["threads"] == min(expected, cores), n
+    # the rule on a machine of 32 cores: at most one thread per AGENTS_PER_THREAD agents
+    monkeypatch.setattr(numba.config, "NUMBA_NUM_THREADS", 32)
+    per = module.AGENTS_PER_THREAD
+    assert [module._choose_threads(None, n) for n in
+            (module.THREAD_MIN_AGENTS - 1, module.THREAD_MIN_AGENTS, 5 * per, 10**6)] == [
+        1, module.THREAD_MIN_AGENTS // per, 5, 32]
+    assert module._choose_threads(3, 10) == 3
 
 
 # --------------------------------------------------------------------------- disk cache

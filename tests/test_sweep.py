@@ -160,7 +160,8 @@ class DyingLeader:
 def test_a_scenario_that_kills_its_worker_becomes_a_row(scenarios, sweep_module):
     dying = scenarios[1].replace(leader=DyingLeader(), name="dies")
     items = [scenarios[0], dying, *scenarios[2:]]
-    table = sweep(items, workers=2, chunk_size=1)
+    # tasks of two: the dying one's partner and the other worker's task are lost with it
+    table = sweep(items, workers=2, chunk_size=2)
     assert list(table["name"]) == [sc.name for sc in items] and table.attrs["complete"]
     error = table.loc[1, "error"]
     assert error.startswith("WorkerDied: ") and "SIGKILL" in error and "out-of-memory" in error
@@ -295,13 +296,18 @@ def test_cli_sweep_interrupted_keeps_the_finished_rows(tmp_path, monkeypatch, ca
     calls = []
 
     def interrupt_on_second(self, done):
-        calls.append(done)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
+        if self.label == "sweep":  # not the runs' own progress
+            calls.append(done)
+            if len(calls) == 2:
+                raise KeyboardInterrupt
 
     monkeypatch.setattr(progress, "update", interrupt_on_second)
+    out.write_text("a complete table of an earlier sweep\n")
     assert main(["sweep", str(spec), "--out", str(out)]) == 130
     err = capsys.readouterr().err
-    assert "1 of 3 scenarios finished, saved to" in err and err.strip().endswith("interrupted")
-    table = pd.read_csv(out)
-    assert list(table["scenario"]) == [0] and pd.isna(table["error"][0])
+    partial = tmp_path / "table.partial.csv"
+    assert f"2 of 3 scenarios finished, saved to {partial}" in err
+    assert err.strip().endswith("interrupted")
+    assert out.read_text() == "a complete table of an earlier sweep\n"  # never overwritten
+    table = pd.read_csv(partial)
+    assert list(table["scenario"]) == [0, 1] and table["error"].isna().all()
