@@ -1,5 +1,6 @@
 """Sweeps: rows equal single runs, locally and on a Dask LocalCluster; failures are rows."""
 
+import ast
 import math
 import os
 import signal
@@ -280,7 +281,13 @@ def test_cli_sweep_writes_a_table(tmp_path):
     assert [f.name for f in tmp_path.iterdir() if f.name.startswith(".")] == []  # no temp file
     r = subprocess.run([sys.executable, "-m", "safecbf", "sweep", str(spec), "--out",
                         str(tmp_path / "t.parquet")], capture_output=True, text=True)
-    assert r.returncode in (0, 2) and "Traceback" not in r.stderr
+    assert r.returncode == 0, r.stderr
+    parquet = pd.read_parquet(tmp_path / "t.parquet")  # the same table, Parquet's types
+    assert list(parquet.columns) == list(table.columns) and len(parquet) == 3
+    for col in ("name", "p", "max_position_excess", "tracking_rms", "infeasible_steps"):
+        assert parquet[col].tolist() == table[col].tolist(), col
+    assert [tuple(x) for x in parquet["max_abs_x1"]] == [ast.literal_eval(x)
+                                                         for x in table["max_abs_x1"]]
 
 
 def test_cli_sweep_interrupted_keeps_the_finished_rows(tmp_path, monkeypatch, capsys):
