@@ -95,7 +95,8 @@ def _build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--dt", type=float, help="sampling period (default: the scenario's)")
     sim.add_argument("--steps", type=int, help="simulate only the first STEPS periods")
     sim.add_argument("--out", metavar="FILE",
-                     help="save the result to FILE (.npz appended when missing); checked "
+                     help="save the result to FILE (.npz appended when missing; an "
+                          "existing directory gets SCENARIO_CONTROLLER.npz inside); checked "
                           "before the run starts")
     sim.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                      help="report progress on stderr every few seconds (default: in a "
@@ -183,7 +184,10 @@ def _simulate(args) -> int:
     if changes:
         sc = sc.replace(**changes)
     controller = args.controller or PAPER_CONTROLLER[args.scenario]
-    out = check_writable(args.out) if args.out else None
+    target = args.out
+    if target and Path(target).is_dir():  # a directory: the run's own name inside it
+        target = Path(target) / f"{args.scenario}_{controller}.npz"
+    out = check_writable(target) if target else None
     try:
         result = simulate(sc, controller, solver=args.solver,
                           on_infeasible=args.on_infeasible, steps=args.steps,

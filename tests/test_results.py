@@ -410,6 +410,14 @@ def test_cli_checks_out_before_the_run(tmp_path):
     assert time.monotonic() - start < 60  # a generous bound: no 50 000-step run happened
 
 
+def test_cli_out_directory_gets_the_run_inside(tmp_path):
+    r = _cli("simulate", "fig3", "--T", "0.1", "--controller", "qp1", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    inside = tmp_path / "fig3_qp1.npz"
+    assert f"wrote {inside}" in r.stdout and not (tmp_path.parent / f"{tmp_path.name}.npz").exists()
+    assert SimulationResult.load(inside).steps_completed == 100
+
+
 def test_cli_saves_the_partial_run_when_the_run_fails(tmp_path):
     r = _cli("simulate", "fig2", "--on-infeasible", "raise", "--T", "13", "--out",
              str(tmp_path / "part"))
