@@ -16,13 +16,16 @@ from .qp import OPTIMAL, build_qp, check_controller, solve_exact
 from .scenario import Scenario
 
 __all__ = [
-    "RECORD_DIR_ENV", "feasible_region", "garbage_collector_paused", "gc_pauses",
+    "HEADLESS_ENV", "RECORD_DIR_ENV", "feasible_region", "garbage_collector_paused", "gc_pauses",
     "record_figure", "record_finding", "record_measurement", "record_safety", "safety_margins",
     "solver_agreement", "write_record",
 ]
 
 #: Environment variable naming the directory where notebooks write their measurements.
 RECORD_DIR_ENV = "SAFECBF_RECORD_DIR"
+#: Environment variable set for the kernels of :func:`safecbf.execute.run_notebook` (the report,
+#: the tests): no one is there to move a slider, so :func:`safecbf.widgets.sliders` shows none.
+HEADLESS_ENV = "SAFECBF_HEADLESS"
 
 
 def feasible_region(scenario: Scenario, controller: str, agent: int, x1, x2) -> np.ndarray:

@@ -19,7 +19,7 @@ import tempfile
 import threading
 from pathlib import Path
 
-from .analysis import RECORD_DIR_ENV
+from .analysis import HEADLESS_ENV, RECORD_DIR_ENV
 from .errors import SafeCBFError
 
 __all__ = ["INLINE_BACKEND", "NotebookError", "first_problem", "run_notebook"]
@@ -137,7 +137,7 @@ def run_notebook(path, record_dir=None, timeout: int = 600):
     # give it Jupyter's inline backend (a MPLBACKEND=Agg inherited from a test runner would
     # leave every figure unrendered, and a broken one unnoticed).
     changes = {RECORD_DIR_ENV: None if record_dir is None else str(record_dir),
-               "MPLBACKEND": INLINE_BACKEND}
+               "MPLBACKEND": INLINE_BACKEND, HEADLESS_ENV: "1"}
     saved = {k: os.environ.get(k) for k in changes}
     for key, value in changes.items():
         _set_env(key, value)

@@ -20,11 +20,11 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
 
 from .errors import ScenarioError
 
-__all__ = ["EPS_MIN", "MAX_STEPS", "CosineLeader", "Scenario", "available_memory", "check_memory"]
+__all__ = ["EPS_MIN", "MAX_STEPS", "SEARCH_MAX_AGENTS", "CosineLeader", "Scenario",
+           "available_memory", "check_memory", "graph_components"]
 
 PER_AGENT = ("p", "v", "q", "g", "alpha", "beta", "f_hat", "x1_0", "x2_0")
 
@@ -230,6 +230,50 @@ def _real_scalar(name: str, value) -> float:
     except (OverflowError, ValueError, TypeError) as exc:
         raise ScenarioError(f"{name} = {_show(value)}: {exc}, expected a real number",
                             parameter=name) from None
+
+
+#: Graphs of at most this many agents are searched here for their components rather than by
+#: scipy.sparse.csgraph, whose import takes about 0.2 s of every new process (it imports
+#: scipy.sparse.linalg and scipy.linalg), more than searching such a graph.
+SEARCH_MAX_AGENTS = 5000
+
+
+def graph_components(adj) -> tuple[int, np.ndarray]:
+    """Return the connected components of an undirected graph, as scipy.sparse.csgraph does.
+
+    Parameters
+    ----------
+    adj : scipy.sparse.csr_array, shape (N, N)
+        Symmetric adjacency.
+
+    Returns
+    -------
+    n_components : int
+    labels : ndarray of int, shape (N,)
+        The component of each agent (the same partition as ``connected_components(adj,
+        directed=False)``; components are numbered in the order of their first agent).
+    """
+    n = adj.shape[0]
+    if n > SEARCH_MAX_AGENTS:
+        from scipy.sparse.csgraph import connected_components
+
+        return connected_components(adj, directed=False)
+    indptr, indices = adj.indptr.tolist(), adj.indices.tolist()
+    labels = [-1] * n
+    count = 0
+    for first in range(n):
+        if labels[first] >= 0:
+            continue
+        labels[first] = count
+        stack = [first]
+        while stack:
+            i = stack.pop()
+            for j in indices[indptr[i]:indptr[i + 1]]:
+                if labels[j] < 0:
+                    labels[j] = count
+                    stack.append(j)
+        count += 1
+    return count, np.array(labels, dtype=np.int32)
 
 
 @dataclass(frozen=True)
@@ -640,7 +684,7 @@ class Scenario:
                 f"a[{j}, {i}] = {adj[j, i]:g} ({_agent(i)} and {_agent(j)}); expected an "
                 "undirected graph", parameter="adjacency", agent=i,
             )
-        n_comp, labels = connected_components(adj, directed=False)
+        n_comp, labels = graph_components(adj)
         if n_comp > 1:
             cut = int(np.flatnonzero(labels != labels[0])[0])
             raise ScenarioError(

@@ -14,7 +14,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .errors import ScenarioError
-from .scenario import CosineLeader, Scenario, check_memory
+from .scenario import CosineLeader, Scenario, check_memory, graph_components
 
 __all__ = [
     "FIGURES", "PAPER_CONTROLLER", "PROVENANCE", "REASONS", "paper", "path_adjacency",
@@ -222,8 +222,6 @@ def random_connected_adjacency(n: int, rng, edge_probability: float = 0.5,
         ``edge_probability`` is not in (0, 1], or no connected graph came out of
         ``max_tries`` draws.
     """
-    from scipy.sparse.csgraph import connected_components
-
     n = _agent_count(n)
     if not isinstance(rng, np.random.Generator):
         raise ScenarioError(f"rng is {type(rng).__name__}, expected a numpy.random.Generator "
@@ -236,7 +234,7 @@ def random_connected_adjacency(n: int, rng, edge_probability: float = 0.5,
     for _ in range(max_tries):
         keep = rng.random(rows.size) < edge_probability
         adj = _edges_adjacency(n, rows[keep], cols[keep])
-        if connected_components(adj, directed=False)[0] == 1:
+        if graph_components(adj)[0] == 1:
             return adj
     raise ScenarioError(f"no connected graph of {n} agents in {max_tries} draws at "
                         f"edge_probability = {edge_probability:g}; expected a larger "

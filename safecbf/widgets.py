@@ -148,6 +148,14 @@ def braking_explorer(scenario, agent: int = 0, n: int = 201):
 def sliders(update, **ranges):
     """Put ``update`` behind ipywidgets sliders (live in Jupyter; nothing in the static report).
 
+    In a kernel that :func:`safecbf.execute.run_notebook` started (the report, the tests; the
+    environment variable :data:`~safecbf.analysis.HEADLESS_ENV` set) there is no one to move
+    them, and nothing is built: executing ipywidgets' ``interactive`` headless makes nbclient
+    miss the cell's reply, now and then, until the cell's whole timeout has passed
+    (jupyter/nbclient#312; measured here in 4 of 8 runs of a notebook of one such cell, ten
+    minutes each with the report's timeout). The cell's figure comes from ``update`` itself,
+    called before; the live sliders are tested in-process (``tests/test_classroom.py``).
+
     Parameters
     ----------
     update : callable
@@ -157,9 +165,15 @@ def sliders(update, **ranges):
 
     Returns
     -------
-    ipywidgets.interactive
-        Display it (the last expression of a cell).
+    ipywidgets.interactive or None
+        Display it (the last expression of a cell); None in a headless kernel.
     """
+    import os
+
+    from .analysis import HEADLESS_ENV
+
+    if os.environ.get(HEADLESS_ENV):
+        return None
     import ipywidgets
 
     def show(**values):

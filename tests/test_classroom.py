@@ -36,6 +36,27 @@ def test_every_slider_callback_builds_and_redraws(fig3, explorer, values):
     plt.close("all")
 
 
+def test_sliders_drive_the_callback_and_stay_out_of_headless_kernels(monkeypatch):
+    from safecbf.analysis import HEADLESS_ENV
+
+    calls = []
+
+    def update(p=None, rho=None):
+        calls.append((p, rho))
+
+    live = widgets.sliders(update, p=(1.0, 5.0, 0.25), rho=(0.25, 4.0, 0.25))
+    by_name = {w.description: w for w in live.children if hasattr(w, "min")}
+    assert {k: (w.min, w.max, w.step, w.value) for k, w in by_name.items()} == {
+        "p": (1.0, 5.0, 0.25, 3.0), "rho": (0.25, 4.0, 0.25, 2.25)}  # mid-range steps
+    assert calls[-1] == (3.0, 2.25)  # drawn once on creation
+    by_name["p"].value = 4.5        # a student moves a slider: the figure is redrawn
+    assert calls[-1] == (4.5, 2.25)
+    plt.close("all")
+    monkeypatch.setenv(HEADLESS_ENV, "1")  # the report's and the tests' kernels
+    calls.clear()
+    assert widgets.sliders(update, p=(1.0, 5.0, 0.25)) is None and calls == []
+
+
 def _small_notebook():
     nb = nbformat.v4.new_notebook(cells=[
         nbformat.v4.new_markdown_cell("## Exercises\n1. Predict, then run."),

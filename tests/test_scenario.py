@@ -88,3 +88,37 @@ def test_custom_scenario_from_scratch():
                   alpha=0.1, beta=0, leader=CosineLeader(1.0, 0.5), x1_0=[0, 0.5], x2_0=0,
                   T=5)
     assert sc.n_steps == 5000 and np.allclose(sc.gamma, 0.9)
+
+
+def test_graph_components_agree_with_scipy_on_either_side_of_the_search_limit():
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    from safecbf.scenario import SEARCH_MAX_AGENTS, graph_components
+
+    rng = np.random.default_rng(7)
+    sizes = (1, 2, 7, 60, SEARCH_MAX_AGENTS, SEARCH_MAX_AGENTS + 1)
+    for n in sizes:
+        for edges in (0, n // 2, n, 3 * n):  # from all apart to mostly joined
+            i, j = rng.integers(0, n, edges), rng.integers(0, n, edges)
+            keep = i != j
+            a = sp.coo_array((np.ones(keep.sum()), (i[keep], j[keep])), shape=(n, n))
+            adj = sp.csr_array(((a + a.T) > 0).astype(float))
+            count, labels = graph_components(adj)
+            expected_count, expected = connected_components(adj, directed=False)
+            assert count == expected_count, (n, edges)
+            # the same partition: each label of one maps to exactly one of the other
+            pairs = set(zip(labels.tolist(), expected.tolist(), strict=True))
+            assert len(pairs) == count, (n, edges)
+
+
+def test_a_small_run_does_not_import_scipy_csgraph():
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom safecbf import simulate\nfrom safecbf.scenarios import paper, ring\n"
+            "ring(100)\nsimulate(paper('fig3'), 'qp2', steps=10).summary()\n"
+            "print(sorted({'scipy.sparse.csgraph', 'scipy.sparse.linalg'} & set(sys.modules)))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "[]"  # their import costs every new process about 0.1-0.2 s
