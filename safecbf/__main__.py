@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import traceback
@@ -94,7 +95,7 @@ def _build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--T", type=float, help="horizon in seconds (default: the scenario's)")
     sim.add_argument("--dt", type=float, help="sampling period (default: the scenario's)")
     sim.add_argument("--steps", type=int, help="simulate only the first STEPS periods")
-    sim.add_argument("--out", metavar="FILE",
+    sim.add_argument("--out", metavar="FILE_OR_DIR",
                      help="save the result to FILE (.npz appended when missing; an "
                           "existing directory gets SCENARIO_CONTROLLER.npz inside); checked "
                           "before the run starts")
@@ -185,7 +186,8 @@ def _simulate(args) -> int:
         sc = sc.replace(**changes)
     controller = args.controller or PAPER_CONTROLLER[args.scenario]
     target = args.out
-    if target and Path(target).is_dir():  # a directory: the run's own name inside it
+    if target and (Path(target).is_dir() or target.endswith(("/", os.sep))):  # a directory:
+        # the run's own name inside it (created if missing, as any parent of FILE)
         target = Path(target) / f"{args.scenario}_{controller}.npz"
     out = check_writable(target) if target else None
     try:
@@ -283,8 +285,6 @@ def _check_table_name(out: str) -> str | None:
 
 def _write_table(table, out: str, complete: bool = True) -> None:
     """Write ``table`` to ``out`` atomically (a partial one with its scenarios' positions)."""
-    import os
-
     path = Path(out)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
@@ -320,7 +320,13 @@ def _sweep(args) -> int:
                   f"{partial} (column 'scenario': their positions in the sweep)",
                   file=sys.stderr)
         raise
-    _write_table(table, out)
+    try:
+        _write_table(table, out)
+    except Exception as exc:  # the sweep ran: keep its rows whatever the writer says
+        rescue = str(Path(out).with_name(f"{Path(out).stem}.unsaved.csv"))
+        _write_table(table, rescue)
+        raise SafeCBFError(f"could not write {out} ({type(exc).__name__}: {exc}); the table "
+                           f"is in {rescue}") from exc
     failed = int(table["error"].notna().sum())
     print(f"wrote {out}: {len(table)} scenarios ({failed} failed) in "
           f"{table.attrs['wall_s']:.1f} s with {table.attrs['workers']} worker(s)")

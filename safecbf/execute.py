@@ -133,14 +133,15 @@ def run_notebook(path, record_dir=None, timeout: int = 600):
     client = NotebookClient(nb, timeout=timeout, kernel_name="python3",
                             resources={"metadata": {"path": str(path.parent)}},
                             on_cell_start=on_cell_start)
-    # The kernel inherits this process's environment: point it at the record directory and
-    # give it Jupyter's inline backend (a MPLBACKEND=Agg inherited from a test runner would
-    # leave every figure unrendered, and a broken one unnoticed).
-    changes = {RECORD_DIR_ENV: None if record_dir is None else str(record_dir),
-               "MPLBACKEND": INLINE_BACKEND, HEADLESS_ENV: "1"}
-    saved = {k: os.environ.get(k) for k in changes}
-    for key, value in changes.items():
-        _set_env(key, value)
+    # The kernel gets this process's environment, pointed at the record directory, marked
+    # headless (widgets.sliders) and with Jupyter's inline backend (a MPLBACKEND=Agg inherited
+    # from a test runner would leave every figure unrendered, and a broken one unnoticed).
+    # Only the kernel's copy changes: nothing stays behind in this process after an error or
+    # a second Ctrl-C, or reaches the kernel of another thread's run.
+    env = {k: v for k, v in os.environ.items() if k != RECORD_DIR_ENV}
+    env.update({"MPLBACKEND": INLINE_BACKEND, HEADLESS_ENV: "1"})
+    if record_dir is not None:
+        env[RECORD_DIR_ENV] = str(record_dir)
 
     def fail(what: str):
         cell = running.get("index")
@@ -163,7 +164,7 @@ def run_notebook(path, record_dir=None, timeout: int = 600):
     # that it runs over local TCP without encryption).
     log = open(scratch / "kernel.log", "w+b")  # noqa: SIM115  (closed in finally)
     try:
-        client.execute(stdout=log, stderr=log)
+        client.execute(stdout=log, stderr=log, env=env)
     except BaseException as exc:
         # nbclient replaces SIGINT's handler while it runs: on Ctrl-C (or SIGTERM) it tears
         # the kernel down and leaves this future behind, then fails on the dead kernel.
@@ -185,8 +186,6 @@ def run_notebook(path, record_dir=None, timeout: int = 600):
             signal.signal(signal.SIGINT, previous)
         _stop_kernel(client)
         log.close()
-        for key, value in saved.items():
-            _set_env(key, value)
         shutil.rmtree(scratch, ignore_errors=True)
     problem = first_problem(nb)
     if problem is not None:
@@ -207,9 +206,3 @@ def _stop_kernel(client) -> None:
 
             run_sync(km.shutdown_kernel)(now=True)
 
-
-def _set_env(key: str, value: str | None) -> None:
-    if value is None:
-        os.environ.pop(key, None)
-    else:
-        os.environ[key] = value

@@ -23,7 +23,8 @@ import scipy.sparse as sp
 
 from .errors import ScenarioError
 
-__all__ = ["EPS_MIN", "MAX_STEPS", "SEARCH_MAX_AGENTS", "CosineLeader", "Scenario",
+__all__ = ["EPS_MIN", "MAX_STEPS", "SEARCH_MAX_AGENTS", "SEARCH_MAX_EDGES", "CosineLeader",
+           "Scenario",
            "available_memory", "check_memory", "graph_components"]
 
 PER_AGENT = ("p", "v", "q", "g", "alpha", "beta", "f_hat", "x1_0", "x2_0")
@@ -232,10 +233,14 @@ def _real_scalar(name: str, value) -> float:
                             parameter=name) from None
 
 
-#: Graphs of at most this many agents are searched here for their components rather than by
-#: scipy.sparse.csgraph, whose import takes about 0.2 s of every new process (it imports
-#: scipy.sparse.linalg and scipy.linalg), more than searching such a graph.
+#: Graphs of at most this many agents and :data:`SEARCH_MAX_EDGES` stored entries are searched
+#: here for their components rather than by scipy.sparse.csgraph, whose import takes about
+#: 0.2 s of every new process (it imports scipy.sparse.linalg and scipy.linalg), more than
+#: searching such a graph (5000 agents: a ring 5.5 ms, a random graph of degree 10 12.5 ms;
+#: 5 million entries took 0.79 s, scipy 0.22 s).
 SEARCH_MAX_AGENTS = 5000
+#: See :data:`SEARCH_MAX_AGENTS`.
+SEARCH_MAX_EDGES = 100_000
 
 
 def graph_components(adj) -> tuple[int, np.ndarray]:
@@ -253,8 +258,11 @@ def graph_components(adj) -> tuple[int, np.ndarray]:
         The component of each agent (the same partition as ``connected_components(adj,
         directed=False)``; components are numbered in the order of their first agent).
     """
+    import sys
+
     n = adj.shape[0]
-    if n > SEARCH_MAX_AGENTS:
+    if (n > SEARCH_MAX_AGENTS or adj.nnz > SEARCH_MAX_EDGES
+            or "scipy.sparse.csgraph" in sys.modules):  # (already paid for)
         from scipy.sparse.csgraph import connected_components
 
         return connected_components(adj, directed=False)

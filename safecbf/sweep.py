@@ -184,6 +184,8 @@ def varying_parameters(scenarios) -> dict:
             continue
         values = [_describe(d.get(key)) for d in dicts]
         if any(v != values[0] for v in values[1:]):
+            if any(isinstance(v, str) for v in values):  # one type per column (Parquet's)
+                values = [v if isinstance(v, str) else str(v) for v in values]
             out[key] = values
     return out
 

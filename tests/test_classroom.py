@@ -20,7 +20,10 @@ NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
     (widgets.bounds_explorer, [{"p": 3.0, "rho": 1.0}, {"p": 2.0, "rho": 3.5}]),
     (widgets.braking_explorer, [{"alpha": 1.0}, {"alpha": 1.4}]),
 ], ids=["eps", "p-rho", "alpha"])
-def test_every_slider_callback_builds_and_redraws(fig3, explorer, values):
+def test_every_slider_callback_builds_and_redraws(fig3, explorer, values, monkeypatch):
+    from safecbf.analysis import HEADLESS_ENV
+
+    monkeypatch.delenv(HEADLESS_ENV, raising=False)  # live sliders, whatever the shell says
     update = explorer(fig3)
     update(**values[0])  # first call: compiled code loads
     plt.close("all")
@@ -39,6 +42,7 @@ def test_every_slider_callback_builds_and_redraws(fig3, explorer, values):
 def test_sliders_drive_the_callback_and_stay_out_of_headless_kernels(monkeypatch):
     from safecbf.analysis import HEADLESS_ENV
 
+    monkeypatch.delenv(HEADLESS_ENV, raising=False)
     calls = []
 
     def update(p=None, rho=None):

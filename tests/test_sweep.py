@@ -318,3 +318,15 @@ def test_cli_sweep_interrupted_keeps_the_finished_rows(tmp_path, monkeypatch, ca
     assert out.read_text() == "a complete table of an earlier sweep\n"  # never overwritten
     table = pd.read_csv(partial)
     assert list(table["scenario"]) == [0, 1] and table["error"].isna().all()
+
+
+def test_a_parameter_equal_for_some_scenarios_and_per_agent_for_others_is_text(tmp_path):
+    from safecbf.__main__ import _write_table
+
+    base = paper("fig3").replace(T=0.05)
+    items = [base.replace(p=4.0, name="scalar"),
+             base.replace(p=[4.0, 4.5, 5.0, 5.5, 6.0], name="per-agent")]
+    table = sweep(items, workers=1)
+    assert table["p"].tolist() == ["4.0", "[4.0, 4.5, 5.0, 5.5, 6.0]"]  # one type per column
+    _write_table(table, str(tmp_path / "t.parquet"))
+    assert pd.read_parquet(tmp_path / "t.parquet")["p"].tolist() == table["p"].tolist()
