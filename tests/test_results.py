@@ -416,6 +416,8 @@ def test_cli_out_directory_gets_the_run_inside(tmp_path):
     inside = tmp_path / "fig3_qp1.npz"
     assert f"wrote {inside}" in r.stdout and not (tmp_path.parent / f"{tmp_path.name}.npz").exists()
     assert SimulationResult.load(inside).steps_completed == 100
+    r = _cli("simulate", "fig3", "--T", "0.1", "--out", f"{tmp_path / 'new'}{os.sep}")
+    assert r.returncode == 0 and (tmp_path / "new" / "fig3_qp2.npz").is_file(), r.stderr
 
 
 def test_cli_saves_the_partial_run_when_the_run_fails(tmp_path):
