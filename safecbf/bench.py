@@ -64,15 +64,13 @@ sc = paper("fig3") if n == 5 else ring(n, T=steps * 1e-3)
 imported = time.perf_counter() - t0
 res = simulate(sc, "qp2", record=record, steps=steps)
 cold = time.perf_counter() - t0
-from safecbf.bench import machine_reference  # after the cold run, which it must not slow
-walls, references = [], []
-for _ in range(int(sys.argv[4])):
-    references.append(machine_reference(best_of=1))  # this process, just before each run
-    t1 = time.perf_counter()
-    res = simulate(sc, "qp2", record=record, steps=steps)
-    walls.append(time.perf_counter() - t1)
-warm = sorted(walls)[len(walls) // 2]
-reference = sorted(references)[len(references) // 2]
+from safecbf.bench import timed_runs  # after the cold run, which it must not slow
+last = [res]  # the previous result and the one being computed, no more
+del res
+warm, reference = timed_runs(
+    lambda: last.__setitem__(0, simulate(sc, "qp2", record=record, steps=steps)),
+    int(sys.argv[4]))
+res = last[0]
 stored = sum(res.stored(k).nbytes for k in res._ARRAYS
              if res.stored(k) is not None and k not in ("p", "v", "q", "gamma"))
 print(json.dumps({"import_s": imported, "cold_s": cold, "warm_s": warm, "reference_ns": reference,
@@ -131,9 +129,8 @@ def measure_run(n: int, steps: int, record: str) -> dict:
         ``import_s``, ``cold_s`` (import and first run), ``warm_s`` (the median of three
         further runs, one above :data:`WARM_REPEAT_AGENT_STEPS` agent-steps),
         ``kernel_s`` (the compiled loop alone), ``threads``, ``stored_bytes``, ``peak_mb``,
-        ``ns_per_agent_step``, ``bytes_per_agent_step``, ``reference_ns``
-        (the median of :func:`machine_reference`, one timing each, measured in that process
-        just before each warm run) and ``reference_ratio`` (ns per agent-step over it).
+        ``ns_per_agent_step``, ``bytes_per_agent_step`` and ``reference_ns`` (of
+        :func:`timed_runs`, in that process).
     """
     repeats = 3 if n * steps <= WARM_REPEAT_AGENT_STEPS else 1
     out = subprocess.run([sys.executable, "-c", _CHILD, str(n), str(steps), record,
@@ -142,7 +139,6 @@ def measure_run(n: int, steps: int, record: str) -> dict:
     row.update(n=n, steps=steps, record=record,
                ns_per_agent_step=row["warm_s"] / (n * steps) * 1e9,
                bytes_per_agent_step=row["stored_bytes"] / (n * steps))
-    row["reference_ratio"] = row["ns_per_agent_step"] / row["reference_ns"]
     return row
 
 
@@ -157,19 +153,37 @@ def paper_warm(repeats: int = 5) -> tuple[float, float]:
     Returns
     -------
     seconds, reference_ns : float
-        The median, and that of :func:`machine_reference` (one timing each) measured just
-        before each timed run.
+        As :func:`timed_runs`.
     """
     from .scenarios import paper
     from .simulate import simulate
 
     sc = paper("fig3")
     simulate(sc, "qp2")
+    return timed_runs(lambda: simulate(sc, "qp2"), repeats)
+
+
+def timed_runs(run, repeats: int) -> tuple[float, float]:
+    """Time ``run()`` ``repeats`` times, each just after one timing of the machine reference.
+
+    Parameters
+    ----------
+    run : callable
+        What to time.
+    repeats : int
+        Timed calls.
+
+    Returns
+    -------
+    seconds, reference_ns : float
+        The median wall time of ``run``, and the median of :func:`machine_reference`
+        (``best_of=1``) measured just before each call: the same minutes of the machine.
+    """
     walls, references = [], []
     for _ in range(repeats):
         references.append(machine_reference(best_of=1))
         start = time.perf_counter()
-        simulate(sc, "qp2")
+        run()
         walls.append(time.perf_counter() - start)
     return float(np.median(walls)), float(np.median(references))
 
@@ -404,7 +418,6 @@ def _print_table(args) -> None:
     paper = measure_run(5, 50_000, "states")
     paper["warm_s"], paper["reference_ns"] = paper_warm()
     paper["ns_per_agent_step"] = paper["warm_s"] / 250_000 * 1e9
-    paper["reference_ratio"] = paper["ns_per_agent_step"] / paper["reference_ns"]
     rows = [("paper fig3 5 x 50000", paper)]
     out(_line(*rows[0]))
     for n in args.sizes:
@@ -435,7 +448,8 @@ def _print_table(args) -> None:
 
 
 def _line(label: str, r: dict) -> str:
-    return (f"{label:>22} | {r['ns_per_agent_step']:13.1f} | {r['reference_ratio']:5.2f} | "
+    return (f"{label:>22} | {r['ns_per_agent_step']:13.1f} | "
+            f"{r['ns_per_agent_step'] / r['reference_ns']:5.2f} | "
             f"{r['bytes_per_agent_step']:12.1f} | "
             f"{r['cold_s']:7.2f} | {r['warm_s']:7.3f} | {r['peak_mb']:8.0f} | {r['threads']:>7} | "
             f"{_load()}")

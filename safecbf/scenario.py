@@ -24,8 +24,7 @@ import scipy.sparse as sp
 from .errors import ScenarioError
 
 __all__ = ["EPS_MIN", "MAX_STEPS", "SEARCH_MAX_AGENTS", "SEARCH_MAX_EDGES", "CosineLeader",
-           "Scenario",
-           "available_memory", "check_memory", "graph_components"]
+           "Scenario", "available_memory", "check_memory", "graph_components"]
 
 PER_AGENT = ("p", "v", "q", "g", "alpha", "beta", "f_hat", "x1_0", "x2_0")
 

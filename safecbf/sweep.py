@@ -254,6 +254,13 @@ def _healthy(pool) -> bool:
     return not getattr(pool, "_broken", False) and all(p.is_alive() for p in _processes(pool))
 
 
+def _new_pool(workers: int):
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(max_workers=workers, initializer=_worker_start,
+                               mp_context=multiprocessing.get_context("spawn"))
+
+
 def _worker_pool(workers: int):
     """Return ``(pool, kept)``: a pool of ``workers`` local processes, and whether it is kept.
 
@@ -265,8 +272,6 @@ def _worker_pool(workers: int):
     of some pool itself) gets a pool of its own for this sweep only: multiprocessing joins a
     child's children before its exit hooks run, so a kept pool would never let it exit.
     """
-    from concurrent.futures import ProcessPoolExecutor
-
     kept = multiprocessing.parent_process() is None
     stamp = _code_stamp() if kept else None
     if kept and _POOL:
@@ -275,8 +280,7 @@ def _worker_pool(workers: int):
         if count == workers and started_with == stamp and healthy:
             return pool, True
         _close_pool(terminate=not healthy)
-    pool = ProcessPoolExecutor(max_workers=workers, initializer=_worker_start,
-                               mp_context=multiprocessing.get_context("spawn"))
+    pool = _new_pool(workers)
     if kept:
         _POOL.append((workers, stamp, pool))
     return pool, kept
@@ -384,8 +388,8 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ScenarioError(f"workers = {workers!r}, expected a whole number >= 1",
                             parameter="workers")
-    if (client is None and workers > 1 and len(items) > 1
-            and getattr(multiprocessing.current_process(), "_inheriting", False)):
+    local_workers = client is None and workers > 1 and len(items) > 1
+    if local_workers and getattr(multiprocessing.current_process(), "_inheriting", False):
         raise ScenarioError(
             "sweep was called while a worker process was importing the main script: call "
             "sweep under 'if __name__ == \"__main__\":' in a script that uses workers > 1 "
@@ -398,13 +402,14 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
                               or not math.isfinite(after) or after < 0):
         raise ScenarioError(f"after = {after!r}, expected a finite number of seconds >= 0 "
                             "or None (the second half)", parameter="after")
-    if client is None and workers > 1 and len(items) > 1:
+    if local_workers:
         for i, sc in enumerate(items):
             _check_picklable(i, sc)
     n = len(items)
     slots = workers if client is None else max(1, len(client.scheduler_info()["workers"]))
     size = chunk_size or max(1, math.ceil(n / (CHUNKS_PER_WORKER * slots)))
-    chunks = [list(enumerate(items))[k:k + size] for k in range(0, n, size)]
+    indexed = list(enumerate(items))
+    chunks = [indexed[k:k + size] for k in range(0, n, size)]
     rows: list = [None] * n
     bar = _Progress(n, "sweep", progress)
     done = 0
@@ -443,11 +448,11 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
                 with contextlib.suppress(Exception):
                     client.cancel(futures)
                 raise
-        elif workers == 1 or n <= 1:
+        elif local_workers:
+            _run_on_workers(indexed, size, workers, args, take)
+        else:
             for chunk in chunks:
                 take(_run_chunk(chunk, *args))
-        else:
-            _run_on_workers(chunks, workers, args, take)
     except BaseException as exc:  # Ctrl-C included: the rows so far go with the exception
         bar.close(completed=False)
         with contextlib.suppress(Exception):
@@ -479,11 +484,9 @@ def _running(marks: str, processes, finished: set) -> dict:
 
 def _run_alone(item, args, marks: str) -> dict:
     """Run one scenario in a worker of its own: its row, or the row saying its worker died."""
-    from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool
 
-    pool = ProcessPoolExecutor(max_workers=1, initializer=_worker_start,
-                               mp_context=multiprocessing.get_context("spawn"))
+    pool = _new_pool(1)
     try:
         future = pool.submit(_run_chunk, [item], *args, marks)
         processes = _processes(pool)
@@ -500,8 +503,10 @@ def _run_alone(item, args, marks: str) -> dict:
         pool.shutdown(wait=True)
 
 
-def _run_on_workers(chunks, workers: int, args, take) -> None:
-    """Run ``chunks`` on local worker processes, passing each finished chunk's rows to ``take``.
+def _run_on_workers(items, size: int, workers: int, args, take) -> None:
+    """Run ``items`` (index, scenario) on local worker processes, in tasks of ``size``.
+
+    Each finished task's rows go to ``take``.
 
     A worker that dies (killed, out of memory, a crash in compiled code) breaks its pool:
     the executor stops the other workers (SIGTERM) and every unfinished task fails. The rows
@@ -518,12 +523,10 @@ def _run_on_workers(chunks, workers: int, args, take) -> None:
 
     from .errors import SafeCBFError
 
-    size = len(chunks[0])
-    todo = [item for chunk in chunks for item in chunk]
     finished: set = set()
     idle_breaks = 0  # consecutive breaks that settled no scenario
     with tempfile.TemporaryDirectory(prefix="safecbf-sweep-") as marks, _POOL_LOCK:
-        while todo:
+        while todo := [item for item in items if item[0] not in finished]:
             pool, kept = _worker_pool(workers)
             broken, processes, futures = False, [], []
             try:
@@ -564,12 +567,12 @@ def _run_on_workers(chunks, workers: int, args, take) -> None:
                             "starts by importing the script), or use workers=1")
                     raise SafeCBFError(
                         f"sweep: the worker processes ended twice without finishing a "
-                        f"scenario (exit codes {codes}); {len(todo)} scenarios did not run "
-                        "(the rows finished are in the error's partial_result)")
+                        f"scenario (exit codes {codes}); {len(items) - len(finished)} "
+                        "scenarios did not run (the rows finished are in the error's "
+                        "partial_result)")
                 continue
             idle_breaks = 0
             for item in todo:
                 if item[0] in alone:
                     take([(item[0], _run_alone(item, args, marks))])
                     finished.add(item[0])
-            todo = [item for item in todo if item[0] not in finished]
