@@ -470,15 +470,28 @@ def _discard(pool, kept: bool) -> None:
         _stop(pool, terminate=True)
 
 
+def _exit_code(process):
+    """Return a stopped worker's exit code (None if it is still running after 30 s).
+
+    The executor's own thread reaps its dead workers too, and a join that loses that race
+    returns before the exit code is stored, so the code is awaited a little longer.
+    """
+    process.join(timeout=30)
+    deadline = time.monotonic() + 5.0
+    while process.exitcode is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return process.exitcode
+
+
 def _running(marks: str, processes, finished: set) -> dict:
     """Scenario index -> exit code, for each dead worker's scenario that did not finish."""
     out = {}
     for process in processes:
-        process.join(timeout=30)
+        code = _exit_code(process)
         with contextlib.suppress(OSError, ValueError):
             i = int((Path(marks) / str(process.pid)).read_text())
             if i not in finished:
-                out[i] = process.exitcode
+                out[i] = code
     return out
 
 
@@ -493,9 +506,7 @@ def _run_alone(item, args, marks: str) -> dict:
         try:
             return future.result()[0][1]
         except BrokenProcessPool:
-            for process in processes:
-                process.join(timeout=30)
-            return _died_row(processes[0].exitcode if processes else None)
+            return _died_row(_exit_code(processes[0]) if processes else None)
     except BaseException:
         _stop(pool, terminate=True)
         raise
@@ -558,7 +569,7 @@ def _run_on_workers(items, size: int, workers: int, args, take) -> None:
             if not alone:
                 idle_breaks += 1
                 if idle_breaks > 1:
-                    codes = sorted({p.exitcode for p in processes}, key=str)
+                    codes = sorted({_exit_code(p) for p in processes}, key=str)
                     if not finished:
                         raise SafeCBFError(
                             f"sweep: the worker processes ended before running any scenario "
