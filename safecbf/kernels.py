@@ -39,9 +39,10 @@ only where an interval looks empty: 14 % off fig3's run, 23 % off a ring of 10^4
 ``$XDG_CACHE_HOME/safecbf`` or ``~/.cache/safecbf``) and compiled there with Numba's
 ``cache=True``. Numba's own cache only notices edits to the file of the function it caches,
 not to the functions it calls in other modules (numba/numba#1833), so the generated module's
-*name* carries a hash of the source of every function it compiles (:func:`source_key`: the
-template, this module, the controller's rows function and, recursively, every function and
-constant they reach). An edited family or controller therefore gets a new module and is
+*name* carries a hash of the code of every function it compiles (:func:`source_key`: the
+template, this module, the controller's rows function and, recursively, every function,
+constant and global array they reach, each function by its code as loaded, which is what
+Numba compiles). An edited family or controller therefore gets a new module and is
 compiled afresh; an unchanged one is loaded from disk in a new process. A cache directory
 that cannot be written is not an error: the module is then compiled in memory only.
 """
@@ -51,7 +52,6 @@ from __future__ import annotations
 import builtins
 import hashlib
 import importlib.util
-import inspect
 import os
 import sys
 import tempfile
@@ -390,31 +390,40 @@ def _code_names(code, out: set) -> None:
 
 
 def _code_text(code) -> str:
-    parts = [code.co_code.hex(), repr(code.co_names)]
+    """Return what Numba compiles of a code object: bytecode, names, constants, layout.
+
+    Numba translates the bytecode of the function as it was loaded, not the text of its
+    file, so the key is taken from the same: an edit that changes no bytecode (a comment,
+    a blank line) compiles to the same machine code, and a file edited on disk after its
+    import cannot stand in for the code that actually runs.
+    """
+    parts = [code.co_code.hex(), repr(code.co_names), repr(code.co_varnames),
+             repr(code.co_freevars), repr(code.co_cellvars),
+             f"{code.co_argcount} {code.co_posonlyargcount} {code.co_kwonlyargcount} "
+             f"{code.co_flags}", getattr(code, "co_exceptiontable", b"").hex()]
     for const in code.co_consts:
         parts.append(_code_text(const) if isinstance(const, pytypes.CodeType) else repr(const))
     return "|".join(parts)
 
 
 def _collect(obj, seen: set, out: list) -> None:
-    """Append the source of ``obj`` and of every function and constant it reaches."""
+    """Append the code of ``obj`` and of every function, class and constant it reaches."""
     fn = getattr(obj, "py_func", obj)  # a Numba dispatcher: its Python function
     if isinstance(fn, type):
         if id(fn) not in seen:
             seen.add(id(fn))
-            try:
-                out.append(f"class {fn.__module__}.{fn.__qualname__}\n{inspect.getsource(fn)}")
-            except (OSError, TypeError):
-                out.append(f"class {fn.__module__}.{fn.__qualname__} {getattr(fn, '_fields', '')}")
+            out.append(f"class {fn.__module__}.{fn.__qualname__} {fn.__mro__!r} "
+                       f"{getattr(fn, '_fields', '')} {getattr(fn, '_field_defaults', '')}")
+            for attr, value in sorted(vars(fn).items()):
+                if isinstance(getattr(value, "__func__", value), pytypes.FunctionType):
+                    out.append(f"method {attr}")
+                    _collect(getattr(value, "__func__", value), seen, out)
         return
     if not isinstance(fn, pytypes.FunctionType) or id(fn) in seen:
         return
     seen.add(id(fn))
-    try:
-        src = inspect.getsource(fn)
-    except (OSError, TypeError):  # defined where no source survives: its bytecode
-        src = _code_text(fn.__code__)
-    out.append(f"def {fn.__module__}.{fn.__qualname__}\n{src}")
+    out.append(f"def {fn.__module__}.{fn.__qualname__} {fn.__defaults__!r} "
+               f"{fn.__kwdefaults__!r}\n{_code_text(fn.__code__)}")
     names: set = set()
     _code_names(fn.__code__, names)
     env = fn.__globals__
@@ -437,24 +446,31 @@ def _reach(value, name, names, seen, out) -> None:
                 _reach(getattr(value, attr), f"{value.__name__}.{attr}", (), seen, out)
     elif isinstance(value, bool | int | float | complex | str | tuple | np.generic):
         out.append(f"{name} = {value!r}")
+    elif isinstance(value, np.ndarray):  # Numba compiles a global array in as a constant
+        data = hashlib.sha256(np.ascontiguousarray(value).tobytes()).hexdigest()
+        out.append(f"{name} = array {value.dtype.str} {value.shape} {data}")
     elif callable(value):
         _collect(value, seen, out)
 
 
-def source_key(rows) -> str:
-    """Hash of the source of every function the kernel module for ``rows`` compiles.
+def source_key(rows, module_text: str | None = None) -> str:
+    """Hash of the code of every function the kernel module for ``rows`` compiles.
 
     The template, the module generated from it (the accumulator code of
     :data:`~safecbf.simulate.STATE_ROWS` and :data:`~safecbf.simulate.INPUT_ROWS` included),
-    this module's source, and, recursively from the controller's rows function
-    and the shared functions the template calls, every function, class and constant reached
-    through their globals (a function without source counts by its bytecode), together with
-    the versions of Python, numpy and Numba.
+    the text of this module and of :mod:`safecbf.constraints`, and, recursively from the
+    controller's rows function and the shared functions the template calls, every
+    function, class, constant and global array reached through their globals, together
+    with the versions of Python, numpy and Numba. A function counts by its code as loaded
+    (bytecode, names, constants, defaults: what Numba compiles), not by the text of its
+    file, which may have been edited since it was imported.
 
     Parameters
     ----------
     rows : callable
         The controller's rows function.
+    module_text : str, optional
+        The generated module's text, if already made (:func:`_module_source`).
 
     Returns
     -------
@@ -467,7 +483,8 @@ def source_key(rows) -> str:
                                    for m in ("control", "qp", "simulate", "disturbances"))
     # the whole of constraints.py too: its compiled primitives (positive_part's Numba
     # implementation) are registered there and reached by no function's globals
-    out = [TEMPLATE, _module_source(), Path(__file__).read_text(), Path(C.__file__).read_text(),
+    text = _module_source() if module_text is None else module_text
+    out = [TEMPLATE, text, Path(__file__).read_text(), Path(C.__file__).read_text(),
            sys.version, np.__version__, numba.__version__]
     seen: set = set()
     roots = (rows, C.consensus_errors_csr, C.desired_velocity, C.clf_condition, C.LocalInfo,
@@ -533,12 +550,12 @@ def _import(path: Path, name: str, spec: _Spec) -> pytypes.ModuleType:
 
 
 def _load(rows, n_rows: int, controller: str) -> pytypes.ModuleType:
-    key = source_key(rows)
+    text = _module_source()
+    key = source_key(rows, text)
     safe = "".join(ch if ch.isalnum() else "_" for ch in controller)[:32]
     name = f"safecbf_kernel_{safe}_{key}"
     if name in sys.modules:
         return sys.modules[name]
-    text = _module_source()
     try:
         path = _write(cache_dir(), name, text)
         return _import(path, name, _Spec(rows, n_rows, True))

@@ -61,8 +61,9 @@ def _show(value) -> str:
 def available_memory() -> int | None:
     """Bytes of memory this process can still allocate, or None when unknown.
 
-    The smaller of the system's available memory (``psutil``, else ``MemAvailable`` of
-    ``/proc/meminfo``) and what the process's control group still allows (cgroup v2).
+    The smaller of the system's available memory (``MemAvailable`` of ``/proc/meminfo``,
+    which is what ``psutil`` reports on Linux, without the 15-20 ms of importing it; else
+    ``psutil``) and what the process's control group still allows (cgroup v2).
 
     Returns
     -------
@@ -70,17 +71,19 @@ def available_memory() -> int | None:
     """
     avail = None
     try:
-        import psutil
-
-        avail = int(psutil.virtual_memory().available)
-    except Exception:  # psutil missing or unsupported here: fall back to /proc
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    avail = int(line.split()[1]) * 1024
+                    break
+    except (OSError, ValueError, IndexError):
+        pass
+    if avail is None:
         try:
-            with open("/proc/meminfo") as f:
-                for line in f:
-                    if line.startswith("MemAvailable:"):
-                        avail = int(line.split()[1]) * 1024
-                        break
-        except (OSError, ValueError, IndexError):
+            import psutil
+
+            avail = int(psutil.virtual_memory().available)
+        except Exception:  # psutil missing or unsupported here
             pass
     try:
         with open("/sys/fs/cgroup/memory.max") as f:

@@ -65,6 +65,12 @@ def _versions() -> dict:
 
     out = {"python": sys.version.split()[0], "platform": platform.platform()}
     for pkg in ("safecbf", "numpy", "numba", "scipy", "cvxpy", "clarabel", "matplotlib"):
+        # an imported package says its version itself; the installed metadata is looked up
+        # only for the others (each lookup scans the installation: ~2-20 ms in a new process)
+        imported = getattr(sys.modules.get(pkg), "__version__", None)
+        if isinstance(imported, str):
+            out[pkg] = imported
+            continue
         try:
             out[pkg] = md.version(pkg)
         except md.PackageNotFoundError:

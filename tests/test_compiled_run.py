@@ -263,6 +263,40 @@ def test_disk_cache_serves_a_new_process_and_never_stale_code(tmp_path):
     assert edited["b0"] == pytest.approx(2 * first["b0"])
 
 
+def _load_user_module(path, name, text):
+    import importlib.util
+
+    path.write_text(text)
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_cache_key_follows_the_code_that_runs(tmp_path):
+    from safecbf.kernels import source_key
+
+    weights = "WEIGHTS = np.array([1.0, 2.0])\n"
+    text = ("import numpy as np\nfrom safecbf import constraints as C\n" + weights +
+            "\n\n@C.jittable\ndef rows(w, s):\n    return (WEIGHTS[0] * (s.w_max - w),)\n")
+    base = _load_user_module(tmp_path / "a.py", "key_user", text)
+    key = source_key(base.rows)
+    # a global array is compiled in as a constant: another value is another key
+    other = _load_user_module(tmp_path / "b.py", "key_user",
+                              text.replace("[1.0, 2.0]", "[1.0, 2.5]"))
+    assert source_key(other.rows) != key
+    # a comment changes no code; a changed operation does
+    commented = _load_user_module(tmp_path / "c.py", "key_user",
+                                  text.replace("def rows", "# same code\ndef rows"))
+    assert source_key(commented.rows) == key
+    changed = _load_user_module(tmp_path / "d.py", "key_user", text.replace("- w", "+ w"))
+    assert source_key(changed.rows) != key
+    # the file edited on disk after its import: the key stays that of the loaded code,
+    # which is what Numba would compile (the file's new text would cache old code under it)
+    (tmp_path / "a.py").write_text(text.replace("- w", "+ w"))
+    assert source_key(base.rows) == key
+
+
 def test_an_unwritable_cache_is_not_an_error(tmp_path):
     blocked = tmp_path / "file"
     blocked.write_text("not a directory")
