@@ -5,8 +5,8 @@ Prints, row by row as each is measured:
 1. the paper run (fig3, QP2, 5 agents x 50 000 steps) and rings of N = 10^3, 10^4, 10^5
    agents (:func:`safecbf.scenarios.ring`; 10^5 with ``record="summary"``): nanoseconds per
    agent-step, bytes recorded per agent-step, a cold run (a new process that imports safecbf
-   and runs once, the compiled code loaded from the disk cache) and the warm run, and the
-   process's peak memory;
+   and runs once, the compiled code loaded from the disk cache; for the paper run the median
+   of :data:`COLD_REPEATS` such processes) and the warm run, and the process's peak memory;
 2. the per-QP peers: the exact solver's time per agent-step against cvxpy + Clarabel (the
    reference of :class:`~safecbf.qp.ClarabelQP`) and against Clarabel called directly with one
    solver reused for every QP (only its data updated);
@@ -26,6 +26,7 @@ import argparse
 import json
 import os
 import platform
+import statistics
 import subprocess
 import sys
 import time
@@ -49,6 +50,10 @@ LONG_RUNS = {1000: (1000, "states"), 10_000: (1000, "states"), 100_000: (10_000,
 #: their speed-up measured 1.5x in one run of the bench and 2.3x in another the same day.
 SWEEP_REPEATS = 3
 
+#: New processes timed for the paper run's cold start (the median is printed): one process
+#: measured 1.46 s and the next 1.66 s on this kind of machine.
+COLD_REPEATS = 5
+
 #: Runs of at most this many agent-steps time their warm run three times (the median): one
 #: run of a few seconds on this kind of shared machine can take twice as long as the next.
 WARM_REPEAT_AGENT_STEPS = 10**7
@@ -64,6 +69,9 @@ sc = paper("fig3") if n == 5 else ring(n, T=steps * 1e-3)
 imported = time.perf_counter() - t0
 res = simulate(sc, "qp2", record=record, steps=steps)
 cold = time.perf_counter() - t0
+if sys.argv[4] == "0":  # the cold run alone
+    print(json.dumps({"import_s": imported, "cold_s": cold}))
+    raise SystemExit
 from safecbf.bench import timed_runs  # after the cold run, which it must not slow
 last = [res]  # the previous result and the one being computed, no more
 del res
@@ -140,6 +148,30 @@ def measure_run(n: int, steps: int, record: str) -> dict:
                ns_per_agent_step=row["warm_s"] / (n * steps) * 1e9,
                bytes_per_agent_step=row["stored_bytes"] / (n * steps))
     return row
+
+
+def paper_cold(repeats: int = COLD_REPEATS) -> dict:
+    """Import safecbf and run fig3 once, in each of ``repeats`` new processes.
+
+    Parameters
+    ----------
+    repeats : int
+        New processes.
+
+    Returns
+    -------
+    dict
+        ``cold_s`` and ``import_s``: the lists of each process's times (import and first
+        run; import alone).
+    """
+    times = {"cold_s": [], "import_s": []}
+    for _ in range(repeats):
+        out = subprocess.run([sys.executable, "-c", _CHILD, "5", "50000", "states", "0"],
+                             capture_output=True, text=True, check=True).stdout
+        row = json.loads(out.strip().splitlines()[-1])
+        for key in times:
+            times[key].append(row[key])
+    return times
 
 
 def paper_warm(repeats: int = 5) -> tuple[float, float]:
@@ -418,8 +450,15 @@ def _print_table(args) -> None:
     paper = measure_run(5, 50_000, "states")
     paper["warm_s"], paper["reference_ns"] = paper_warm()
     paper["ns_per_agent_step"] = paper["warm_s"] / 250_000 * 1e9
+    cold = paper_cold()
+    paper["cold_s"] = statistics.median(cold["cold_s"])
     rows = [("paper fig3 5 x 50000", paper)]
     out(_line(*rows[0]))
+    out(f"{'':>22}   cold: median of {len(cold['cold_s'])} new processes, "
+        f"{min(cold['cold_s']):.2f}-{max(cold['cold_s']):.2f} s, of which import "
+        f"{statistics.median(cold['import_s']):.2f} s" + (
+            "; PYTHONDONTWRITEBYTECODE is set, so every module is compiled from source "
+            "(about 0.1 s more)" if os.environ.get("PYTHONDONTWRITEBYTECODE") else ""))
     for n in args.sizes:
         steps, record = runs.get(n, (1000, "states"))
         row = measure_run(n, steps, record)
