@@ -39,12 +39,12 @@ only where an interval looks empty: 14 % off fig3's run, 23 % off a ring of 10^4
 ``$XDG_CACHE_HOME/safecbf`` or ``~/.cache/safecbf``) and compiled there with Numba's
 ``cache=True``. Numba's own cache only notices edits to the file of the function it caches,
 not to the functions it calls in other modules (numba/numba#1833), so the generated module's
-*name* carries a hash of the code of every function it compiles (:func:`source_key`: the
+*name* carries a hash of the source of every function it compiles (:func:`source_key`: the
 template, this module, the controller's rows function and, recursively, every function,
-constant and global array they reach, each function by its code as loaded, which is what
-Numba compiles). An edited family or controller therefore gets a new module and is
-compiled afresh; an unchanged one is loaded from disk in a new process. A cache directory
-that cannot be written is not an error: the module is then compiled in memory only.
+constant and global array they reach). An edited family or controller therefore gets a new
+module and is compiled afresh; an unchanged one is loaded from disk in a new process. A
+cache directory that cannot be written is not an error: the module is then compiled in
+memory only.
 """
 
 from __future__ import annotations
@@ -52,6 +52,7 @@ from __future__ import annotations
 import builtins
 import hashlib
 import importlib.util
+import inspect
 import os
 import sys
 import tempfile
@@ -390,40 +391,31 @@ def _code_names(code, out: set) -> None:
 
 
 def _code_text(code) -> str:
-    """Return what Numba compiles of a code object: bytecode, names, constants, layout.
-
-    Numba translates the bytecode of the function as it was loaded, not the text of its
-    file, so the key is taken from the same: an edit that changes no bytecode (a comment,
-    a blank line) compiles to the same machine code, and a file edited on disk after its
-    import cannot stand in for the code that actually runs.
-    """
-    parts = [code.co_code.hex(), repr(code.co_names), repr(code.co_varnames),
-             repr(code.co_freevars), repr(code.co_cellvars),
-             f"{code.co_argcount} {code.co_posonlyargcount} {code.co_kwonlyargcount} "
-             f"{code.co_flags}", getattr(code, "co_exceptiontable", b"").hex()]
+    parts = [code.co_code.hex(), repr(code.co_names)]
     for const in code.co_consts:
         parts.append(_code_text(const) if isinstance(const, pytypes.CodeType) else repr(const))
     return "|".join(parts)
 
 
 def _collect(obj, seen: set, out: list) -> None:
-    """Append the code of ``obj`` and of every function, class and constant it reaches."""
+    """Append the source of ``obj`` and of every function and constant it reaches."""
     fn = getattr(obj, "py_func", obj)  # a Numba dispatcher: its Python function
     if isinstance(fn, type):
         if id(fn) not in seen:
             seen.add(id(fn))
-            out.append(f"class {fn.__module__}.{fn.__qualname__} {fn.__mro__!r} "
-                       f"{getattr(fn, '_fields', '')} {getattr(fn, '_field_defaults', '')}")
-            for attr, value in sorted(vars(fn).items()):
-                if isinstance(getattr(value, "__func__", value), pytypes.FunctionType):
-                    out.append(f"method {attr}")
-                    _collect(getattr(value, "__func__", value), seen, out)
+            try:
+                out.append(f"class {fn.__module__}.{fn.__qualname__}\n{inspect.getsource(fn)}")
+            except (OSError, TypeError):
+                out.append(f"class {fn.__module__}.{fn.__qualname__} {getattr(fn, '_fields', '')}")
         return
     if not isinstance(fn, pytypes.FunctionType) or id(fn) in seen:
         return
     seen.add(id(fn))
-    out.append(f"def {fn.__module__}.{fn.__qualname__} {fn.__defaults__!r} "
-               f"{fn.__kwdefaults__!r}\n{_code_text(fn.__code__)}")
+    try:
+        src = inspect.getsource(fn)
+    except (OSError, TypeError):  # defined where no source survives: its bytecode
+        src = _code_text(fn.__code__)
+    out.append(f"def {fn.__module__}.{fn.__qualname__}\n{src}")
     names: set = set()
     _code_names(fn.__code__, names)
     env = fn.__globals__
@@ -444,26 +436,31 @@ def _reach(value, name, names, seen, out) -> None:
         for attr in sorted(names):
             if hasattr(value, attr):
                 _reach(getattr(value, attr), f"{value.__name__}.{attr}", (), seen, out)
-    elif isinstance(value, bool | int | float | complex | str | tuple | np.generic):
+    elif isinstance(value, bool | int | float | complex | str | np.generic):
         out.append(f"{name} = {value!r}")
+    elif isinstance(value, tuple):  # item by item: a repr would shorten arrays and print
+        out.append(f"{name} = {type(value).__qualname__} of {len(value)}")  # addresses
+        for k, item in enumerate(value):
+            _reach(item, f"{name}[{k}]", names, seen, out)
     elif isinstance(value, np.ndarray):  # Numba compiles a global array in as a constant
         data = hashlib.sha256(np.ascontiguousarray(value).tobytes()).hexdigest()
-        out.append(f"{name} = array {value.dtype.str} {value.shape} {data}")
+        out.append(f"{name} = array {value.dtype!r} {value.shape} {data}")
     elif callable(value):
         _collect(value, seen, out)
+    else:
+        out.append(f"{name}: {type(value).__module__}.{type(value).__qualname__}")
 
 
 def source_key(rows, module_text: str | None = None) -> str:
-    """Hash of the code of every function the kernel module for ``rows`` compiles.
+    """Hash of the source of every function the kernel module for ``rows`` compiles.
 
     The template, the module generated from it (the accumulator code of
     :data:`~safecbf.simulate.STATE_ROWS` and :data:`~safecbf.simulate.INPUT_ROWS` included),
-    the text of this module and of :mod:`safecbf.constraints`, and, recursively from the
-    controller's rows function and the shared functions the template calls, every
-    function, class, constant and global array reached through their globals, together
-    with the versions of Python, numpy and Numba. A function counts by its code as loaded
-    (bytecode, names, constants, defaults: what Numba compiles), not by the text of its
-    file, which may have been edited since it was imported.
+    this module's source, and, recursively from the controller's rows function
+    and the shared functions the template calls, every function, class and constant reached
+    through their globals (a function without source counts by its bytecode; a global
+    array, which Numba compiles in as a constant, by its dtype, shape and bytes), together
+    with the versions of Python, numpy and Numba.
 
     Parameters
     ----------

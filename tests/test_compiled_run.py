@@ -273,28 +273,23 @@ def _load_user_module(path, name, text):
     return module
 
 
-def test_the_cache_key_follows_the_code_that_runs(tmp_path):
+def test_the_cache_key_sees_global_arrays_and_tuples(tmp_path):
     from safecbf.kernels import source_key
 
-    weights = "WEIGHTS = np.array([1.0, 2.0])\n"
-    text = ("import numpy as np\nfrom safecbf import constraints as C\n" + weights +
-            "\n\n@C.jittable\ndef rows(w, s):\n    return (WEIGHTS[0] * (s.w_max - w),)\n")
-    base = _load_user_module(tmp_path / "a.py", "key_user", text)
-    key = source_key(base.rows)
-    # a global array is compiled in as a constant: another value is another key
-    other = _load_user_module(tmp_path / "b.py", "key_user",
-                              text.replace("[1.0, 2.0]", "[1.0, 2.5]"))
-    assert source_key(other.rows) != key
-    # a comment changes no code; a changed operation does
-    commented = _load_user_module(tmp_path / "c.py", "key_user",
-                                  text.replace("def rows", "# same code\ndef rows"))
-    assert source_key(commented.rows) == key
-    changed = _load_user_module(tmp_path / "d.py", "key_user", text.replace("- w", "+ w"))
-    assert source_key(changed.rows) != key
-    # the file edited on disk after its import: the key stays that of the loaded code,
-    # which is what Numba would compile (the file's new text would cache old code under it)
-    (tmp_path / "a.py").write_text(text.replace("- w", "+ w"))
-    assert source_key(base.rows) == key
+    text = ("import numpy as np\nfrom safecbf import constraints as C\n"
+            "WEIGHTS = np.array([1.0, 2.0])\nPAIR = (np.array([3.0]), 4.0)\n\n\n"
+            "@C.jittable\ndef rows(w, s):\n"
+            "    return (WEIGHTS[0] * PAIR[0][0] * (s.w_max - w),)\n")
+    keys = [source_key(_load_user_module(tmp_path / f"m{k}.py", "key_user", t).rows)
+            for k, t in enumerate((
+                text,
+                text,  # the same code again, another module object: the same key
+                # a global array is compiled in as a constant: another value, another key
+                text.replace("[1.0, 2.0]", "[1.0, 2.5]"),
+                # so is an array inside a tuple, whose repr would print 3.0 for both
+                text.replace("[3.0]", "[3.0000000000001]"),
+                text.replace("- w", "+ w")))]
+    assert keys[0] == keys[1] and len(set(keys)) == 4
 
 
 def test_an_unwritable_cache_is_not_an_error(tmp_path):
