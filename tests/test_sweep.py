@@ -193,8 +193,9 @@ def test_ctrl_c_stops_the_workers_at_once(scenarios, monkeypatch, sweep_module):
     k = int(partial.index[0])
     check_rows(partial, [scenarios[k]])
     for process in processes:
-        process.join(timeout=30)
-        assert not process.is_alive()
+        # stopped, with an exit code: the executor's thread reaps its workers too, and
+        # is_alive() can read a worker it has just reaped as alive (one CI run of 520 tests)
+        assert sweep_module._exit_code(process) is not None
 
 
 def _sweep_in_a_child(queue):
