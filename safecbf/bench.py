@@ -287,13 +287,15 @@ def sweep_speedup(n_scenarios: int) -> dict:
 
     The local workers start once (each spawned process imports safecbf and loads the
     compiled code from the disk cache, a second or two) and are kept for later sweeps
-    (:func:`safecbf.sweep.close_workers`). So the sweep with every core is timed twice: with
-    new workers (``cold``: what a first sweep costs) and with the workers kept from it
-    (``warm``: every later sweep in the process, as the robustness study's second and third).
-    Their difference is the start-up, and the projection to 1000 scenarios is start-up +
-    1000 x the warm time per scenario, rather than a short sweep scaled up. The sweeps with
-    one worker and with the kept workers are alternated :data:`SWEEP_REPEATS` times and
-    their medians taken.
+    (:func:`safecbf.sweep.close_workers`). So the start-up is timed on its own: a sweep of
+    two scenarios with new workers less the same sweep with the workers it started. A first
+    sweep of ``n`` scenarios (``cold``) costs the start-up and the sweep with kept workers
+    (``warm``: every later sweep in the process, as the robustness study's second and third),
+    and the projection to 1000 scenarios is start-up + 1000 x the warm time per scenario,
+    rather than a short sweep scaled up. Each round measures the start-up, the sweep with
+    one worker and the sweep with the kept workers; the medians of :data:`SWEEP_REPEATS`
+    rounds are taken (a single first sweep of 200 scenarios read 4.6 s more than the kept
+    workers' where the start-up alone measured 1.7-2.1 s).
 
     Parameters
     ----------
@@ -303,10 +305,10 @@ def sweep_speedup(n_scenarios: int) -> dict:
     Returns
     -------
     dict
-        ``n``, ``workers``, ``one_s``, ``cold_s``, ``warm_s`` (measured on ``n``; ``one_s``
-        and ``warm_s`` medians),
-        ``startup_s``, and ``one_1000_s``, ``cold_1000_s``, ``warm_1000_s`` with the
-        speed-ups ``speedup_cold_1000``, ``speedup_warm_1000`` (projected to 1000 scenarios).
+        ``n``, ``workers``, ``one_s``, ``warm_s`` (medians, measured on ``n``), ``startup_s``
+        (median), ``cold_s`` (``startup_s + warm_s``), and ``one_1000_s``, ``cold_1000_s``,
+        ``warm_1000_s`` with the speed-ups ``speedup_cold_1000``, ``speedup_warm_1000``
+        (projected to 1000 scenarios).
     """
     from .scenarios import paper, vary
     from .sweep import close_workers, sweep
@@ -316,21 +318,24 @@ def sweep_speedup(n_scenarios: int) -> dict:
     sweep(scenarios[:2], workers=1)  # load the compiled code in this process
     close_workers()
 
-    def timed(k: int) -> float:
+    def timed(k: int, some=scenarios) -> float:
         start = time.perf_counter()
-        sweep(scenarios, workers=k)
+        sweep(some, workers=k)
         return time.perf_counter() - start
 
-    cold = timed(workers)  # new workers
-    ones, warms = [], []
-    for _ in range(SWEEP_REPEATS):  # alternated, so that a slow minute slows both
+    ones, warms, startups = [], [], []
+    for _ in range(SWEEP_REPEATS):  # alternated, so that a slow minute slows all three
+        if workers > 1:
+            close_workers()
+            new = timed(workers, scenarios[:2])  # new workers
+            startups.append(max(new - timed(workers, scenarios[:2]), 0.0))
         ones.append(timed(1))
-        warms.append(timed(workers))  # the same workers again
+        warms.append(timed(workers))  # the kept workers
     close_workers()
     one, warm = float(np.median(ones)), float(np.median(warms))
-    startup = max(cold - warm, 0.0) if workers > 1 else 0.0
+    startup = float(np.median(startups)) if startups else 0.0
     scale = 1000 / n_scenarios
-    out = {"n": n_scenarios, "workers": workers, "one_s": one, "cold_s": cold,
+    out = {"n": n_scenarios, "workers": workers, "one_s": one, "cold_s": startup + warm,
            "warm_s": warm, "startup_s": startup, "one_1000_s": one * scale,
            "cold_1000_s": startup + warm * scale, "warm_1000_s": warm * scale}
     out["speedup_cold_1000"] = out["one_1000_s"] / out["cold_1000_s"]
@@ -476,8 +481,8 @@ def _print_table(args) -> None:
     sw = sweep_speedup(n_sweep)
     k = sw["workers"]
     out(f"sweep of {sw['n']} paper-size scenarios (T = 50 s, dt = 1e-3): 1 worker "
-        f"{sw['one_s']:.1f} s; {k} new workers {sw['cold_s']:.1f} s, the same {k} workers "
-        f"again {sw['warm_s']:.1f} s (start-up {sw['startup_s']:.1f} s)  load {_load()}")
+        f"{sw['one_s']:.1f} s; {k} kept workers {sw['warm_s']:.1f} s; starting {k} new "
+        f"workers {sw['startup_s']:.1f} s (medians of {SWEEP_REPEATS})  load {_load()}")
     out(f"  1000 scenarios projected: 1 worker {sw['one_1000_s']:.0f} s; {k} new workers "
         f"{sw['cold_1000_s']:.0f} s ({sw['speedup_cold_1000']:.2f}x); {k} kept workers "
         f"{sw['warm_1000_s']:.0f} s ({sw['speedup_warm_1000']:.2f}x)  "
