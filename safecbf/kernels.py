@@ -20,7 +20,10 @@ paper's order, compiled from the same source,
   (:func:`safecbf.qp.qp2_rows` and so on), evaluated at ``w = 0`` and ``w = 1`` to get the
   affine coefficients, as :func:`safecbf.qp.build_qp` does with arrays,
 * :func:`safecbf.qp.solve_agent_qp`, the closed form that :func:`safecbf.qp.solve_exact`
-  also applies, :func:`safecbf.control.fallback_input` and
+  also applies (in the run: :func:`safecbf.qp.closed_form` for every agent in one loop of
+  arithmetic that the compiler runs on four agents at a time, see :data:`AGENT_QPS`, and
+  the rest of :func:`~safecbf.qp.solve_agent_qp` for an agent whose interval looks empty),
+  :func:`safecbf.control.fallback_input` and
   :func:`safecbf.control.implied_slack` (the infeasibility policies),
 * :func:`safecbf.constraints.held_motion` (the exact zero-order-hold update) and the metric
   accumulators :func:`safecbf.simulate.accumulate_state` and
@@ -111,7 +114,7 @@ from safecbf import constraints as C
 from safecbf import kernels as _kernels
 from safecbf.control import fallback_input, implied_slack
 from safecbf.disturbances import band_excess, drift_value
-from safecbf.qp import INFEASIBLE, OPTIMAL, solve_agent_qp
+from safecbf.qp import INFEASIBLE, OPTIMAL, closed_form, solve_agent_qp, within_allowance
 from safecbf.simulate import (accumulate_input, accumulate_state, note_first_infeasible,
                               plant_step)
 from numba.np.unsafe.ndarray import to_fixed_tuple
@@ -119,6 +122,8 @@ from numba.np.unsafe.ndarray import to_fixed_tuple
 _SPEC = _kernels._PENDING[__name__]
 ROWS, N_ROWS, CACHE = _SPEC.rows, _SPEC.n_rows, _SPEC.cache
 RAISE = 2
+ERRORS = "numpy"  # no division here can be by zero, and a check per division would stop
+#                   the compiler running AGENT_QPS's loop on several agents at once
 
 
 _V = types.Array(types.float64, 1, "C", readonly=True)
@@ -144,10 +149,10 @@ def _step(xi, xi_dot, xa, xb, per_agent, scalars):
     return clf_a, clf_b, a, b, w, delta, status, lower, upper
 
 
-step = njit(cache=CACHE)(_step)
+step = njit(cache=CACHE, error_model=ERRORS)(_step)
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model=ERRORS)
 def rows_at(x1s, x2s, lead, lead_vel, csr, a0, per_agent, scalars):
     """Rows and intervals at recorded samples (the run's own computation, bit for bit)."""
     m, n = x1s.shape[0], x1s.shape[1]
@@ -180,6 +185,7 @@ def _run(k0, k1, every, policy, n_blocks, xa, xb, lead_pos, used_vel, csr, a0, p
     for blk in range(n_blocks + 1):
         bounds[blk] = blk * n // n_blocks
     xi, xi_dot = np.empty(n), np.empty(n)  # written in place every step
+    settled = np.empty(n, dtype=np.bool_)  # AGENT_QPS found agent i's QP feasible
     keep = rec_x1.shape[0] > 0  # record="summary" passes empty records
     # sample j = k // every and phase = k - j * every, counted rather than divided each step
     j = k0 // every
@@ -204,19 +210,22 @@ def _run(k0, k1, every, policy, n_blocks, xa, xb, lead_pos, used_vel, csr, a0, p
                                xi, xi_dot)
         for blk in RANGE(n_blocks):
             SCRATCH_OF_BLOCK
+            AGENT_QPS(bounds[blk], bounds[blk + 1])
             for i in range(bounds[blk], bounds[blk + 1]):
                 ACCUMULATE_STATE(xa[i], xb[i], x01, p[i], v[i], gamma[i])
-                AGENT_QP
-                lower[i], upper[i] = lo, up
+                ok = settled[i]
+                if not ok or record_rows:  # alone: the same functions, and what else it needs
+                    AGENT_QP
+                    lower[i], upper[i] = lo, up
+                    if not ok and policy != RAISE:
+                        wi = fallback_input(policy, lo, up, xb[i], w_max[i])
+                        di = implied_slack(clf_ai, clf_bi, wi)
+                    w[i], delta[i] = wi, di
+                    if record_rows:
+                        for r in range(N_ROWS):
+                            rec_a[j, r, i] = col_a[r]
+                            rec_b[j, r, i] = col_b[r]
                 status[i] = OPTIMAL if ok else INFEASIBLE
-                if not ok and policy != RAISE:
-                    wi = fallback_input(policy, lo, up, xb[i], w_max[i])
-                    di = implied_slack(clf_ai, clf_bi, wi)
-                w[i], delta[i] = wi, di
-                if record_rows:
-                    for r in range(N_ROWS):
-                        rec_a[j, r, i] = col_a[r]
-                        rec_b[j, r, i] = col_b[r]
                 if policy != RAISE:  # apply at once: one parallel region per step
                     APPLY_AGENT
         total_leader, total_reach, all_optimal = 0.0, 0.0, True
@@ -243,10 +252,10 @@ def _run(k0, k1, every, policy, n_blocks, xa, xb, lead_pos, used_vel, csr, a0, p
     return k1
 
 
-run_serial = njit(cache=CACHE)(_run)
+run_serial = njit(cache=CACHE, error_model=ERRORS)(_run)
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model=ERRORS)
 def sample_metrics(k, xa, xb, x01, p, v, gamma, acc, series):
     """Accumulate sample ``k``'s state into ``acc`` and ``series`` (the step-by-step path)."""
     total_leader, total_reach = 0.0, 0.0
@@ -257,7 +266,7 @@ def sample_metrics(k, xa, xb, x01, p, v, gamma, acc, series):
     series[0, k], series[1, k] = total_leader, total_reach
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model=ERRORS)
 def input_metrics(k, w, status, g, q, x1_old, x2_old, x2_new, accel, p, acc, first):
     """Accumulate step ``k``'s inputs into ``acc`` and ``first`` (the step-by-step path)."""
     n = w.shape[0]
@@ -274,9 +283,9 @@ def input_metrics(k, w, status, g, q, x1_old, x2_old, x2_new, accel, p, acc, fir
 #: counting Numba adds, per agent, for every array such a function receives, as for every
 #: array passed to a call it does not inline (measured on fig3: the run took 4x longer).
 SNIPPETS = {
-    # agent i's QP: local information, the rows at w = 0 and w = 1, the closed form. Reads
-    # i, xi, xi_dot, xa, xb, per_agent, scalars; writes col_a, col_b (the rows' a and b) and
-    # clf_ai, clf_bi, wi, di, ok, lo, up.
+    # agent i's QP alone: local information, the rows at w = 0 and w = 1, the closed form
+    # with its rounding allowance. Reads i, xi, xi_dot, xa, xb, per_agent, scalars; writes
+    # col_a, col_b (the rows' a and b) and clf_ai, clf_bi, wi, di, ok, lo, up.
     "AGENT_QP": """\
 x_d2, xdot_d2 = C.desired_velocity(xi[i], xi_dot[i], scalars[0], scalars[1], scalars[2])
 s = C.LocalInfo(xa[i], xb[i], x_d2, xdot_d2, per_agent[0, i], per_agent[1, i],
@@ -321,10 +330,38 @@ def _accumulate(function: str, rows: tuple, prefix: str, args: str) -> str:
     return "".join(lines)
 
 
+#: ``AGENT_QPS(lo, hi)``: the QPs of agents lo to hi - 1 in one loop of arithmetic alone,
+#: which the compiler runs on four agents at a time: (3) with safecbf's own
+#: :func:`~safecbf.constraints.tanh`, the rows, and the closed form without its rounding
+#: allowance (:func:`~safecbf.qp.closed_form`). An agent whose interval looks empty
+#: (``settled`` False) is solved again alone by ``AGENT_QP``, allowance and policy included:
+#: the same functions, so the same bits. Measured against the loop that solved each agent
+#: alone: fig3 322 -> 256 ns per agent-step, a ring of 10^3 agents 239 -> 177 ns.
+AGENT_QPS = """\
+sk1, sk2, seps, slam = scalars[0], scalars[1], scalars[2], scalars[3]
+sr1, sr2, sr3, sr4, sc, sdt = scalars[4], scalars[5], scalars[6], scalars[7], scalars[8], scalars[9]
+for i in range(np.uint64(LO), np.uint64(HI)):  # unsigned: no negative-index code
+    x_d2, xdot_d2 = C.desired_velocity(xi[i], xi_dot[i], sk1, sk2, seps)
+    s = C.LocalInfo(xa[i], xb[i], x_d2, xdot_d2, per_agent[0, i], per_agent[1, i],
+                    per_agent[2, i], per_agent[3, i], per_agent[4, i], per_agent[5, i],
+                    slam, sr1, sr2, sr3, sr4, per_agent[6, i], sdt)
+    clf_bi = C.clf_condition(0.0, s)
+    clf_ai = C.clf_condition(1.0, s) - clf_bi
+    at0 = ROWS(0.0, s)
+    at_a = C.tuple_difference(ROWS(1.0, s), at0)
+    wi, di, oki, _, lo, up, _ = closed_form(clf_ai, clf_bi, at_a, at0, sc)
+    w[i], delta[i], lower[i], upper[i] = wi, di, lo, up
+    settled[i] = oki  # else agent i's QP is solved again alone, allowance and policy
+"""
+
+
 def _macro(line: str) -> str | None:
     from .simulate import INPUT_ROWS, STATE_ROWS
 
     text = line.strip()
+    if text.startswith("AGENT_QPS(") and text.endswith(")"):
+        lo, hi = (part.strip() for part in text[len("AGENT_QPS("):-1].split(",", 1))
+        return AGENT_QPS.replace("LO", lo).replace("HI", hi)
     for name, function, rows, prefix in (
             ("ACCUMULATE_STATE(", "accumulate_state", STATE_ROWS, "st"),
             ("ACCUMULATE_INPUT(", "accumulate_input", INPUT_ROWS, "inp")):
@@ -485,7 +522,8 @@ def source_key(rows, module_text: str | None = None) -> str:
            sys.version, np.__version__, numba.__version__]
     seen: set = set()
     roots = (rows, C.consensus_errors_csr, C.desired_velocity, C.clf_condition, C.LocalInfo,
-             qp.solve_agent_qp, control.fallback_input, control.implied_slack,
+             C.tuple_difference, qp.closed_form, qp.solve_agent_qp, qp.within_allowance,
+             control.fallback_input, control.implied_slack,
              simulate.plant_step, simulate.accumulate_state, simulate.accumulate_input,
              simulate.note_first_infeasible, dist.drift_value, dist.band_excess)
     for fn in roots:
@@ -515,8 +553,8 @@ def _module_source() -> str:
     parallel = TEMPLATE.split("def _run(", 1)[1].split("\nrun_serial", 1)[0]
     parallel = "def _run_threads(" + _expand(_version(parallel, "threads"))
     text = _version(TEMPLATE, "serial")
-    return _expand(text + "\n\n" + parallel + "\nrun_parallel = njit(cache=CACHE, parallel=True)"
-            "(_run_threads)\n")
+    return _expand(text + "\n\n" + parallel + "\nrun_parallel = njit(cache=CACHE, parallel=True, "
+                   "error_model=ERRORS)(_run_threads)\n")
 
 
 def _write(directory: Path, name: str, text: str) -> Path:

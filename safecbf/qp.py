@@ -30,6 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 from numba import njit
+from numba.extending import register_jitable
 
 from . import constraints as C
 from .errors import ScenarioError
@@ -464,6 +465,34 @@ def solve_agent_qp(clf_a, clf_b, a, b, slack_weight):
     rows_without_w_hold : bool
         False where a row with :math:`a_k = 0` has :math:`b_k < 0`.
     """
+    w, delta, feasible, judged, lower, upper, rows_hold = closed_form(clf_a, clf_b, a, b,
+                                                                       slack_weight)
+    if judged and not feasible:
+        # Only an interval that looks empty needs the allowance: widening by sigma_k >= 0
+        # never empties one (each widened bound is at or beyond its bound), so elsewhere the
+        # verdict is the same without the second division per row.
+        feasible = within_allowance(a, b)
+    return w, delta, feasible, lower, upper, rows_hold
+
+
+@register_jitable(inline="always")  # compiled inside its caller's loop over agents
+def closed_form(clf_a, clf_b, a, b, slack_weight):
+    """Solve one agent's QP as :func:`solve_agent_qp` does, without the rounding allowance.
+
+    Arithmetic and comparisons only, so that a compiled loop over agents runs it on several
+    agents at once; the allowance (:func:`within_allowance`) is then needed only where
+    ``judged and not feasible``.
+
+    Returns
+    -------
+    w, delta : float
+    feasible : bool
+        The interval is not empty as computed, and every row holds (no NaN).
+    judged : bool
+        No NaN coefficient and every row without ``w`` holds: the allowance decides.
+    lower, upper : float
+    rows_without_w_hold : bool
+    """
     lower, upper, rows_hold = -np.inf, np.inf, True
     finite = clf_a == clf_a and clf_b == clf_b  # False for a NaN coefficient
     for k in range(len(a)):
@@ -480,26 +509,31 @@ def solve_agent_qp(clf_a, clf_b, a, b, slack_weight):
     w0 = -c * clf_a * clf_b / (1.0 + c * clf_a * clf_a) if clf_b > 0.0 else 0.0
     w = min(max(w0, lower), upper)
     delta = max(0.0, clf_a * w + clf_b)
-    feasible = rows_hold and finite
-    if feasible and not lower <= upper:
-        # Only an interval that looks empty needs the allowance: widening by sigma_k >= 0
-        # never empties one (each widened bound is at or beyond its bound), so elsewhere the
-        # verdict is the same without the second division per row.
-        lower_relaxed, upper_relaxed = -np.inf, np.inf
-        for k in range(len(a)):
-            ak, bk = a[k], b[k]
-            if not (ak > 0.0 or ak < 0.0):  # a_k = 0 (judged above); no NaN gets here
-                continue
-            wk = -bk / ak
-            relaxed = wk - row_allowance(ak, bk, wk) / ak
-            if relaxed != relaxed:
-                relaxed = wk
-            if ak > 0.0:
-                lower_relaxed = max(lower_relaxed, relaxed)
-            else:
-                upper_relaxed = min(upper_relaxed, relaxed)
-        feasible = lower_relaxed <= upper_relaxed
-    return w, delta, feasible, lower, upper, rows_hold
+    judged = rows_hold and finite
+    return w, delta, judged and lower <= upper, judged, lower, upper, rows_hold
+
+
+@C.jittable
+def within_allowance(a, b):
+    """Return whether the rows' interval is non-empty once each bound is widened by its allowance.
+
+    The verdict of :func:`solve_agent_qp` where the interval looks empty (no NaN, every row
+    without ``w`` holding).
+    """
+    lower_relaxed, upper_relaxed = -np.inf, np.inf
+    for k in range(len(a)):
+        ak, bk = a[k], b[k]
+        if not (ak > 0.0 or ak < 0.0):  # a_k = 0 (judged above); no NaN gets here
+            continue
+        wk = -bk / ak
+        relaxed = wk - row_allowance(ak, bk, wk) / ak
+        if relaxed != relaxed:
+            relaxed = wk
+        if ak > 0.0:
+            lower_relaxed = max(lower_relaxed, relaxed)
+        else:
+            upper_relaxed = min(upper_relaxed, relaxed)
+    return lower_relaxed <= upper_relaxed
 
 
 @njit(cache=True)

@@ -893,3 +893,45 @@ def test_ordinary_verdicts_are_unchanged(team):
             np.testing.assert_array_equal(sol.status, (sol.lower > sol.upper).astype(int))
             gaps.extend((sol.lower - sol.upper)[sol.lower > sol.upper])
         assert len(gaps) > 100 and min(gaps) > 1e-6
+
+
+# --------------------------------------------------------------------------- tanh of (3)
+def _compiled_tanh(x):
+    from numba import njit
+
+    @njit
+    def loop(values, out):  # a loop the compiler vectorises, with a scalar tail
+        for i in range(values.shape[0]):
+            out[i] = C.tanh(values[i])
+
+    out = np.empty_like(x)
+    loop(x, out)
+    return out
+
+
+def test_compiled_tanh_is_accurate_to_the_last_bits_against_extended_precision():
+    # the reference: numpy's tanh in x87 extended precision (64-bit mantissa), not ours
+    rng = np.random.default_rng(7)
+    samples = [rng.uniform(-1, 1, 200_001), rng.uniform(0.6, 0.65, 100_000),
+               rng.uniform(-30, 30, 200_000), rng.uniform(19, 23, 50_000),
+               np.exp(rng.uniform(-700, 0, 100_000)) * rng.choice([-1.0, 1.0], 100_000)]
+    x = np.concatenate(samples)
+    got = _compiled_tanh(x)
+    want = np.tanh(x.astype(np.longdouble))
+    ulps = np.abs((got.astype(np.longdouble) - want)
+                  / np.spacing(np.abs(want).astype(np.float64)).astype(np.longdouble))
+    assert float(ulps.max()) <= 1.5  # measured 1.42; the C library's tanh: 2.15 here
+    special = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, 0.625, -0.625, 22.0, 5e-324])
+    out = _compiled_tanh(special)
+    assert out[0] == 0.0 and not np.signbit(out[0]) and np.signbit(out[1])
+    assert list(out[2:4]) == [1.0, -1.0] and np.isnan(out[4])
+    assert out[5] == -out[6] and out[7] == 1.0 and out[8] == 5e-324
+    np.testing.assert_array_equal(C.tanh(x), np.tanh(x))  # numpy keeps its own
+
+
+def test_tuple_difference_item_by_item_compiled_and_not():
+    from numba import njit
+
+    x, y = (1.0, -2.5, 3.25), (0.5, 0.25, -1.0)
+    assert C.tuple_difference(x, y) == (0.5, -2.75, 4.25)
+    assert njit(lambda a, b: C.tuple_difference(a, b))(x, y) == (0.5, -2.75, 4.25)
