@@ -909,6 +909,8 @@ def _compiled_tanh(x):
     return out
 
 
+@pytest.mark.skipif(np.finfo(np.longdouble).nmant < 63,
+                    reason="needs an extended-precision long double as the reference")
 def test_compiled_tanh_is_accurate_to_the_last_bits_against_extended_precision():
     # the reference: numpy's tanh in x87 extended precision (64-bit mantissa), not ours
     rng = np.random.default_rng(7)
