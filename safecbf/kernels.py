@@ -114,7 +114,7 @@ from safecbf import constraints as C
 from safecbf import kernels as _kernels
 from safecbf.control import fallback_input, implied_slack
 from safecbf.disturbances import band_excess, drift_value
-from safecbf.qp import INFEASIBLE, OPTIMAL, closed_form, solve_agent_qp, within_allowance
+from safecbf.qp import INFEASIBLE, OPTIMAL, closed_form, solve_agent_qp
 from safecbf.simulate import (accumulate_input, accumulate_state, note_first_infeasible,
                               plant_step)
 from numba.np.unsafe.ndarray import to_fixed_tuple
