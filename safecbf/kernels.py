@@ -210,9 +210,9 @@ def _run(k0, k1, every, policy, n_blocks, xa, xb, lead_pos, used_vel, csr, a0, p
                                xi, xi_dot)
         for blk in RANGE(n_blocks):
             SCRATCH_OF_BLOCK
+            AGENT_STATES(bounds[blk], bounds[blk + 1])
             AGENT_QPS(bounds[blk], bounds[blk + 1])
             for i in range(bounds[blk], bounds[blk + 1]):
-                ACCUMULATE_STATE(xa[i], xb[i], x01, p[i], v[i], gamma[i])
                 ok = settled[i]
                 if not ok or record_rows:  # alone: the same functions, and what else it needs
                     AGENT_QP
@@ -226,8 +226,8 @@ def _run(k0, k1, every, policy, n_blocks, xa, xb, lead_pos, used_vel, csr, a0, p
                             rec_a[j, r, i] = col_a[r]
                             rec_b[j, r, i] = col_b[r]
                 status[i] = OPTIMAL if ok else INFEASIBLE
-                if policy != RAISE:  # apply at once: one parallel region per step
-                    APPLY_AGENT
+            if policy != RAISE:  # apply at once: one parallel region per step
+                APPLY_AGENTS(bounds[blk], bounds[blk + 1])
         total_leader, total_reach, all_optimal = 0.0, 0.0, True
         for i in range(n):
             total_leader += acc[18, i]
@@ -241,8 +241,7 @@ def _run(k0, k1, every, policy, n_blocks, xa, xb, lead_pos, used_vel, csr, a0, p
                     progress[0] = k
                     return k
         for blk in RANGE(n_blocks if policy == RAISE else 0):
-            for i in range(bounds[blk], bounds[blk + 1]):
-                APPLY_AGENT
+            APPLY_AGENTS(bounds[blk], bounds[blk + 1])
         if not all_optimal and first[0] < 0:  # a call with arrays costs, so only when it acts
             note_first_infeasible(k, status, acc, first)
         progress[0] = k + 1
@@ -277,11 +276,12 @@ def input_metrics(k, w, status, g, q, x1_old, x2_old, x2_new, accel, p, acc, fir
 '''
 
 
-#: Code the template's lines ``AGENT_QP`` and ``APPLY_AGENT`` stand for, pasted there (at the
-#: line's indentation) when the module is generated. They were functions inlined by Numba
-#: (``inline="always"``); pasted text compiles to the same arithmetic without the reference
-#: counting Numba adds, per agent, for every array such a function receives, as for every
-#: array passed to a call it does not inline (measured on fig3: the run took 4x longer).
+#: Code the template's line ``AGENT_QP`` stands for, pasted there (at the line's indentation)
+#: when the module is generated, as are :data:`AGENT_QPS`, :data:`AGENT_STATES` and
+#: :data:`APPLY_AGENTS`. It was a function inlined by Numba (``inline="always"``); pasted
+#: text compiles to the same arithmetic without the reference counting Numba adds, per
+#: agent, for every array such a function receives, as for every array passed to a call it
+#: does not inline (measured on fig3: the run took 4x longer).
 SNIPPETS = {
     # agent i's QP alone: local information, the rows at w = 0 and w = 1, the closed form
     # with its rounding allowance. Reads i, xi, xi_dot, xa, xb, per_agent, scalars; writes
@@ -302,19 +302,6 @@ for r in range(N_ROWS):
 wi, di, ok, lo, up, _ = solve_agent_qp(clf_ai, clf_bi, to_fixed_tuple(col_a, N_ROWS),
                                        to_fixed_tuple(col_b, N_ROWS), scalars[8])
 """,
-    # record agent i's step, apply its input to the plant, fold it into the metrics
-    "APPLY_AGENT": """\
-if record_step:
-    rec_w[j, i], rec_delta[j, i], rec_status[j, i] = w[i], delta[i], status[i]
-    if full:
-        rec_lower[j, i], rec_upper[j, i] = lower[i], upper[i]
-x1_old, x2_old = xa[i], xb[i]
-accel = gain[i] * w[i] + drift_now[i]
-xa[i], xb[i] = plant_step(x1_old, x2_old, accel, dt, half_dt2)
-ACCUMULATE_INPUT(w[i], status[i], g[i], q[i], x1_old, x2_old, xb[i], accel, p[i])
-if record_next:
-    rec_x1[j_next, i], rec_x2[j_next, i] = xa[i], xb[i]
-""",
 }
 
 
@@ -328,6 +315,43 @@ def _accumulate(function: str, rows: tuple, prefix: str, args: str) -> str:
     lines = [f"{prefix}_old = ({read})\n", f"{prefix}_new = {function}({prefix}_old, {args})\n"]
     lines += [f"acc[{r}, i] = {prefix}_new[{k}]\n" for k, r in enumerate(rows)]
     return "".join(lines)
+
+
+#: ``AGENT_STATES(lo, hi)``: the metric accumulators of agents lo to hi - 1 at the step's
+#: sample (:func:`~safecbf.simulate.accumulate_state`), in a loop of arithmetic alone. With
+#: each accumulator a row of consecutive agents (:func:`~safecbf.simulate.new_accumulators`)
+#: the compiler runs it, like :data:`AGENT_QPS`, on four agents at a time.
+AGENT_STATES = """\
+for i in range(np.uint64(LO), np.uint64(HI)):  # unsigned: no negative-index code
+    ACCUMULATE_STATE(xa[i], xb[i], x01, p[i], v[i], gamma[i])
+"""
+
+#: ``APPLY_AGENTS(lo, hi)``: agents lo to hi - 1 record their step (loops that copy), apply
+#: their inputs to the plant (:func:`~safecbf.simulate.plant_step`, the exact zero-order
+#: hold) and fold them into the metrics (:func:`~safecbf.simulate.accumulate_input`). That
+#: loop stays one agent at a time: it touches too many arrays for the compiler to check
+#: at run time that none overlaps another (LLVM's limit: 8 checks). Measured with
+#: :data:`AGENT_STATES` against one loop doing all of it per agent and accumulators stored
+#: agent by agent (ns per agent-step, fastest of 3-4 interleaved processes on a noisy
+#: machine): a ring of 10^5 agents, summary, 91-117 -> 68-85; of 10^4, states, 94-124 ->
+#: 81-105; fig3 159-304 -> 157-320 (no difference that the noise lets through).
+APPLY_AGENTS = """\
+if record_step:
+    for i in range(np.uint64(LO), np.uint64(HI)):
+        rec_w[j, i], rec_delta[j, i], rec_status[j, i] = w[i], delta[i], status[i]
+    if full:
+        for i in range(np.uint64(LO), np.uint64(HI)):
+            rec_lower[j, i], rec_upper[j, i] = lower[i], upper[i]
+for i in range(np.uint64(LO), np.uint64(HI)):
+    x1_old, x2_old = xa[i], xb[i]
+    accel = gain[i] * w[i] + drift_now[i]
+    x1_new, x2_new = plant_step(x1_old, x2_old, accel, dt, half_dt2)
+    xa[i], xb[i] = x1_new, x2_new
+    ACCUMULATE_INPUT(w[i], status[i], g[i], q[i], x1_old, x2_old, x2_new, accel, p[i])
+if record_next:
+    for i in range(np.uint64(LO), np.uint64(HI)):
+        rec_x1[j_next, i], rec_x2[j_next, i] = xa[i], xb[i]
+"""
 
 
 #: ``AGENT_QPS(lo, hi)``: the QPs of agents lo to hi - 1 in one loop of arithmetic alone,
@@ -359,9 +383,11 @@ def _macro(line: str) -> str | None:
     from .simulate import INPUT_ROWS, STATE_ROWS
 
     text = line.strip()
-    if text.startswith("AGENT_QPS(") and text.endswith(")"):
-        lo, hi = (part.strip() for part in text[len("AGENT_QPS("):-1].split(",", 1))
-        return AGENT_QPS.replace("LO", lo).replace("HI", hi)
+    for name, code in (("AGENT_QPS(", AGENT_QPS), ("AGENT_STATES(", AGENT_STATES),
+                       ("APPLY_AGENTS(", APPLY_AGENTS)):
+        if text.startswith(name) and text.endswith(")"):
+            lo, hi = (part.strip() for part in text[len(name):-1].split(",", 1))
+            return code.replace("LO", lo).replace("HI", hi)
     for name, function, rows, prefix in (
             ("ACCUMULATE_STATE(", "accumulate_state", STATE_ROWS, "st"),
             ("ACCUMULATE_INPUT(", "accumulate_input", INPUT_ROWS, "inp")):

@@ -125,12 +125,12 @@ def new_accumulators(n_agents: int, n_samples: int) -> dict:
     -------
     dict
         ``acc`` (len(ACC_ROWS), N), ``series`` (2, n_samples), ``first`` (1,) int64.
-        ``acc`` is stored agent by agent (the transpose of a C-ordered (N, len(ACC_ROWS))
-        array): a step updates every accumulator of one agent, and in this order they share
-        two or three cache lines instead of touching twenty rows N floats apart (measured on
-        a ring of 10^4 agents: the compiled run about a quarter faster).
+        ``acc`` is C-ordered, each accumulator a row of N consecutive floats: the compiled
+        run updates one accumulator for four agents at a time (:data:`safecbf.kernels.
+        AGENT_STATES`, :data:`~safecbf.kernels.APPLY_AGENTS`), and consecutive agents are
+        then consecutive in memory.
     """
-    acc = np.zeros((n_agents, len(ACC_ROWS))).T
+    acc = np.zeros((len(ACC_ROWS), n_agents))
     acc[[0, 1, 2, 7, 15]] = -np.inf
     acc[[3, 4, 5, 6]] = np.inf
     return {"acc": acc, "series": np.zeros((2, n_samples)),
