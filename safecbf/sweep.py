@@ -33,7 +33,8 @@ import numpy as np
 from .errors import ScenarioError
 from .scenario import Scenario
 
-__all__ = ["COLUMNS", "close_workers", "run_one", "sweep", "varying_parameters"]
+__all__ = ["COLUMNS", "close_workers", "run_one", "sweep", "task_sizes",
+           "varying_parameters"]
 
 #: The metric columns of a sweep's table, after the scenario's name and varying parameters.
 #: Each equals what :func:`safecbf.simulate` and the :class:`~safecbf.SimulationResult`
@@ -201,11 +202,62 @@ def _check_picklable(index: int, sc: Scenario) -> None:
             parameter="leader") from None
 
 
-#: Tasks per worker a sweep is cut into by default. Tasks go to whichever worker is free, so a
-#: sweep ends at most about one task after its first worker is idle: with 4 tasks per worker
-#: 80 paper-size scenarios on 2 workers kept them busy 86-95 % of the sweep's time, with
-#: tasks of 1-3 scenarios 93-95 %. A task costs a millisecond or two of sending.
+#: Tasks per worker a sweep is cut into by default, at first. Tasks go to whichever worker is
+#: free, so a sweep ends at most about one task after its first worker is idle: with 4 tasks
+#: per worker 80 paper-size scenarios on 2 workers kept them busy 86-95 % of the sweep's
+#: time, with tasks of 1-3 scenarios 93-95 %. A task costs a millisecond or two of sending.
 CHUNKS_PER_WORKER = 16
+#: Towards the end the tasks shrink (:func:`task_sizes`): each at most the scenarios left over
+#: this many times the workers, down to one scenario, so the last tasks to finish are short.
+SHRINK = 4
+
+
+def task_sizes(n: int, slots: int, size: int | None = None) -> list[int]:
+    """Return the sizes of the tasks ``n`` scenarios are cut into, in the order they are sent.
+
+    Parameters
+    ----------
+    n : int
+        Scenarios.
+    slots : int
+        Workers.
+    size : int, optional
+        Scenarios per task, all of them (the ``chunk_size`` of :func:`sweep`). By default
+        tasks of ``ceil(n / (CHUNKS_PER_WORKER * slots))`` scenarios, each at most the
+        scenarios not yet sent over ``SHRINK * slots`` (at least 1): the first tasks are as
+        large as that allows and the last ones take a scenario each, so that no worker
+        waits long at the end for the other's last task.
+
+    Returns
+    -------
+    list of int
+        Positive sizes summing to ``n``.
+
+    Examples
+    --------
+    >>> task_sizes(20, 2)
+    [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
+    >>> task_sizes(200, 2)[:3], task_sizes(200, 2)[-3:], sum(task_sizes(200, 2))
+    ([7, 7, 7], [1, 1, 1], 200)
+    >>> task_sizes(10, 2, size=4)
+    [4, 4, 2]
+    """
+    if size is not None:
+        return [min(size, n - k) for k in range(0, n, size)]
+    cap = max(1, math.ceil(n / (CHUNKS_PER_WORKER * slots)))
+    sizes, left = [], n
+    while left > 0:
+        sizes.append(min(cap, max(1, left // (SHRINK * slots)), left))
+        left -= sizes[-1]
+    return sizes
+
+
+def _cut(items: list, sizes: list[int]) -> list[list]:
+    out, k = [], 0
+    for size in sizes:
+        out.append(items[k:k + size])
+        k += size
+    return out
 
 
 # --------------------------------------------------------------------------- worker pool
@@ -341,7 +393,8 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
     progress : bool, optional
         Report the scenarios done on stderr (default: in a terminal).
     chunk_size : int, optional
-        Scenarios per task (default: about :data:`CHUNKS_PER_WORKER` tasks per worker).
+        Scenarios per task (default: :func:`task_sizes`, about :data:`CHUNKS_PER_WORKER`
+        tasks per worker at first, shrinking to one scenario towards the end).
     after : float, optional
         Start of the window of the tracking columns (default: each run's second half).
 
@@ -407,9 +460,8 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
             _check_picklable(i, sc)
     n = len(items)
     slots = workers if client is None else max(1, len(client.scheduler_info()["workers"]))
-    size = chunk_size or max(1, math.ceil(n / (CHUNKS_PER_WORKER * slots)))
     indexed = list(enumerate(items))
-    chunks = [indexed[k:k + size] for k in range(0, n, size)]
+    chunks = _cut(indexed, task_sizes(n, slots, chunk_size))
     rows: list = [None] * n
     bar = _Progress(n, "sweep", progress)
     done = 0
@@ -449,7 +501,7 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
                     client.cancel(futures)
                 raise
         elif local_workers:
-            _run_on_workers(indexed, size, workers, args, take)
+            _run_on_workers(indexed, chunk_size, workers, args, take)
         else:
             for chunk in chunks:
                 take(_run_chunk(chunk, *args))
@@ -514,10 +566,11 @@ def _run_alone(item, args, marks: str) -> dict:
         pool.shutdown(wait=True)
 
 
-def _run_on_workers(items, size: int, workers: int, args, take) -> None:
-    """Run ``items`` (index, scenario) on local worker processes, in tasks of ``size``.
+def _run_on_workers(items, size: int | None, workers: int, args, take) -> None:
+    """Run ``items`` (index, scenario) on local worker processes, in tasks.
 
-    Each finished task's rows go to ``take``.
+    The tasks' sizes are :func:`task_sizes` (all ``size`` if given). Each finished task's
+    rows go to ``take``.
 
     A worker that dies (killed, out of memory, a crash in compiled code) breaks its pool:
     the executor stops the other workers (SIGTERM) and every unfinished task fails. The rows
@@ -542,8 +595,8 @@ def _run_on_workers(items, size: int, workers: int, args, take) -> None:
             broken, processes, futures = False, [], []
             try:
                 try:
-                    for k in range(0, len(todo), size):
-                        futures.append(pool.submit(_run_chunk, todo[k:k + size], *args, marks))
+                    for part in _cut(todo, task_sizes(len(todo), workers, size)):
+                        futures.append(pool.submit(_run_chunk, part, *args, marks))
                 except BrokenProcessPool:  # it broke while the tasks were being sent
                     broken = True
                 processes = _processes(pool)

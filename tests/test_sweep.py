@@ -1,6 +1,7 @@
 """Sweeps: rows equal single runs, locally and on a Dask LocalCluster; failures are rows."""
 
 import ast
+import doctest
 import math
 import os
 import signal
@@ -13,7 +14,7 @@ import pytest
 
 from safecbf import CosineLeader, ScenarioError, simulate, sweep
 from safecbf.scenarios import paper, vary
-from safecbf.sweep import COLUMNS
+from safecbf.sweep import CHUNKS_PER_WORKER, COLUMNS, SHRINK, task_sizes
 
 
 @pytest.fixture(scope="module")
@@ -78,6 +79,29 @@ def test_after_must_be_a_time():
 def test_chunk_size_must_be_a_whole_number(bad):
     with pytest.raises(ScenarioError, match=f"chunk_size = {bad!r}, expected a whole number"):
         sweep([paper("fig3").replace(T=0.1)], workers=1, chunk_size=bad)
+
+
+@pytest.mark.parametrize("slots", [1, 2, 3, 8])
+@pytest.mark.parametrize("n", [1, 2, 7, 31, 80, 200, 1000, 4099])
+def test_tasks_shrink_to_one_scenario_at_the_end(n, slots):
+    sizes = task_sizes(n, slots)
+    cap = max(1, math.ceil(n / (CHUNKS_PER_WORKER * slots)))
+    assert sum(sizes) == n and min(sizes) >= 1 and max(sizes) == cap
+    assert all(a >= b for a, b in zip(sizes, sizes[1:], strict=False))  # never growing
+    assert sizes[-min(n, slots):] == [1] * min(n, slots)  # each worker's last task: one
+    left = n
+    for size in sizes:  # each at most the scenarios left over SHRINK x the workers
+        assert size <= max(1, left // (SHRINK * slots))
+        left -= size
+
+
+def test_a_given_chunk_size_is_kept_and_the_docstring_examples_hold():
+    assert task_sizes(10, 2, size=4) == [4, 4, 2]
+    assert task_sizes(3, 2, size=5) == [3]
+    runner = doctest.DocTestRunner()
+    for test in doctest.DocTestFinder().find(task_sizes, globs={"task_sizes": task_sizes}):
+        runner.run(test)
+    assert runner.failures == 0 and runner.tries == 3
 
 
 def test_vary_grid_and_draws():
