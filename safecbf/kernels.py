@@ -57,6 +57,7 @@ import hashlib
 import importlib.util
 import inspect
 import os
+import re
 import sys
 import tempfile
 import types as pytypes
@@ -386,8 +387,11 @@ def _macro(line: str) -> str | None:
     for name, code in (("AGENT_QPS(", AGENT_QPS), ("AGENT_STATES(", AGENT_STATES),
                        ("APPLY_AGENTS(", APPLY_AGENTS)):
         if text.startswith(name) and text.endswith(")"):
-            lo, hi = (part.strip() for part in text[len(name):-1].split(",", 1))
-            return code.replace("LO", lo).replace("HI", hi)
+            args = [part.strip() for part in text[len(name):-1].split(",")]
+            if len(args) != 2 or not all(args):
+                raise ValueError(f"kernel template: {text!r}, expected {name}lo, hi)")
+            code = re.sub(r"\bLO\b", args[0], code)
+            return re.sub(r"\bHI\b", args[1], code)
     for name, function, rows, prefix in (
             ("ACCUMULATE_STATE(", "accumulate_state", STATE_ROWS, "st"),
             ("ACCUMULATE_INPUT(", "accumulate_input", INPUT_ROWS, "inp")):
@@ -397,10 +401,12 @@ def _macro(line: str) -> str | None:
 
 
 def _expand(text: str) -> str:
-    """Replace each snippet line (:data:`SNIPPETS`, the accumulator lines) by its code.
+    """Replace each snippet line (:data:`SNIPPETS`, the block and accumulator lines) by its code.
 
-    ``ACCUMULATE_STATE(...)`` and ``ACCUMULATE_INPUT(...)`` lines become the code of
-    :func:`_accumulate`; the replacement is indented as the line it replaces.
+    ``AGENT_QPS(lo, hi)``, ``AGENT_STATES(lo, hi)`` and ``APPLY_AGENTS(lo, hi)`` become
+    :data:`AGENT_QPS`, :data:`AGENT_STATES` and :data:`APPLY_AGENTS` with ``LO`` and ``HI``
+    replaced; ``ACCUMULATE_STATE(...)`` and ``ACCUMULATE_INPUT(...)`` lines become the code
+    of :func:`_accumulate`. The replacement is indented as the line it replaces.
     """
     out = []
     lines = iter(text.splitlines(keepends=True))

@@ -125,10 +125,9 @@ def new_accumulators(n_agents: int, n_samples: int) -> dict:
     -------
     dict
         ``acc`` (len(ACC_ROWS), N), ``series`` (2, n_samples), ``first`` (1,) int64.
-        ``acc`` is C-ordered, each accumulator a row of N consecutive floats: the compiled
-        run updates one accumulator for four agents at a time (:data:`safecbf.kernels.
-        AGENT_STATES`, :data:`~safecbf.kernels.APPLY_AGENTS`), and consecutive agents are
-        then consecutive in memory.
+        ``acc`` is C-ordered, each accumulator a row of N consecutive floats, so that the
+        compiled run's loop of state accumulators runs on four agents at a time
+        (:data:`safecbf.kernels.AGENT_STATES`).
     """
     acc = np.zeros((len(ACC_ROWS), n_agents))
     acc[[0, 1, 2, 7, 15]] = -np.inf

@@ -252,6 +252,11 @@ def task_sizes(n: int, slots: int, size: int | None = None) -> list[int]:
     return sizes
 
 
+def _dask_slots(client) -> int:
+    """Tasks a Dask cluster runs at once: its workers' threads (at least 1)."""
+    return max(1, sum(int(n) for n in client.nthreads().values()))
+
+
 def _cut(items: list, sizes: list[int]) -> list[list]:
     out, k = [], 0
     for size in sizes:
@@ -459,7 +464,7 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
         for i, sc in enumerate(items):
             _check_picklable(i, sc)
     n = len(items)
-    slots = workers if client is None else max(1, len(client.scheduler_info()["workers"]))
+    slots = workers if client is None else _dask_slots(client)
     indexed = list(enumerate(items))
     chunks = _cut(indexed, task_sizes(n, slots, chunk_size))
     rows: list = [None] * n
@@ -491,8 +496,9 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
         if client is not None:
             from distributed import as_completed
 
-            futures = [client.submit(_run_chunk, chunk, *args, pure=False)
-                       for chunk in chunks]
+            futures = [client.submit(_run_chunk, chunk, *args, pure=False,
+                                     priority=len(chunks) - k)  # the large tasks first
+                       for k, chunk in enumerate(chunks)]
             try:
                 for future in as_completed(futures):
                     take(future.result())

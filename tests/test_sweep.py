@@ -90,8 +90,8 @@ def test_tasks_shrink_to_one_scenario_at_the_end(n, slots):
     assert all(a >= b for a, b in zip(sizes, sizes[1:], strict=False))  # never growing
     assert sizes[-min(n, slots):] == [1] * min(n, slots)  # each worker's last task: one
     left = n
-    for size in sizes:  # each at most the scenarios left over SHRINK x the workers
-        assert size <= max(1, left // (SHRINK * slots))
+    for size in sizes:  # each as large as the rule allows: the cap, or what is left over
+        assert size == min(cap, max(1, left // (SHRINK * slots)))  # SHRINK x the workers
         left -= size
 
 
@@ -102,6 +102,38 @@ def test_a_given_chunk_size_is_kept_and_the_docstring_examples_hold():
     for test in doctest.DocTestFinder().find(task_sizes, globs={"task_sizes": task_sizes}):
         runner.run(test)
     assert runner.failures == 0 and runner.tries == 3
+
+
+def test_the_sweep_cuts_its_tasks_by_task_sizes(monkeypatch, sweep_module):
+    sizes = []
+    run_chunk = sweep_module._run_chunk
+
+    def spy(chunk, *args):
+        sizes.append(len(chunk))
+        return run_chunk(chunk, *args)
+
+    monkeypatch.setattr(sweep_module, "_run_chunk", spy)
+    items = vary(paper("fig3").replace(T=0.05), n=6, seed=1, p=(2.0, 4.0))
+    sweep(items, workers=1, chunk_size=4)
+    assert sizes == [4, 2]
+    sizes.clear()
+    monkeypatch.setattr(sweep_module, "task_sizes", lambda n, slots, size: [3, 2, 1])
+    table = sweep(items, workers=1)
+    assert sizes == [3, 2, 1] and len(table) == 6
+
+
+def test_a_dask_cluster_counts_its_threads():
+    class Client:  # what _dask_slots asks of a dask.distributed.Client
+        def __init__(self, threads):
+            self.threads = threads
+
+        def nthreads(self):
+            return self.threads
+
+    from safecbf.sweep import _dask_slots
+
+    assert _dask_slots(Client({"tcp://a": 4, "tcp://b": 2})) == 6
+    assert _dask_slots(Client({})) == 1
 
 
 def test_vary_grid_and_draws():
@@ -286,8 +318,9 @@ def test_sweep_on_a_dask_local_cluster(scenarios):
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=None) as cluster, \
             distributed.Client(cluster) as client:
-        table = sweep(scenarios, client=client, chunk_size=1)
+        table = sweep(scenarios, client=client)
     check_rows(table, scenarios)
+    assert table.attrs["workers"] == 2  # two workers of one thread each
 
 
 def test_cli_sweep_writes_a_table(tmp_path):
