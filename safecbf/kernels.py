@@ -118,7 +118,6 @@ from safecbf.disturbances import band_excess, drift_value
 from safecbf.qp import INFEASIBLE, OPTIMAL, closed_form, solve_agent_qp
 from safecbf.simulate import (accumulate_input, accumulate_state, note_first_infeasible,
                               plant_step)
-from numba.np.unsafe.ndarray import to_fixed_tuple
 
 _SPEC = _kernels._PENDING[__name__]
 ROWS, N_ROWS, CACHE = _SPEC.rows, _SPEC.n_rows, _SPEC.cache
@@ -279,29 +278,39 @@ def input_metrics(k, w, status, g, q, x1_old, x2_old, x2_new, accel, p, acc, fir
 
 #: Code the template's line ``AGENT_QP`` stands for, pasted there (at the line's indentation)
 #: when the module is generated, as are :data:`AGENT_QPS`, :data:`AGENT_STATES` and
-#: :data:`APPLY_AGENTS`. It was a function inlined by Numba (``inline="always"``); pasted
+#: :data:`APPLY_AGENTS`; ``AGENT_QP`` and :data:`AGENT_QPS` share ``STEP_SCALARS`` and
+#: ``AGENT_ROWS``. It was a function inlined by Numba (``inline="always"``); pasted
 #: text compiles to the same arithmetic without the reference counting Numba adds, per
 #: agent, for every array such a function receives, as for every array passed to a call it
 #: does not inline (measured on fig3: the run took 4x longer).
 SNIPPETS = {
-    # agent i's QP alone: local information, the rows at w = 0 and w = 1, the closed form
-    # with its rounding allowance. Reads i, xi, xi_dot, xa, xb, per_agent, scalars; writes
-    # col_a, col_b (the rows' a and b) and clf_ai, clf_bi, wi, di, ok, lo, up.
-    "AGENT_QP": """\
-x_d2, xdot_d2 = C.desired_velocity(xi[i], xi_dot[i], scalars[0], scalars[1], scalars[2])
+    # the scenario's scalars in locals of their own, read once per loop (SCALARS' order)
+    "STEP_SCALARS": """\
+sk1, sk2, seps, slam = scalars[0], scalars[1], scalars[2], scalars[3]
+sr1, sr2, sr3, sr4, sc, sdt = scalars[4], scalars[5], scalars[6], scalars[7], scalars[8], scalars[9]
+""",
+    # agent i's local information and its QP's coefficients: (3), the CLF row (7), the
+    # controller's rows at w = 0 (at0, their b) and their slopes in w (at_a, their a). Reads
+    # i, xi, xi_dot, xa, xb, per_agent and the locals of STEP_SCALARS.
+    "AGENT_ROWS": """\
+x_d2, xdot_d2 = C.desired_velocity(xi[i], xi_dot[i], sk1, sk2, seps)
 s = C.LocalInfo(xa[i], xb[i], x_d2, xdot_d2, per_agent[0, i], per_agent[1, i],
                 per_agent[2, i], per_agent[3, i], per_agent[4, i], per_agent[5, i],
-                scalars[3], scalars[4], scalars[5], scalars[6], scalars[7],
-                per_agent[6, i], scalars[9])
+                slam, sr1, sr2, sr3, sr4, per_agent[6, i], sdt)
 clf_bi = C.clf_condition(0.0, s)
 clf_ai = C.clf_condition(1.0, s) - clf_bi
-at0, at1 = ROWS(0.0, s), ROWS(1.0, s)
+at0 = ROWS(0.0, s)
+at_a = C.tuple_difference(ROWS(1.0, s), at0)
+""",
+    # agent i's QP alone: AGENT_ROWS and the closed form with its rounding allowance.
+    # Writes col_a, col_b (the rows' a and b) and clf_ai, clf_bi, wi, di, ok, lo, up.
+    "AGENT_QP": """\
+STEP_SCALARS
+AGENT_ROWS
 for r in range(N_ROWS):
     col_b[r] = at0[r]
-    col_a[r] = at1[r] - at0[r]
-# as tuples: an array passed to a compiled call costs two atomic reference counts
-wi, di, ok, lo, up, _ = solve_agent_qp(clf_ai, clf_bi, to_fixed_tuple(col_a, N_ROWS),
-                                       to_fixed_tuple(col_b, N_ROWS), scalars[8])
+    col_a[r] = at_a[r]
+wi, di, ok, lo, up, _ = solve_agent_qp(clf_ai, clf_bi, at_a, at0, sc)
 """,
 }
 
@@ -363,17 +372,9 @@ if record_next:
 #: the same functions, so the same bits. Measured against the loop that solved each agent
 #: alone: fig3 322 -> 256 ns per agent-step, a ring of 10^3 agents 239 -> 177 ns.
 AGENT_QPS = """\
-sk1, sk2, seps, slam = scalars[0], scalars[1], scalars[2], scalars[3]
-sr1, sr2, sr3, sr4, sc, sdt = scalars[4], scalars[5], scalars[6], scalars[7], scalars[8], scalars[9]
+STEP_SCALARS
 for i in range(np.uint64(LO), np.uint64(HI)):  # unsigned: no negative-index code
-    x_d2, xdot_d2 = C.desired_velocity(xi[i], xi_dot[i], sk1, sk2, seps)
-    s = C.LocalInfo(xa[i], xb[i], x_d2, xdot_d2, per_agent[0, i], per_agent[1, i],
-                    per_agent[2, i], per_agent[3, i], per_agent[4, i], per_agent[5, i],
-                    slam, sr1, sr2, sr3, sr4, per_agent[6, i], sdt)
-    clf_bi = C.clf_condition(0.0, s)
-    clf_ai = C.clf_condition(1.0, s) - clf_bi
-    at0 = ROWS(0.0, s)
-    at_a = C.tuple_difference(ROWS(1.0, s), at0)
+    AGENT_ROWS
     wi, di, oki, _, lo, up, _ = closed_form(clf_ai, clf_bi, at_a, at0, sc)
     w[i], delta[i], lower[i], upper[i] = wi, di, lo, up
     settled[i] = oki  # else agent i's QP is solved again alone, allowance and policy
