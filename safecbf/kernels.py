@@ -67,6 +67,7 @@ from typing import NamedTuple
 
 import numba
 import numpy as np
+from numba.core.compiler import Compiler
 from numba.core.errors import NumbaError
 
 from . import constraints as C
@@ -100,6 +101,29 @@ class CSR(NamedTuple):
     indptr: np.ndarray
     indices: np.ndarray
     data: np.ndarray
+
+
+class DistinctArrays(Compiler):
+    """Numba's compiler for a function whose array arguments are distinct blocks of memory.
+
+    It marks each pointer argument ``noalias`` for LLVM: what one argument's data writes, no
+    other argument reads or writes. That is true of the one-thread run, ``run_serial``:
+    :func:`safecbf.simulate` allocates every array it passes, none a view of another (the
+    test ``test_compiled_run_arrays_are_distinct`` checks every call). Without it the
+    compiler cannot rule out that, say, ``w`` overlaps ``xa``, so before each loop it runs on
+    four agents at a time it compares the address ranges of every pair of arrays the loop
+    writes and reads (dozens of comparisons per loop entry, so per step and per block), to
+    fall back to one agent at a time if any overlap. The arithmetic, and so every bit of the
+    result, is unchanged. Measured in one process alternating the two compilations (wall
+    time without / with, median of per-pair ratios): fig3 1.18x, a ring of 20 agents 1.22x,
+    of 1000 agents 1.12x. The threaded run does not use it (a ring of 10^4: 1.05x, within the
+    noise), so its blocks' views of shared arrays need no such promise.
+    """
+
+    def __init__(self, typingctx, targetctx, library, args, return_type, flags, locals):
+        flags = flags.copy()
+        flags.noalias = True
+        super().__init__(typingctx, targetctx, library, args, return_type, flags, locals)
 
 
 # --------------------------------------------------------------------------- the template
@@ -251,7 +275,7 @@ def _run(k0, k1, every, policy, n_blocks, xa, xb, lead_pos, used_vel, csr, a0, p
     return k1
 
 
-run_serial = njit(cache=CACHE, error_model=ERRORS)(_run)
+run_serial = njit(cache=CACHE, error_model=ERRORS, pipeline_class=_kernels.DistinctArrays)(_run)
 
 
 @njit(cache=CACHE, error_model=ERRORS)
@@ -339,8 +363,10 @@ for i in range(np.uint64(LO), np.uint64(HI)):  # unsigned: no negative-index cod
 #: ``APPLY_AGENTS(lo, hi)``: agents lo to hi - 1 record their step (loops that copy), apply
 #: their inputs to the plant (:func:`~safecbf.simulate.plant_step`, the exact zero-order
 #: hold) and fold them into the metrics (:func:`~safecbf.simulate.accumulate_input`). That
-#: loop stays one agent at a time: it touches too many arrays for the compiler to check
-#: at run time that none overlaps another (LLVM's limit: 8 checks). Measured with
+#: loop ran one agent at a time, for it touches too many arrays for the compiler to check at
+#: run time that none overlaps another (LLVM's limit: 8 checks); with
+#: :class:`DistinctArrays` there is nothing to check and the one-thread run has it four
+#: agents at a time too (for a team of five, the compiler still takes one at a time). Measured with
 #: :data:`AGENT_STATES` against one loop doing all of it per agent and accumulators stored
 #: agent by agent (ns per agent-step, fastest of 3-4 interleaved processes on a noisy
 #: machine): a ring of 10^5 agents, summary, 91-117 -> 68-85; of 10^4, states, 94-124 ->

@@ -103,6 +103,65 @@ def test_raise_policy_compiled_stops_where_the_step_by_step_run_stops():
     assert ea.value.partial_result.steps_completed == 11627
 
 
+def _owner(a):
+    while isinstance(a.base, np.ndarray):
+        a = a.base
+    return a
+
+
+@pytest.mark.parametrize("case", ["states", "summary", "full every 3", "policy",
+                                  "random disturbance", "user controller"])
+def test_compiled_run_arrays_are_distinct(monkeypatch, case):
+    """The one-thread run is compiled with every array argument marked ``noalias``.
+
+    That is a promise to LLVM (kernels.DistinctArrays): no argument's data overlaps another's.
+    A run that broke it could compute anything, so every call of every kind is checked.
+    """
+    from safecbf import disturbances as D
+    from safecbf import kernels
+    from safecbf.qp import CONTROLLERS, Controller
+
+    sc, controller, options = paper("fig3").replace(T=0.2), "qp2", {}
+    if case == "states":
+        sc = sc.replace(leader_velocity_known=True)
+    elif case == "summary":
+        options = {"record": "summary"}
+    elif case == "full every 3":
+        options = {"record": "full", "record_every": 3}
+    elif case == "policy":
+        sc, controller, options = paper("fig2").replace(T=12.0), "qp1", {
+            "on_infeasible": "midpoint"}
+    elif case == "random disturbance":
+        sc = sc.replace(true_mass=None)
+        sc = sc.replace(disturbance=D.random_band(sc, seed=1, hold=0.05))
+    else:
+        monkeypatch.setitem(CONTROLLERS, "braking", Controller(
+            braking_rows_only, ("h+", "h-", "input upper", "input lower")))
+        controller = "braking"
+    mod = kernels.run_kernels(controller)
+    real, calls = mod.run_serial, []
+
+    def spy(*args):
+        calls.append(args)
+        return real(*args)
+
+    monkeypatch.setattr(mod, "run_serial", spy)
+    res = simulate(sc, controller, **options)
+    assert res.metadata["engine"] == "compiled" and res.metadata["threads"] == 1
+    assert len(calls) >= 2  # the compile call (no steps) and at least one chunk of steps
+    for args in calls:
+        arrays = [a for arg in args for a in (arg if isinstance(arg, tuple) else (arg,))
+                  if isinstance(a, np.ndarray)]
+        assert len(arrays) == 35
+        owners = [_owner(a) for a in arrays]  # not even views of one buffer (one refcount)
+        assert len({id(o) for o in owners}) == len(arrays), case
+        for i, a in enumerate(arrays):
+            for b in arrays[i + 1:]:
+                assert not np.shares_memory(a, b), (case, a.shape, b.shape)
+    if case == "policy":
+        assert res.infeasible_steps()["count"] > 0  # the fallback branch ran
+
+
 # --------------------------------------------------------------------------- record modes
 @pytest.fixture(scope="module")
 def fig2_modes():
