@@ -37,6 +37,11 @@ generated here from :data:`~safecbf.simulate.STATE_ROWS` and
 :data:`~safecbf.simulate.INPUT_ROWS` (measured with the closed form's allowance computed
 only where an interval looks empty: 14 % off fig3's run, 23 % off a ring of 10^4 agents).
 
+**The one-thread run's arrays are distinct.** :func:`safecbf.simulate` allocates every array
+the run receives, so ``run_serial`` is compiled by :class:`DistinctArrays`, which tells the
+compiler so: its loops over agents then run four at a time without first comparing the
+address ranges of every pair of arrays they touch.
+
 **Compiled once per machine.** The compiled functions live in a module generated from
 :data:`TEMPLATE` into a cache directory (:func:`cache_dir`: ``$SAFECBF_CACHE_DIR``, else
 ``$XDG_CACHE_HOME/safecbf`` or ``~/.cache/safecbf``) and compiled there with Numba's
