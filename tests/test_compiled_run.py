@@ -235,8 +235,10 @@ def test_threads_give_the_same_bits():
     for name in ("x1", "x2", "w", "status"):
         np.testing.assert_array_equal(getattr(one, name), getattr(two, name))
     assert one.tracking_rms() == two.tracking_rms()
-    # decimated full records: each version counts samples and phases itself
-    one, two = (simulate(sc, "qp1", threads=t, record="full", record_every=3) for t in (1, 2))
+    # decimated full records: each version counts samples and phases itself (QP2 again: the
+    # versions do not depend on the controller, and each controller's threaded run costs
+    # a minute to compile)
+    one, two = (simulate(sc, "qp2", threads=t, record="full", record_every=3) for t in (1, 2))
     for name in ("x1", "x2", "w", "status", "rows_a", "rows_b", "lower", "upper"):
         np.testing.assert_array_equal(getattr(one, name), getattr(two, name))
     with pytest.raises(ValueError, match="threads = 0"):
