@@ -100,7 +100,8 @@ class CSR(NamedTuple):
     Attributes
     ----------
     indptr, indices, data : ndarray
-        scipy's ``csr_array`` fields.
+        scipy's ``csr_array`` fields (the compiled run's ``indptr`` and ``indices`` as
+        ``uint64``: no negative-index code in its loop).
     """
 
     indptr: np.ndarray

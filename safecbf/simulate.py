@@ -1060,7 +1060,10 @@ def _kernel_constants(sc: Scenario) -> dict:
     per_agent = np.ascontiguousarray(np.broadcast_arrays(
         *(np.asarray(const[k], dtype=float) for k in PER_AGENT), np.empty(sc.n_agents))[:-1])
     return {
-        "csr": (np.array(L.indptr, dtype=np.int64), np.array(L.indices, dtype=np.int64),
+        # unsigned offsets and columns: the compiled loop then indexes with them directly,
+        # without the code a signed index needs in case it counts from the end (the same
+        # sums; fig3 4 % faster, median of alternated runs in one process)
+        "csr": (np.array(L.indptr, dtype=np.uint64), np.array(L.indices, dtype=np.uint64),
                 np.array(L.data, dtype=float)),
         "a0": np.array(sc.leader_weights, dtype=float), "per_agent": per_agent,
         "scalars": np.array([const[k] for k in SCALARS], dtype=float),
