@@ -37,10 +37,11 @@ generated here from :data:`~safecbf.simulate.STATE_ROWS` and
 :data:`~safecbf.simulate.INPUT_ROWS` (measured with the closed form's allowance computed
 only where an interval looks empty: 14 % off fig3's run, 23 % off a ring of 10^4 agents).
 
-**The one-thread run's arrays are distinct.** :func:`safecbf.simulate` allocates every array
-the run receives, so ``run_serial`` is compiled by :class:`DistinctArrays`, which tells the
-compiler so: its loops over agents then run four at a time without first comparing the
-address ranges of every pair of arrays they touch.
+**The one-thread run's arrays are distinct.** No array :func:`safecbf.simulate` passes to the
+run shares memory with another, and every one the run writes is allocated for the call, so
+``run_serial`` is compiled by :class:`DistinctArrays`, which tells the compiler so: its loops
+over agents then run four at a time without first comparing the address ranges of every
+pair of arrays they touch (only rows of the one accumulator array are still compared).
 
 **Compiled once per machine.** The compiled functions live in a module generated from
 :data:`TEMPLATE` into a cache directory (:func:`cache_dir`: ``$SAFECBF_CACHE_DIR``, else
@@ -113,17 +114,19 @@ class DistinctArrays(Compiler):
     """Numba's compiler for a function whose array arguments are distinct blocks of memory.
 
     It marks each pointer argument ``noalias`` for LLVM: what one argument's data writes, no
-    other argument reads or writes. That is true of the one-thread run, ``run_serial``:
-    :func:`safecbf.simulate` allocates every array it passes, none a view of another (the
-    test ``test_compiled_run_arrays_are_distinct`` checks every call). Without it the
+    other argument reads or writes. That is true of the one-thread run, ``run_serial``, as
+    :func:`safecbf.simulate` calls it: every array the run writes is allocated for the
+    call, and no argument shares memory with another (the test
+    ``test_compiled_run_arrays_are_distinct`` checks every call). Without it the
     compiler cannot rule out that, say, ``w`` overlaps ``xa``, so before each loop it runs on
     four agents at a time it compares the address ranges of every pair of arrays the loop
     writes and reads (dozens of comparisons per loop entry, so per step and per block), to
     fall back to one agent at a time if any overlap. The arithmetic, and so every bit of the
     result, is unchanged. Measured in one process alternating the two compilations (wall
     time without / with, median of per-pair ratios): fig3 1.18x, a ring of 20 agents 1.22x,
-    of 1000 agents 1.12x. The threaded run does not use it (a ring of 10^4: 1.05x, within the
-    noise), so its blocks' views of shared arrays need no such promise.
+    of 1000 agents 1.12x. The threaded run does not use it: it gained 1.05x at 10^4 and 10^5
+    agents, within the noise. (The rows of one argument, ``acc``, may still be compared: the
+    flag says nothing about rows of one array.)
     """
 
     def __init__(self, typingctx, targetctx, library, args, return_type, flags, locals):
@@ -371,8 +374,9 @@ for i in range(np.uint64(LO), np.uint64(HI)):  # unsigned: no negative-index cod
 #: hold) and fold them into the metrics (:func:`~safecbf.simulate.accumulate_input`). That
 #: loop ran one agent at a time, for it touches too many arrays for the compiler to check at
 #: run time that none overlaps another (LLVM's limit: 8 checks); with
-#: :class:`DistinctArrays` there is nothing to check and the one-thread run has it four
-#: agents at a time too (for a team of five, the compiler still takes one at a time). Measured with
+#: :class:`DistinctArrays` only the rows of ``acc`` are left to compare, and the one-thread
+#: run has it four agents at a time too (from 12 agents on: a team of five runs one at a
+#: time). Measured with
 #: :data:`AGENT_STATES` against one loop doing all of it per agent and accumulators stored
 #: agent by agent (ns per agent-step, fastest of 3-4 interleaved processes on a noisy
 #: machine): a ring of 10^5 agents, summary, 91-117 -> 68-85; of 10^4, states, 94-124 ->
@@ -744,7 +748,9 @@ def run_kernels(controller: str) -> pytypes.ModuleType:
     -------
     module
         With ``run_serial`` and ``run_parallel`` (the time loop, one thread or threads over
-        blocks of agents; compiled on first call, or loaded from the disk cache),
+        blocks of agents; compiled on first call, or loaded from the disk cache; no array
+        passed to ``run_serial`` may share memory with another, see
+        :class:`DistinctArrays`: :func:`safecbf.simulate` is the caller that keeps this),
         ``rows_at`` (rows and intervals at given states, bit for bit the run's) and
         ``step`` (see :func:`step_kernel`).
 
