@@ -153,7 +153,7 @@ def test_compiled_run_arrays_are_distinct(monkeypatch, case):
         arrays = [a for arg in args for a in (arg if isinstance(arg, tuple) else (arg,))
                   if isinstance(a, np.ndarray)]
         assert len(arrays) == 35, "the run's array arguments: update with its signature"
-        owners = [_owner(a) for a in arrays]  # not even views of one buffer (one refcount)
+        owners = [_owner(a) for a in arrays]  # not even disjoint views of one buffer
         assert len({id(o) for o in owners}) == len(arrays), case
         for i, a in enumerate(arrays):
             for b in arrays[i + 1:]:
