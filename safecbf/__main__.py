@@ -147,6 +147,9 @@ def _build_parser() -> argparse.ArgumentParser:
                           "is refused); default reports/build")
     rep.add_argument("--teacher", action="store_true",
                      help="the teacher's edition: exercise answers shown (default: hidden)")
+    rep.add_argument("--jobs", type=int, default=None,
+                     help="notebooks run at once, each in its own kernel (default: one per "
+                          "core)")
     rep.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                      help=debug_help)
     return parser
@@ -356,7 +359,8 @@ def _report(args) -> int:
     from .report import build_report
 
     try:
-        build_report(args.out, edition="teacher" if args.teacher else "student")
+        build_report(args.out, edition="teacher" if args.teacher else "student",
+                     jobs=args.jobs)
     except KeyboardInterrupt:
         if args.debug:
             raise

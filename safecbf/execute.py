@@ -22,7 +22,7 @@ from pathlib import Path
 from .analysis import HEADLESS_ENV, RECORD_DIR_ENV
 from .errors import SafeCBFError
 
-__all__ = ["INLINE_BACKEND", "NotebookError", "first_problem", "run_notebook"]
+__all__ = ["INLINE_BACKEND", "NotebookError", "RunningKernels", "first_problem", "run_notebook"]
 
 #: The backend Jupyter uses: figures become PNG outputs of the cell that shows them.
 INLINE_BACKEND = "module://matplotlib_inline.backend_inline"
@@ -45,6 +45,57 @@ class NotebookError(SafeCBFError):
     def __init__(self, message: str, notebook: str, cell: int | None):
         super().__init__(message)
         self.notebook, self.cell = notebook, cell
+
+
+class RunningKernels:
+    """The kernels of notebooks running in other threads, so that one call stops them all.
+
+    The report runs several notebooks at once, each :func:`run_notebook` in a thread of its
+    own. A thread waiting on its kernel cannot be interrupted, but its kernel can be ended:
+    :meth:`stop` kills the process group of every kernel registered (a kernel runs in a
+    session of its own, with whatever it started, a sweep's workers say), and of every kernel
+    registered after it, and each waiting :func:`run_notebook` then fails at once with the
+    kernel died. A signal, not a request to the kernel, so it works while a cell computes.
+    """
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._groups: dict[int, int] = {}  # id of a run's client -> its kernel's process group
+        self.stopped = False
+
+    def add(self, key: int, group: int | None) -> None:
+        """Register the kernel of one run (``group``: its process group); killed if stopped."""
+        if group is None:
+            return
+        with self._lock:
+            self._groups[key] = group
+            stopped = self.stopped
+        if stopped:
+            _kill_group(group)
+
+    def discard(self, key: int) -> None:
+        """Forget the kernel of a run that ended."""
+        with self._lock:
+            self._groups.pop(key, None)
+
+    def stop(self) -> None:
+        """Kill every registered kernel, and every kernel registered from now on."""
+        with self._lock:
+            self.stopped = True
+            groups = list(self._groups.values())
+        for group in groups:
+            _kill_group(group)
+
+
+def _kill_group(group: int) -> None:
+    with contextlib.suppress(OSError):  # gone already
+        os.killpg(group, signal.SIGKILL)
+
+
+def _kernel_group(client) -> int | None:
+    provisioner = getattr(getattr(client, "km", None), "provisioner", None)
+    group = getattr(provisioner, "pgid", None)
+    return group if isinstance(group, int) and group > 0 else None
 
 
 def plain(text: str) -> str:
@@ -93,7 +144,8 @@ def first_problem(nb) -> tuple[int, str] | None:
     return None
 
 
-def run_notebook(path, record_dir=None, timeout: int = 600):
+def run_notebook(path, record_dir=None, timeout: int = 600,
+                 kernels: RunningKernels | None = None):
     """Execute ``path`` in a fresh kernel, as Jupyter would, and check every output.
 
     Parameters
@@ -105,6 +157,9 @@ def run_notebook(path, record_dir=None, timeout: int = 600):
         None: they write nothing.
     timeout : int
         Seconds allowed per cell.
+    kernels : RunningKernels, optional
+        Where this run registers its kernel once started, so that another thread can stop
+        it (:meth:`RunningKernels.stop`).
 
     Returns
     -------
@@ -128,11 +183,15 @@ def run_notebook(path, record_dir=None, timeout: int = 600):
     def on_cell_start(cell, cell_index):
         running["index"] = cell_index + 1
 
+    def on_notebook_start(notebook):  # the kernel is up: others may stop it from now on
+        if kernels is not None:
+            kernels.add(id(client), _kernel_group(client))
+
     # A private directory for the kernel's log (see below).
     scratch = Path(tempfile.mkdtemp(prefix="safecbf-kernel-"))
     client = NotebookClient(nb, timeout=timeout, kernel_name="python3",
                             resources={"metadata": {"path": str(path.parent)}},
-                            on_cell_start=on_cell_start)
+                            on_cell_start=on_cell_start, on_notebook_start=on_notebook_start)
     # The kernel gets this process's environment, pointed at the record directory, marked
     # headless (widgets.sliders) and with Jupyter's inline backend (a MPLBACKEND=Agg inherited
     # from a test runner would leave every figure unrendered, and a broken one unnoticed).
@@ -184,6 +243,8 @@ def run_notebook(path, record_dir=None, timeout: int = 600):
     finally:
         if main_thread:
             signal.signal(signal.SIGINT, previous)
+        if kernels is not None:
+            kernels.discard(id(client))
         _stop_kernel(client)
         log.close()
         shutil.rmtree(scratch, ignore_errors=True)

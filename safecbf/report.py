@@ -2,9 +2,10 @@
 
 ``make report`` (``python -m safecbf report``) runs each notebook in a fresh kernel through
 :func:`safecbf.execute.run_notebook` (so a cell that raises, an error output or any stderr
-text stops the build, naming the notebook and the cell), converts it to HTML, and composes the
-index from the records the notebooks wrote during this build: claims and their verdicts,
-safety margins, the solvers' agreement, figures and findings. The pages come from the Jinja2
+text stops the build, naming the notebook and the cell; one notebook per core at a time),
+converts it to HTML, and composes the index from the records the notebooks wrote during this
+build: claims and their verdicts, safety margins, the solvers' agreement, figures and
+findings. The pages come from the Jinja2
 templates and the stylesheet in ``reports/``; this module only gathers and renders.
 
 Nothing of the user's is lost:
@@ -24,6 +25,7 @@ import contextlib
 import datetime as dt
 import fcntl
 import json
+import operator
 import os
 import platform
 import re
@@ -37,7 +39,7 @@ from pathlib import Path
 
 from .claims import CLAIMS, VERDICTS
 from .errors import SafeCBFError
-from .execute import NotebookError, run_notebook
+from .execute import NotebookError, RunningKernels, run_notebook
 from .scenarios import (
     CAPTIONS,
     FIG4_REASONS,
@@ -471,27 +473,102 @@ def _progress(line: str) -> None:
     print(line, flush=True)
 
 
+def _jobs(jobs, n_notebooks: int) -> int:
+    if jobs is None:
+        jobs = os.cpu_count() or 1
+    else:
+        try:
+            whole = None if isinstance(jobs, bool) else operator.index(jobs)
+        except TypeError:
+            whole = None
+        if whole is None or whole < 1:
+            raise ReportError(f"jobs = {jobs!r}, expected None (every core) or a whole "
+                              "number >= 1")
+        jobs = whole
+    return max(1, min(jobs, n_notebooks))
+
+
+def _run_notebooks(notebooks: list[Path], parts: Path, timeout: int, jobs: int, done) -> None:
+    """Run ``notebooks``, ``jobs`` at a time, each writing its records into ``parts / stem``.
+
+    ``done(path, nb, seconds)`` is called in this thread as each finishes. On the first
+    failure (or Ctrl-C) the notebooks not started are dropped, the kernels of those running
+    are killed (:class:`~safecbf.execute.RunningKernels`), and the error is raised once
+    every thread has ended.
+    """
+    from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+
+    kernels = RunningKernels()
+
+    def run(path: Path):
+        t0 = time.perf_counter()
+        (parts / path.stem).mkdir(parents=True)
+        nb = run_notebook(path, parts / path.stem, timeout, kernels=kernels)
+        return nb, time.perf_counter() - t0
+
+    order = {path: k for k, path in enumerate(notebooks)}
+    pool = ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="safecbf-notebook")
+    try:
+        futures = {pool.submit(run, path): path for path in notebooks}
+        pending = set(futures)
+        while pending:  # in steps, so that Ctrl-C reaches this thread at once
+            finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+            for future in sorted(finished, key=lambda f: order[futures[f]]):
+                path = futures[future]
+                try:
+                    nb, seconds = future.result()
+                except NotebookError as exc:
+                    raise ReportError(str(exc), exc.notebook, exc.cell) from None
+                done(path, nb, seconds)
+    except BaseException:
+        kernels.stop()
+        pool.shutdown(wait=True, cancel_futures=True)  # each thread ends with its kernel
+        raise
+    pool.shutdown(wait=True)
+
+
+def _merge_records(parts: Path, records: Path, notebooks: list[Path]) -> None:
+    """Move each notebook's records into ``records``; a record written twice is an error."""
+    written: dict[str, str] = {}
+    for path in notebooks:
+        part = parts / path.stem
+        if not part.is_dir():
+            continue
+        for f in sorted(part.iterdir()):
+            if f.name.startswith("."):  # an unfinished atomic write of a killed kernel
+                continue
+            if f.name in written:
+                raise ReportError(f"notebooks {written[f.name]} and {path.name} both wrote "
+                                  f"the record {f.name}; each record belongs to one notebook",
+                                  path.name)
+            written[f.name] = path.name
+            os.replace(f, records / f.name)
+    shutil.rmtree(parts, ignore_errors=True)
+
+
 def _build_into(tmp: Path, notebooks: list[Path], timeout: int, edition: str,
-                start: float, executed: dict | None = None) -> None:
+                start: float, executed: dict | None = None, jobs: int = 1) -> None:
     records = tmp / "records"
     records.mkdir()
+    parts = tmp / "records-of"  # a directory per notebook: they run at once
     env = _jinja()
     pages = {path.stem: f"{path.stem}.html" for path in notebooks}
     page_list = [{"href": p, "title": k} for k, p in pages.items()]
     timings = {}
     width = max((len(p.stem) for p in notebooks), default=0)
-    for k, path in enumerate(notebooks):
-        t0 = time.perf_counter()
-        try:
-            nb = run_notebook(path, records, timeout)
-        except NotebookError as exc:
-            raise ReportError(str(exc), exc.notebook, exc.cell) from None
-        timings[path.stem] = time.perf_counter() - t0
+    index_of = {path: k for k, path in enumerate(notebooks)}
+
+    def done(path: Path, nb, seconds: float) -> None:
+        timings[path.stem] = seconds
         if executed is not None:
             executed[path.stem] = nb
-        html = _notebook_html(nb, path.stem, _nav(env, page_list, k), edition)
+        html = _notebook_html(nb, path.stem, _nav(env, page_list, index_of[path]), edition)
         (tmp / pages[path.stem]).write_text(html, encoding="utf-8")
-        _progress(f"[{k + 1}/{len(notebooks)}] {path.stem:{width}s} {timings[path.stem]:5.1f} s")
+        _progress(f"[{len(timings)}/{len(notebooks)}] {path.stem:{width}s} {seconds:5.1f} s")
+
+    _run_notebooks(notebooks, parts, timeout, jobs, done)
+    _merge_records(parts, records, notebooks)
+    timings = {path.stem: timings[path.stem] for path in notebooks}  # in the notebooks' order
     _copy_mathjax(tmp)
     shutil.copy(REPORTS / "style.css", tmp / "style.css")
     (tmp / "mathematics.html").write_text(_mathematics_html(env, page_list), encoding="utf-8")
@@ -503,7 +580,7 @@ def _build_into(tmp: Path, notebooks: list[Path], timeout: int, edition: str,
 
 def build_report(out="reports/build", notebooks: list[Path] | None = None,
                  timeout: int = 600, edition: str = "student",
-                 executed: dict | None = None) -> Path:
+                 executed: dict | None = None, jobs: int | None = None) -> Path:
     """Execute the notebooks, convert them, and write the report to ``out``.
 
     Parameters
@@ -520,6 +597,10 @@ def build_report(out="reports/build", notebooks: list[Path] | None = None,
     executed : dict, optional
         Receives each executed notebook, stem -> notebook (with its outputs), for a caller
         that inspects them: the tests check the notebooks of the very build they check.
+    jobs : int, optional
+        Notebooks run at once, each in a kernel of its own (default: one per core). The
+        pages and the index are the same for any number; only the order of the progress
+        lines, one as each notebook ends, and the times differ.
 
     Returns
     -------
@@ -530,8 +611,9 @@ def build_report(out="reports/build", notebooks: list[Path] | None = None,
     ------
     ReportError
         If ``out`` is a file or holds files safecbf did not write, or a notebook failed (the
-        message names it and the cell, counted from 1), or a record is missing. The previous
-        report is kept.
+        message names it and the cell, counted from 1; the notebooks still running are
+        stopped), or a record is missing or written by two notebooks, or ``jobs`` is not a
+        whole number >= 1. The previous report is kept.
     KeyboardInterrupt
         On Ctrl-C, after removing the temporary build; the previous report is kept.
     """
@@ -541,6 +623,7 @@ def build_report(out="reports/build", notebooks: list[Path] | None = None,
     out = Path(out).resolve()
     notebooks = sorted(NOTEBOOKS.glob("*.ipynb")) if notebooks is None else \
         [Path(p) for p in notebooks]
+    jobs = _jobs(jobs, len(notebooks))
     _check_target(out)  # at once, before waiting for another build
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -556,7 +639,7 @@ def build_report(out="reports/build", notebooks: list[Path] | None = None,
         os.umask(umask)
         os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; a report is for reading
         try:
-            _build_into(tmp, notebooks, timeout, edition, start, executed)
+            _build_into(tmp, notebooks, timeout, edition, start, executed, jobs)
             _swap(tmp, out)
         except KeyboardInterrupt:
             print(f"interrupted: the report in {out} was not changed", file=sys.stderr,

@@ -243,12 +243,100 @@ def test_two_concurrent_builds_of_one_target(report, tmp_path):
     assert sorted(p.name for p in out.parent.iterdir()) == ["build"]  # no lock, tmp or old
 
 
+def alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, dead but not yet reaped, does not)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def sleeping_notebook(path: Path, started: Path, finished: Path | None = None,
+                      seconds: int = 120) -> Path:
+    """A notebook that writes its kernel's pid and a child's to ``started``, then sleeps."""
+    code = textwrap.dedent(f"""
+        import os, pathlib, subprocess, sys, time
+        child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep({seconds})"])
+        pathlib.Path({str(started)!r}).write_text(f"{{os.getpid()}} {{child.pid}}")
+        time.sleep({seconds})
+        """)
+    cells = [nbformat.v4.new_code_cell(code)]
+    if finished is not None:
+        cells.append(nbformat.v4.new_code_cell(f"pathlib.Path({str(finished)!r}).touch()"))
+    nbformat.write(nbformat.v4.new_notebook(cells=cells), path)
+    return path
+
+
+def test_a_failing_notebook_stops_the_ones_running_beside_it(tmp_path):
+    """jobs=2: the failure is reported as soon as it happens; its neighbour's kernel and the
+    process it started are killed, and nothing of the build is left."""
+    started, finished = tmp_path / "started", tmp_path / "finished"
+    slow = sleeping_notebook(tmp_path / "slow.ipynb", started, finished)
+    bad = tmp_path / "bad.ipynb"
+    nbformat.write(nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(
+        "import pathlib, time\n"
+        f"while not pathlib.Path({str(started)!r}).exists(): time.sleep(0.1)\n"
+        "raise ValueError('bad notebook')")]), bad)
+    with pytest.raises(ReportError, match=r"^notebook bad.ipynb failed in cell 1: ValueError: "
+                                          r"bad notebook$"):
+        build_report(tmp_path / "out", notebooks=[slow, bad], jobs=2)
+    pids = [int(p) for p in started.read_text().split()]
+    assert not finished.exists()  # stopped in its first cell, not waited for
+    assert not any(alive(pid) for pid in pids), pids
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.ipynb", "slow.ipynb", "started"]
+
+
+def _writer(path: Path, name: str) -> Path:
+    code = ("from safecbf.analysis import write_record\n"
+            f"write_record('measurement-shared', {{'by': {name!r}}})\nprint('wrote')")
+    nbformat.write(nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(code)]), path)
+    return path
+
+
+def test_a_record_written_by_two_notebooks_is_an_error(tmp_path):
+    """Notebooks run at once: which of two writers of one record wins is not to be left to
+    chance, whatever the number of jobs."""
+    first, second = _writer(tmp_path / "a.ipynb", "a"), _writer(tmp_path / "b.ipynb", "b")
+    for jobs in (1, 2):
+        with pytest.raises(ReportError, match=r"notebooks a.ipynb and b.ipynb both wrote the "
+                                              r"record measurement-shared.json"):
+            build_report(tmp_path / "out", notebooks=[first, second], jobs=jobs)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.ipynb", "b.ipynb"]
+
+
+def test_pages_do_not_depend_on_the_number_of_jobs(report, tmp_path):
+    """The pages are in the notebooks' order, with the same navigation, for any number of
+    jobs (the slow first notebook ends after the others when they run at once)."""
+    notebooks = []
+    for k, name in enumerate(["first", "second", "third"]):
+        notebooks.append(tmp_path / f"{name}.ipynb")
+        nbformat.write(nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(
+            f"import time\ntime.sleep({2 if k == 0 else 0})\nprint({name!r})")]),
+            notebooks[-1])
+    replay = record_copying_notebook(tmp_path / "replay.ipynb", report.parent / "records")
+    notebooks.append(replay)
+    built = {}
+    for jobs in (1, 3):
+        index = build_report(tmp_path / f"out{jobs}", notebooks=notebooks, jobs=jobs)
+        built[jobs] = {p.name: p.read_text() for p in index.parent.glob("*.html")
+                       if p.name != "index.html"}
+        records = sorted(p.name for p in (index.parent / "records").iterdir())
+        assert records == sorted(p.name for p in (report.parent / "records").iterdir())
+    assert built[1] == built[3] and sorted(built[1]) == [
+        "first.html", "mathematics.html", "replay.html", "second.html", "third.html"]
+
+
+@pytest.mark.parametrize("jobs", [0, -1, 1.5, True, "2"])
+def test_jobs_must_be_a_whole_number(tmp_path, jobs):
+    with pytest.raises(ReportError, match=rf"^jobs = {re.escape(repr(jobs))}, expected None "
+                                          r"\(every core\) or a whole number >= 1$"):
+        build_report(tmp_path / "out", notebooks=[], jobs=jobs)
+    assert not (tmp_path / "out").exists()
+
+
 def test_ctrl_c_keeps_the_previous_report(report, tmp_path):
     started = tmp_path / "started"
-    slow = tmp_path / "slow.ipynb"
-    nbformat.write(nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(
-        f"import time, pathlib\npathlib.Path({str(started)!r}).touch()\ntime.sleep(120)")]),
-        slow)
+    slow = sleeping_notebook(tmp_path / "slow.ipynb", started)
     out = tmp_path / "build"
     shutil.copytree(report.parent, out)
     before = (out / "index.html").read_text()
@@ -264,6 +352,8 @@ def test_ctrl_c_keeps_the_previous_report(report, tmp_path):
     assert stderr.strip().splitlines() == [f"interrupted: the report in {out} was not changed"]
     assert (out / "index.html").read_text() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["build", "slow.ipynb", "started"]
+    pids = [int(p) for p in started.read_text().split()]
+    assert not any(alive(pid) for pid in pids), pids  # the kernel and what it started
 
 
 @pytest.mark.browser
