@@ -72,6 +72,17 @@ def _fmt_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+def _whole_number(text: str) -> int:
+    """Return ``text`` as a whole number >= 1, else refuse it (``--jobs``)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}, expected a whole number >= 1")
+    return value
+
+
 def _build_parser() -> argparse.ArgumentParser:
     from .scenarios import FIGURES
 
@@ -147,7 +158,7 @@ def _build_parser() -> argparse.ArgumentParser:
                           "is refused); default reports/build")
     rep.add_argument("--teacher", action="store_true",
                      help="the teacher's edition: exercise answers shown (default: hidden)")
-    rep.add_argument("--jobs", type=int, default=None,
+    rep.add_argument("--jobs", type=_whole_number, default=None,
                      help="notebooks run at once, each in its own kernel (default: one per "
                           "core)")
     rep.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,

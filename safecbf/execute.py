@@ -22,7 +22,8 @@ from pathlib import Path
 from .analysis import HEADLESS_ENV, RECORD_DIR_ENV
 from .errors import SafeCBFError
 
-__all__ = ["INLINE_BACKEND", "NotebookError", "RunningKernels", "first_problem", "run_notebook"]
+__all__ = ["INLINE_BACKEND", "NotebookError", "RunningKernels", "first_problem", "kernel_target",
+           "run_notebook"]
 
 #: The backend Jupyter uses: figures become PNG outputs of the cell that shows them.
 INLINE_BACKEND = "module://matplotlib_inline.backend_inline"
@@ -52,50 +53,70 @@ class RunningKernels:
 
     The report runs several notebooks at once, each :func:`run_notebook` in a thread of its
     own. A thread waiting on its kernel cannot be interrupted, but its kernel can be ended:
-    :meth:`stop` kills the process group of every kernel registered (a kernel runs in a
-    session of its own, with whatever it started, a sweep's workers say), and of every kernel
-    registered after it, and each waiting :func:`run_notebook` then fails at once with the
-    kernel died. A signal, not a request to the kernel, so it works while a cell computes.
+    :meth:`stop` kills every kernel registered, and every kernel registered after it. A
+    kernel registers once it is ready (before its first cell), so one still starting is
+    killed when it gets there. A local kernel leads a session of its own, and :meth:`stop`
+    kills that whole process group: the kernel and what it started (a sweep's workers, say;
+    a process that made a session of its own escapes). Another kind of kernel is killed
+    alone. A signal, not a request to the kernel, so it works while a cell computes; the
+    waiting :func:`run_notebook` then fails (the kernel died) within a second or so, or
+    about five before the first cell.
     """
 
     def __init__(self):
         self._lock = threading.Lock()
-        self._groups: dict[int, int] = {}  # id of a run's client -> its kernel's process group
+        self._targets: dict[int, tuple[int, bool]] = {}  # run -> (pid, its whole group)
         self.stopped = False
 
-    def add(self, key: int, group: int | None) -> None:
-        """Register the kernel of one run (``group``: its process group); killed if stopped."""
-        if group is None:
+    def add(self, key: int, target: tuple[int, bool] | None) -> None:
+        """Register the kernel of run ``key``: ``(pid, group)`` (:func:`kernel_target`).
+
+        A kernel registered after :meth:`stop` is killed at once. None (a kernel whose
+        process is unknown) registers nothing: that run cannot be stopped, only waited for.
+        """
+        if target is None:
             return
         with self._lock:
-            self._groups[key] = group
+            self._targets[key] = target
             stopped = self.stopped
         if stopped:
-            _kill_group(group)
+            _kill(target)
 
     def discard(self, key: int) -> None:
-        """Forget the kernel of a run that ended."""
+        """Forget the kernel of run ``key``, which ended."""
         with self._lock:
-            self._groups.pop(key, None)
+            self._targets.pop(key, None)
 
     def stop(self) -> None:
         """Kill every registered kernel, and every kernel registered from now on."""
         with self._lock:
             self.stopped = True
-            groups = list(self._groups.values())
-        for group in groups:
-            _kill_group(group)
+            targets = list(self._targets.values())
+        for target in targets:
+            _kill(target)
 
 
-def _kill_group(group: int) -> None:
+def _kill(target: tuple[int, bool]) -> None:
+    pid, group = target
     with contextlib.suppress(OSError):  # gone already
-        os.killpg(group, signal.SIGKILL)
+        if group:
+            os.killpg(pid, signal.SIGKILL)
+        else:
+            os.kill(pid, signal.SIGKILL)
 
 
-def _kernel_group(client) -> int | None:
-    provisioner = getattr(getattr(client, "km", None), "provisioner", None)
+def kernel_target(provisioner) -> tuple[int, bool] | None:
+    """Return what :meth:`RunningKernels.stop` kills for a kernel: ``(pid, whole_group)``.
+
+    The whole process group only when the kernel leads it (its group's id is its pid, as
+    jupyter_client's local kernels, started in a session of their own) and it is not this
+    process's group; otherwise the kernel's process alone. None when there is no pid.
+    """
+    pid = getattr(provisioner, "pid", None)
+    if not isinstance(pid, int) or pid <= 1 or pid == os.getpid():
+        return None
     group = getattr(provisioner, "pgid", None)
-    return group if isinstance(group, int) and group > 0 else None
+    return pid, group == pid and group != os.getpgrp()
 
 
 def plain(text: str) -> str:
@@ -185,7 +206,7 @@ def run_notebook(path, record_dir=None, timeout: int = 600,
 
     def on_notebook_start(notebook):  # the kernel is up: others may stop it from now on
         if kernels is not None:
-            kernels.add(id(client), _kernel_group(client))
+            kernels.add(id(client), kernel_target(getattr(client.km, "provisioner", None)))
 
     # A private directory for the kernel's log (see below).
     scratch = Path(tempfile.mkdtemp(prefix="safecbf-kernel-"))

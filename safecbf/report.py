@@ -34,6 +34,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -492,27 +493,45 @@ def _run_notebooks(notebooks: list[Path], parts: Path, timeout: int, jobs: int, 
     """Run ``notebooks``, ``jobs`` at a time, each writing its records into ``parts / stem``.
 
     ``done(path, nb, seconds)`` is called in this thread as each finishes. On the first
-    failure (or Ctrl-C) the notebooks not started are dropped, the kernels of those running
-    are killed (:class:`~safecbf.execute.RunningKernels`), and the error is raised once
-    every thread has ended.
+    failure (or Ctrl-C, or SIGTERM) the notebooks not started are dropped, the kernels of
+    those running are killed (:class:`~safecbf.execute.RunningKernels`), and the error is
+    raised once every thread has ended (a second Ctrl-C does not cut that short).
     """
     from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 
+    from jupyter_client.connect import LocalPortCache
+
+    from .execute import _one_line
+
     kernels = RunningKernels()
+    LocalPortCache.instance()  # jupyter_client's guard against two kernels on one port: made
+    #                            here, not by two threads starting kernels at the same moment
 
     def run(path: Path):
+        if kernels.stopped:  # the build is ending: start no other kernel
+            return None
+        (parts / path.stem).mkdir()  # fails, rather than making it again, once tmp is gone
         t0 = time.perf_counter()
-        (parts / path.stem).mkdir(parents=True)
-        nb = run_notebook(path, parts / path.stem, timeout, kernels=kernels)
+        try:
+            nb = run_notebook(path, parts / path.stem, timeout, kernels=kernels)
+        except NotebookError:
+            raise
+        except Exception as exc:  # the kernel did not start, the file is no notebook, ...
+            raise NotebookError(f"notebook {path.name} failed: {type(exc).__name__}: "
+                                f"{_one_line(str(exc))}", path.name, None) from exc
         return nb, time.perf_counter() - t0
 
     order = {path: k for k, path in enumerate(notebooks)}
+    # Ctrl-C raises KeyboardInterrupt here even in a process that inherited SIGINT ignored
+    # (started in the background by a shell), as it did when this thread ran the kernels.
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler) if main else None
     pool = ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="safecbf-notebook")
     try:
         futures = {pool.submit(run, path): path for path in notebooks}
         pending = set(futures)
-        while pending:  # in steps, so that Ctrl-C reaches this thread at once
-            finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
             for future in sorted(finished, key=lambda f: order[futures[f]]):
                 path = futures[future]
                 try:
@@ -521,9 +540,18 @@ def _run_notebooks(notebooks: list[Path], parts: Path, timeout: int, jobs: int, 
                     raise ReportError(str(exc), exc.notebook, exc.cell) from None
                 done(path, nb, seconds)
     except BaseException:
-        kernels.stop()
-        pool.shutdown(wait=True, cancel_futures=True)  # each thread ends with its kernel
+        while True:  # every thread ended before the caller removes what they write into
+            try:
+                pool.shutdown(wait=False, cancel_futures=True)  # none starts from now on
+                kernels.stop()
+                pool.shutdown(wait=True)
+                break
+            except KeyboardInterrupt:
+                continue
         raise
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, previous)
     pool.shutdown(wait=True)
 
 
@@ -535,8 +563,6 @@ def _merge_records(parts: Path, records: Path, notebooks: list[Path]) -> None:
         if not part.is_dir():
             continue
         for f in sorted(part.iterdir()):
-            if f.name.startswith("."):  # an unfinished atomic write of a killed kernel
-                continue
             if f.name in written:
                 raise ReportError(f"notebooks {written[f.name]} and {path.name} both wrote "
                                   f"the record {f.name}; each record belongs to one notebook",
@@ -551,6 +577,7 @@ def _build_into(tmp: Path, notebooks: list[Path], timeout: int, edition: str,
     records = tmp / "records"
     records.mkdir()
     parts = tmp / "records-of"  # a directory per notebook: they run at once
+    parts.mkdir()
     env = _jinja()
     pages = {path.stem: f"{path.stem}.html" for path in notebooks}
     page_list = [{"href": p, "title": k} for k, p in pages.items()]
@@ -589,7 +616,8 @@ def build_report(out="reports/build", notebooks: list[Path] | None = None,
         Target directory: new, empty, or holding an earlier report (anything else is
         refused); replaced only when the whole build succeeds.
     notebooks : list of Path, optional
-        Notebooks to run, in order (default: every ``notebooks/*.ipynb``).
+        Notebooks to run, in the report's order, with distinct file names (default: every
+        ``notebooks/*.ipynb``).
     timeout : int
         Seconds allowed per cell.
     edition : {"student", "teacher"}
@@ -612,8 +640,8 @@ def build_report(out="reports/build", notebooks: list[Path] | None = None,
     ReportError
         If ``out`` is a file or holds files safecbf did not write, or a notebook failed (the
         message names it and the cell, counted from 1; the notebooks still running are
-        stopped), or a record is missing or written by two notebooks, or ``jobs`` is not a
-        whole number >= 1. The previous report is kept.
+        stopped), or a record is missing or written by two notebooks, or two notebooks have
+        one name, or ``jobs`` is not a whole number >= 1. The previous report is kept.
     KeyboardInterrupt
         On Ctrl-C, after removing the temporary build; the previous report is kept.
     """
@@ -624,6 +652,12 @@ def build_report(out="reports/build", notebooks: list[Path] | None = None,
     notebooks = sorted(NOTEBOOKS.glob("*.ipynb")) if notebooks is None else \
         [Path(p) for p in notebooks]
     jobs = _jobs(jobs, len(notebooks))
+    stems: dict[str, Path] = {}
+    for path in notebooks:
+        if path.stem in stems:
+            raise ReportError(f"notebooks {stems[path.stem]} and {path} have one name, "
+                              f"{path.stem!r}, and would make one page; rename one")
+        stems[path.stem] = path
     _check_target(out)  # at once, before waiting for another build
     try:
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,7 @@
 """The report: built from this build's records, never destructive, rendered by a real browser."""
 
 import json
+import os
 import re
 import shutil
 import signal
@@ -15,6 +16,7 @@ import pytest
 from markupsafe import escape
 
 from safecbf.claims import CLAIMS
+from safecbf.execute import RunningKernels, kernel_target
 from safecbf.report import MARKER, ROOT, ReportError, build_report, render_index
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -224,8 +226,10 @@ def test_console_output_is_one_line_per_notebook(report, tmp_path, capfd):
     assert lines[1].startswith("report: ") and err == "", (out, err)
 
 
-def _build_script(out: Path, notebook: Path) -> list[str]:
-    code = ("import sys\nfrom safecbf.report import build_report\n"
+def _build_script(out: Path, notebook: Path, sigint_ignored: bool = False) -> list[str]:
+    code = ("import signal\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\n"  # as inherited
+            if sigint_ignored else "")
+    code += ("import sys\nfrom safecbf.report import build_report\n"
             f"try:\n    build_report({str(out)!r}, notebooks=[{str(notebook)!r}])\n"
             "except KeyboardInterrupt:\n    sys.exit(130)\n")
     return [sys.executable, "-c", code]
@@ -304,26 +308,101 @@ def test_a_record_written_by_two_notebooks_is_an_error(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.ipynb", "b.ipynb"]
 
 
-def test_pages_do_not_depend_on_the_number_of_jobs(report, tmp_path):
+def test_pages_do_not_depend_on_the_number_of_jobs(report, tmp_path, capfd):
     """The pages are in the notebooks' order, with the same navigation, for any number of
-    jobs (the slow first notebook ends after the others when they run at once)."""
+    jobs. At jobs=3 the first notebook waits for the last one, which starts only when a
+    job is free: it ends after the others, yet its page and place are the same."""
+    flag = tmp_path / "flag"
+    waits = ("import pathlib, time\n"
+             f"while not pathlib.Path({str(flag)!r}).exists(): time.sleep(0.05)\n")
+    sources = {"first": waits + "print('first')", "second": "print('second')",
+               "third": "print('third')",
+               "last": f"import pathlib\npathlib.Path({str(flag)!r}).touch()"}
     notebooks = []
-    for k, name in enumerate(["first", "second", "third"]):
+    for name, src in sources.items():
         notebooks.append(tmp_path / f"{name}.ipynb")
-        nbformat.write(nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(
-            f"import time\ntime.sleep({2 if k == 0 else 0})\nprint({name!r})")]),
-            notebooks[-1])
-    replay = record_copying_notebook(tmp_path / "replay.ipynb", report.parent / "records")
-    notebooks.append(replay)
+        nbformat.write(nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(src)]),
+                       notebooks[-1])
+    notebooks.insert(3, record_copying_notebook(tmp_path / "replay.ipynb",
+                                                report.parent / "records"))
     built = {}
     for jobs in (1, 3):
+        flag.unlink(missing_ok=True)
+        if jobs == 1:
+            flag.touch()  # one at a time: the first cannot wait for the last
+        capfd.readouterr()
         index = build_report(tmp_path / f"out{jobs}", notebooks=notebooks, jobs=jobs)
+        ended = [line.split()[1] for line in capfd.readouterr().out.splitlines()[:-1]]
+        assert sorted(ended) == sorted([*sources, "replay"])
+        if jobs == 3:
+            assert ended[0] != "first", ended
         built[jobs] = {p.name: p.read_text() for p in index.parent.glob("*.html")
                        if p.name != "index.html"}
         records = sorted(p.name for p in (index.parent / "records").iterdir())
         assert records == sorted(p.name for p in (report.parent / "records").iterdir())
     assert built[1] == built[3] and sorted(built[1]) == [
-        "first.html", "mathematics.html", "replay.html", "second.html", "third.html"]
+        "first.html", "last.html", "mathematics.html", "replay.html", "second.html",
+        "third.html"]
+
+
+def test_two_notebooks_of_one_name_or_a_broken_file_are_one_line_errors(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    one, other = _writer(tmp_path / "a" / "x.ipynb", "a"), _writer(tmp_path / "b" / "x.ipynb", "b")
+    with pytest.raises(ReportError, match=r"^notebooks .*/a/x.ipynb and .*/b/x.ipynb have one "
+                                          r"name, 'x', and would make one page; rename one$"):
+        build_report(tmp_path / "out", notebooks=[one, other])
+    broken = tmp_path / "broken.ipynb"
+    broken.write_text("{ not a notebook")
+    with pytest.raises(ReportError, match=r"^notebook broken.ipynb failed: \w+: .+$") as info:
+        build_report(tmp_path / "out", notebooks=[broken, one], jobs=2)
+    assert "\n" not in str(info.value) and info.value.notebook == "broken.ipynb"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b", "broken.ipynb"]
+
+
+class FakeProvisioner:
+    def __init__(self, pid, pgid):
+        self.pid, self.pgid = pid, pgid
+
+
+def _sleeper(**kwargs) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"], **kwargs)
+
+
+def test_stopped_kernels_are_killed_with_their_group_or_alone():
+    """A kernel leading its own session dies with its group, even when registered after
+    stop(); a process in this process's group is killed alone; no pid, or this process,
+    registers nothing."""
+    leader = _sleeper(start_new_session=True)
+    code = ("import subprocess, sys, time\n"
+            "c = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(120)'])\n"
+            "print(c.pid, flush=True); time.sleep(120)")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                              start_new_session=True)
+    child = int(parent.stdout.readline())
+    alone = _sleeper()  # in pytest's process group
+    try:
+        assert kernel_target(FakeProvisioner(leader.pid, leader.pid)) == (leader.pid, True)
+        assert kernel_target(FakeProvisioner(alone.pid, os.getpgrp())) == (alone.pid, False)
+        assert kernel_target(FakeProvisioner(None, None)) is None
+        assert kernel_target(FakeProvisioner(os.getpid(), os.getpgrp())) is None
+        kernels = RunningKernels()
+        kernels.add(1, kernel_target(FakeProvisioner(alone.pid, os.getpgrp())))
+        kernels.add(2, kernel_target(FakeProvisioner(leader.pid, leader.pid)))
+        kernels.discard(2)  # ended: not killed
+        kernels.stop()
+        assert alone.wait(timeout=60) == -signal.SIGKILL
+        assert leader.poll() is None
+        kernels.add(3, kernel_target(FakeProvisioner(parent.pid, parent.pid)))  # after stop
+        assert parent.wait(timeout=60) == -signal.SIGKILL
+        deadline = time.monotonic() + 60
+        while alive(child) and time.monotonic() < deadline:  # reaped by init, not by us
+            time.sleep(0.05)
+        assert not alive(child)
+    finally:
+        for proc in (leader, parent, alone):
+            proc.kill()
+            proc.wait()
 
 
 @pytest.mark.parametrize("jobs", [0, -1, 1.5, True, "2"])
@@ -334,20 +413,27 @@ def test_jobs_must_be_a_whole_number(tmp_path, jobs):
     assert not (tmp_path / "out").exists()
 
 
-def test_ctrl_c_keeps_the_previous_report(report, tmp_path):
+@pytest.mark.parametrize("sigint_ignored", [False, True], ids=["sigint", "sigint-was-ignored"])
+def test_ctrl_c_keeps_the_previous_report(report, tmp_path, sigint_ignored):
+    """Ctrl-C stops the build, its kernel and what the kernel started, even in a process
+    started with SIGINT ignored (a shell's background job), as a kernel in the main thread
+    did; the previous report stays."""
     started = tmp_path / "started"
     slow = sleeping_notebook(tmp_path / "slow.ipynb", started)
     out = tmp_path / "build"
     shutil.copytree(report.parent, out)
     before = (out / "index.html").read_text()
-    proc = subprocess.Popen(_build_script(out, slow), stdout=subprocess.PIPE,
+    proc = subprocess.Popen(_build_script(out, slow, sigint_ignored), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while not started.exists() and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-    assert started.exists(), proc.communicate()
-    proc.send_signal(signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=60)
+    try:
+        deadline = time.monotonic() + 120
+        while not started.exists() and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+        assert started.exists(), proc.communicate()
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
     assert proc.returncode == 130, (stdout, stderr)
     assert stderr.strip().splitlines() == [f"interrupted: the report in {out} was not changed"]
     assert (out / "index.html").read_text() == before
