@@ -5,8 +5,8 @@
 text stops the build, naming the notebook and the cell; one notebook per core at a time),
 converts it to HTML, and composes the index from the records the notebooks wrote during this
 build: claims and their verdicts, safety margins, the solvers' agreement, figures and
-findings. The pages come from the Jinja2
-templates and the stylesheet in ``reports/``; this module only gathers and renders.
+findings. The pages come from the Jinja2 templates and the stylesheet in ``reports/``; this
+module only gathers and renders.
 
 Nothing of the user's is lost:
 
@@ -492,7 +492,8 @@ def _jobs(jobs, n_notebooks: int) -> int:
 def _run_notebooks(notebooks: list[Path], parts: Path, timeout: int, jobs: int, done) -> None:
     """Run ``notebooks``, ``jobs`` at a time, each writing its records into ``parts / stem``.
 
-    ``done(path, nb, seconds)`` is called in this thread as each finishes. On the first
+    ``done(k, nb, seconds)`` is called in this thread as notebook ``k`` (its place in
+    ``notebooks``) finishes. On the first
     failure (or Ctrl-C, or SIGTERM) the notebooks not started are dropped, the kernels of
     those running are killed (:class:`~safecbf.execute.RunningKernels`), and the error is
     raised once every thread has ended (a second Ctrl-C does not cut that short).
@@ -521,24 +522,22 @@ def _run_notebooks(notebooks: list[Path], parts: Path, timeout: int, jobs: int, 
                                 f"{_one_line(str(exc))}", path.name, None) from exc
         return nb, time.perf_counter() - t0
 
-    order = {path: k for k, path in enumerate(notebooks)}
     # Ctrl-C raises KeyboardInterrupt here even in a process that inherited SIGINT ignored
     # (started in the background by a shell), as it did when this thread ran the kernels.
     main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, signal.default_int_handler) if main else None
     pool = ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="safecbf-notebook")
     try:
-        futures = {pool.submit(run, path): path for path in notebooks}
+        futures = {pool.submit(run, path): k for k, path in enumerate(notebooks)}
         pending = set(futures)
         while pending:
             finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for future in sorted(finished, key=lambda f: order[futures[f]]):
-                path = futures[future]
+            for future in sorted(finished, key=futures.get):
                 try:
                     nb, seconds = future.result()
                 except NotebookError as exc:
                     raise ReportError(str(exc), exc.notebook, exc.cell) from None
-                done(path, nb, seconds)
+                done(futures[future], nb, seconds)
     except BaseException:
         while True:  # every thread ended before the caller removes what they write into
             try:
@@ -583,13 +582,13 @@ def _build_into(tmp: Path, notebooks: list[Path], timeout: int, edition: str,
     page_list = [{"href": p, "title": k} for k, p in pages.items()]
     timings = {}
     width = max((len(p.stem) for p in notebooks), default=0)
-    index_of = {path: k for k, path in enumerate(notebooks)}
 
-    def done(path: Path, nb, seconds: float) -> None:
+    def done(k: int, nb, seconds: float) -> None:
+        path = notebooks[k]
         timings[path.stem] = seconds
         if executed is not None:
             executed[path.stem] = nb
-        html = _notebook_html(nb, path.stem, _nav(env, page_list, index_of[path]), edition)
+        html = _notebook_html(nb, path.stem, _nav(env, page_list, k), edition)
         (tmp / pages[path.stem]).write_text(html, encoding="utf-8")
         _progress(f"[{len(timings)}/{len(notebooks)}] {path.stem:{width}s} {seconds:5.1f} s")
 
