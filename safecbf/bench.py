@@ -7,12 +7,16 @@ Prints, row by row as each is measured:
    agent-step, bytes recorded per agent-step, a cold run (a new process that imports safecbf
    and runs once, the compiled code loaded from the disk cache; for the paper run the median
    of :data:`COLD_REPEATS` such processes) and the warm run, and the process's peak memory;
-2. the per-QP peers: the exact solver's time per agent-step against cvxpy + Clarabel (the
+2. the floor (:func:`mathematics_floor`), one thread, for the paper run and the ring of
+   10^4: the run with states and with the summary against the mathematics alone (the same
+   compiled functions, without metrics, records or infeasibility policy), so that a target
+   can be read against what the mathematics itself costs on this machine;
+3. the per-QP peers: the exact solver's time per agent-step against cvxpy + Clarabel (the
    reference of :class:`~safecbf.qp.ClarabelQP`) and against Clarabel called directly with one
    solver reused for every QP (only its data updated);
-3. :func:`safecbf.sweep` of paper-size scenarios with one worker and with every core (new
+4. :func:`safecbf.sweep` of paper-size scenarios with one worker and with every core (new
    workers, and the same workers kept for later sweeps; medians of alternated sweeps);
-4. a machine reference, a fixed compiled loop's time per element, at the start and at the
+5. a machine reference, a fixed compiled loop's time per element, at the start and at the
    end, and in each run's process just before its warm runs: the column ``x ref`` is the
    run's time over it, comparable between days and between minutes of a shared machine.
 
@@ -34,7 +38,8 @@ import time
 import numpy as np
 from numba import njit
 
-from .errors import SafeCBFError
+from .disturbances import CONSTANT, plant
+from .errors import SafeCBFError, ScenarioError
 from .qp import row_names
 from .scenario import check_memory
 from .scenarios import BYTES_PER_AGENT
@@ -53,6 +58,12 @@ SWEEP_REPEATS = 3
 #: New processes timed for the paper run's cold start (the median is printed): one process
 #: measured 1.46 s and the next 1.66 s on this kind of machine.
 COLD_REPEATS = 5
+
+#: Rounds of :func:`mathematics_floor` (each times the floor, the run with states and with
+#: the summary, in turn, so that a slow minute slows all three).
+FLOOR_REPEATS = 5
+#: Its runs: fig3's whole run, and a ring of 10^4 agents, as in the rows above.
+FLOOR_RUNS = ((5, 50_000), (10_000, 300))
 
 #: Runs of at most this many agent-steps time their warm run three times (the median): one
 #: run of a few seconds on this kind of shared machine can take twice as long as the next.
@@ -343,6 +354,84 @@ def sweep_speedup(n_scenarios: int) -> dict:
     return out
 
 
+def mathematics_floor(scenario, steps: int, repeats: int = FLOOR_REPEATS,
+                      controller: str = "qp2") -> dict:
+    """One thread: the run against the mathematics it must compute, alternated in this process.
+
+    The run is :func:`safecbf.simulate` with ``threads=1``, ``record="states"`` and
+    ``"summary"``, timed by its time loop (``metadata["wall_time_s"]``); the floor is
+    ``mathematics_only`` of the controller's kernel module (:mod:`safecbf.kernels`): the
+    same functions, compiled the same way, without metrics, records, statuses or the
+    infeasibility policy. What the run takes beyond the floor is what those cost; a speed
+    target below the floor cannot be met by this mathematics on this machine.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    steps : int
+        Steps of each run.
+    repeats : int
+        Rounds of the three timings (the medians are returned).
+    controller : str
+
+    Returns
+    -------
+    dict
+        ``n``, ``steps``, and nanoseconds per agent-step: ``states_ns``, ``summary_ns``,
+        ``floor_ns``; ``same_states``: whether the floor ended in the run's final state
+        (bit for bit; expected where every agent-step is feasible), and
+        ``feasible_agent_steps``: the floor's agent-steps whose interval looked non-empty.
+
+    Raises
+    ------
+    ScenarioError
+        If the scenario has a disturbance (the floor applies a constant drift only).
+    """
+    from . import kernels
+    from .simulate import _kernel_constants, simulate
+
+    sc = scenario
+    pl = plant(sc)
+    if pl.kind != CONSTANT:
+        raise ScenarioError(f"the floor runs without a disturbance; scenario {sc.name!r} has "
+                            f"{sc.disturbance!r}", parameter="scenario")
+    mod = kernels.run_kernels(controller)
+    const = _kernel_constants(sc)
+    t_grid = np.arange(steps + 1) * sc.dt
+    lead_pos, lead_vel = sc.leader_state(t_grid)
+    used_vel = lead_vel if sc.leader_velocity_known else np.zeros_like(t_grid)
+    lead_pos, used_vel = np.ascontiguousarray(lead_pos), np.ascontiguousarray(used_vel)
+    csr = kernels.CSR(*const["csr"])
+    drift = np.ascontiguousarray(pl.params[0], dtype=float)
+    x0 = np.array(np.broadcast_to(np.asarray(sc.x1_0, dtype=float), (sc.n_agents,)))
+    v0 = np.array(np.broadcast_to(np.asarray(sc.x2_0, dtype=float), (sc.n_agents,)))
+
+    def floor() -> tuple[float, np.ndarray, np.ndarray, int]:
+        xa, xb = x0.copy(), v0.copy()
+        start = time.perf_counter()
+        feasible = mod.mathematics_only(0, steps, xa, xb, lead_pos, used_vel, csr, const["a0"],
+                             const["per_agent"], const["scalars"], pl.gain, drift, sc.dt,
+                             0.5 * sc.dt * sc.dt)
+        return time.perf_counter() - start, xa, xb, feasible
+
+    def run(record: str):
+        return simulate(sc, controller, record=record, steps=steps, threads=1)
+
+    last = run("states")
+    _, xa, xb, feasible = floor()  # compiles (or loads) before anything is timed
+    same = bool(np.array_equal(xa, last.x1[-1]) and np.array_equal(xb, last.x2[-1]))
+    del last
+    times: dict[str, list] = {"states_ns": [], "summary_ns": [], "floor_ns": []}
+    for _ in range(repeats):
+        times["floor_ns"].append(floor()[0])
+        for record in ("states", "summary"):
+            times[f"{record}_ns"].append(run(record).metadata["wall_time_s"])
+    per = 1e9 / (sc.n_agents * steps)
+    out = {k: float(np.median(v)) * per for k, v in times.items()}
+    out.update(n=sc.n_agents, steps=steps, same_states=same, feasible_agent_steps=int(feasible))
+    return out
+
+
 @njit(cache=False)
 def _reference(x, reps):
     total = 0.0
@@ -471,6 +560,7 @@ def _print_table(args) -> None:
         out(_line(*rows[-1]))
     out("targets: paper warm <= 30 ms, cold <= 1.5 s; 10^4 x 1000 states <= 60 ns/agent-step; "
         "10^5 x 10^4 summary <= 60 s and <= 2 GB")
+    _print_floor(out, args.sizes)
     peers = qp_peers()
     exact = paper["ns_per_agent_step"] * 1e-9
     out(f"\nper agent-QP: exact (compiled run, fig3) {exact * 1e9:.0f} ns; cvxpy + Clarabel "
@@ -489,6 +579,25 @@ def _print_table(args) -> None:
         "(target <= 60 s and >= 1.7x)")
     out(f"machine reference at the end: {machine_reference():.1f} ns per element  "
         f"load {_load()}")
+
+
+def _print_floor(out, sizes) -> None:
+    from .scenarios import paper, ring
+
+    out(f"\nthe floor, one thread (ns/agent-step of the time loop, medians of {FLOOR_REPEATS} "
+        "alternated rounds in this process): the run with states and with the summary "
+        "against the mathematics alone (the same compiled functions without metrics, "
+        "records or policy; a target below it is out of reach of this mathematics here)")
+    for n, steps in FLOOR_RUNS:
+        if n != 5 and n not in sizes:
+            continue
+        sc = paper("fig3") if n == 5 else ring(n, T=steps * 1e-3)
+        f = mathematics_floor(sc, steps)
+        label = "paper fig3" if n == 5 else f"ring {n}"
+        out(f"{label + f' x {steps}':>22} | states {f['states_ns']:6.1f} | summary "
+            f"{f['summary_ns']:6.1f} | mathematics alone {f['floor_ns']:6.1f} "
+            f"({f['floor_ns'] / f['states_ns']:.0%} of the states run) | ends in the run's "
+            f"state: {'yes' if f['same_states'] else 'no'} | load {_load()}")
 
 
 def _line(label: str, r: dict) -> str:

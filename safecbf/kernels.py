@@ -288,6 +288,34 @@ run_serial = njit(cache=CACHE, error_model=ERRORS, pipeline_class=_kernels.Disti
 
 
 @njit(cache=CACHE, error_model=ERRORS)
+def mathematics_only(k0, k1, xa, xb, lead_pos, used_vel, csr, a0, per_agent, scalars, gain,
+                     drift_now, dt, half_dt2):
+    """Steps k0 to k1 - 1 of the mathematics alone, in place on ``xa``, ``xb`` (the bench's floor).
+
+    What every step of the run must compute, in one loop over agents, one thread: the
+    consensus errors, (3), the CLF and controller rows, the closed form and the plant update,
+    the functions of ``run_serial``. Nothing else: no metrics, records, statuses, rounding
+    allowance or infeasibility policy (an agent whose interval looks empty gets the closed
+    form's clamped input). Returns how many agent-steps looked feasible. Where every one
+    does, and the plant has no disturbance, ``xa`` and ``xb`` end as the run's states.
+    """
+    n = xa.shape[0]
+    xi, xi_dot = np.empty(n), np.empty(n)
+    feasible = 0
+    STEP_SCALARS
+    for k in range(k0, k1):
+        C.consensus_errors_csr(csr.indptr, csr.indices, csr.data, a0, xa, xb, lead_pos[k],
+                               used_vel[k], xi, xi_dot)
+        for i in range(np.uint64(0), np.uint64(n)):
+            AGENT_ROWS
+            wi, _, oki, _, _, _, _ = closed_form(clf_ai, clf_bi, at_a, at0, sc)
+            feasible += oki
+            accel = gain[i] * wi + drift_now[i]
+            xa[i], xb[i] = plant_step(xa[i], xb[i], accel, dt, half_dt2)
+    return feasible
+
+
+@njit(cache=CACHE, error_model=ERRORS)
 def sample_metrics(k, xa, xb, x01, p, v, gamma, acc, series):
     """Accumulate sample ``k``'s state into ``acc`` and ``series`` (the step-by-step path)."""
     total_leader, total_reach = 0.0, 0.0
@@ -751,8 +779,10 @@ def run_kernels(controller: str) -> pytypes.ModuleType:
         blocks of agents; compiled on first call, or loaded from the disk cache; no array
         passed to ``run_serial`` may share memory with another, see
         :class:`DistinctArrays`: :func:`safecbf.simulate` is the caller that keeps this),
-        ``rows_at`` (rows and intervals at given states, bit for bit the run's) and
-        ``step`` (see :func:`step_kernel`).
+        ``rows_at`` (rows and intervals at given states, bit for bit the run's),
+        ``mathematics_only`` (the run's mathematics without metrics, records or policy:
+        the benchmark's floor, :func:`safecbf.bench.mathematics_floor`) and ``step`` (see
+        :func:`step_kernel`).
 
     Raises
     ------

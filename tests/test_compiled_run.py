@@ -385,3 +385,31 @@ def test_the_accumulator_functions_return_one_value_per_row_they_update():
     assert len(state) == len(STATE_ROWS) and len(inputs) == len(INPUT_ROWS)
     assert not set(STATE_ROWS) & set(INPUT_ROWS)
     assert max(STATE_ROWS + INPUT_ROWS) < len(ACC_ROWS)
+
+
+def test_the_benchmark_floor_computes_the_runs_mathematics(mixed_team):
+    """The bench's floor is the run without metrics, records and policy: the same states."""
+    from safecbf.bench import mathematics_floor
+
+    for sc, controller, steps in ((paper("fig3"), "qp2", 600), (mixed_team, "qp2", 600),
+                                  (ring(40, T=0.5), "qp1", 500)):
+        f = mathematics_floor(sc, steps, repeats=1, controller=controller)
+        assert f["same_states"], sc.name
+        assert f["feasible_agent_steps"] == sc.n_agents * steps
+        assert f["floor_ns"] > 0 and f["states_ns"] > 0 and f["summary_ns"] > 0
+    # QP1 is infeasible in fig2 from t = 11.627 s: the floor counts the run's infeasible steps
+    # (and ends in the same state: there the midpoint of the empty interval, clipped to the
+    # input bound, is the closed form's clamped input)
+    infeasible = simulate(paper("fig2"), "qp1", steps=12_000).summary()["infeasible"]["count"]
+    f = mathematics_floor(paper("fig2"), 12_000, repeats=1, controller="qp1")
+    assert infeasible > 0 and f["feasible_agent_steps"] == 5 * 12_000 - infeasible
+
+
+def test_the_benchmark_floor_refuses_a_disturbance():
+    from safecbf.bench import mathematics_floor
+    from safecbf.disturbances import outward
+
+    sc = paper("fig3").replace(T=0.1, true_mass=None)
+    sc = sc.replace(disturbance=outward(sc))
+    with pytest.raises(ValueError, match="the floor runs without a disturbance; scenario"):
+        mathematics_floor(sc, 10, repeats=1)
