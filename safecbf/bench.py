@@ -8,9 +8,9 @@ Prints, row by row as each is measured:
    and runs once, the compiled code loaded from the disk cache; for the paper run the median
    of :data:`COLD_REPEATS` such processes) and the warm run, and the process's peak memory;
 2. the floor (:func:`mathematics_floor`), one thread, for the paper run and the ring of
-   10^4: the run with states and with the summary against the mathematics alone (the same
-   compiled functions, without metrics, records or infeasibility policy), so that a target
-   can be read against what the mathematics itself costs on this machine;
+   10^4: the run with states and with the summary against the mathematics alone (the run's
+   own compiled loops of QPs and plant update, without metrics, records or infeasibility
+   policy), so that a target can be read against what the mathematics costs on this machine;
 3. the per-QP peers: the exact solver's time per agent-step against cvxpy + Clarabel (the
    reference of :class:`~safecbf.qp.ClarabelQP`) and against Clarabel called directly with one
    solver reused for every QP (only its data updated);
@@ -63,7 +63,7 @@ COLD_REPEATS = 5
 #: the summary, in turn, so that a slow minute slows all three).
 FLOOR_REPEATS = 5
 #: Its runs: fig3's whole run, and a ring of 10^4 agents, as in the rows above.
-FLOOR_RUNS = ((5, 50_000), (10_000, 300))
+FLOOR_RUNS = ((5, 50_000), (10_000, 1000))
 
 #: Runs of at most this many agent-steps time their warm run three times (the median): one
 #: run of a few seconds on this kind of shared machine can take twice as long as the next.
@@ -361,9 +361,10 @@ def mathematics_floor(scenario, steps: int, repeats: int = FLOOR_REPEATS,
     The run is :func:`safecbf.simulate` with ``threads=1``, ``record="states"`` and
     ``"summary"``, timed by its time loop (``metadata["wall_time_s"]``); the floor is
     ``mathematics_only`` of the controller's kernel module (:mod:`safecbf.kernels`): the
-    same functions, compiled the same way, without metrics, records, statuses or the
-    infeasibility policy. What the run takes beyond the floor is what those cost; a speed
-    target below the floor cannot be met by this mathematics on this machine.
+    run's own loops of consensus errors, QPs and plant update, compiled as the one-thread
+    run is, without metrics, records, statuses or the infeasibility policy. What the run
+    takes beyond the floor is what those cost; a speed target below the floor needs the
+    mathematics itself to run faster, not less bookkeeping around it.
 
     Parameters
     ----------
@@ -385,10 +386,11 @@ def mathematics_floor(scenario, steps: int, repeats: int = FLOOR_REPEATS,
     Raises
     ------
     ScenarioError
-        If the scenario has a disturbance (the floor applies a constant drift only).
+        If the scenario's drift is not constant (a disturbance; the floor applies the
+        constant drift of the model, or none for a true mass, only).
     """
     from . import kernels
-    from .simulate import _kernel_constants, simulate
+    from .simulate import _kernel_constants, leader_samples, simulate
 
     sc = scenario
     pl = plant(sc)
@@ -397,14 +399,10 @@ def mathematics_floor(scenario, steps: int, repeats: int = FLOOR_REPEATS,
                             f"{sc.disturbance!r}", parameter="scenario")
     mod = kernels.run_kernels(controller)
     const = _kernel_constants(sc)
-    t_grid = np.arange(steps + 1) * sc.dt
-    lead_pos, lead_vel = sc.leader_state(t_grid)
-    used_vel = lead_vel if sc.leader_velocity_known else np.zeros_like(t_grid)
-    lead_pos, used_vel = np.ascontiguousarray(lead_pos), np.ascontiguousarray(used_vel)
+    _, lead_pos, _, used_vel = leader_samples(sc, steps)
     csr = kernels.CSR(*const["csr"])
-    drift = np.ascontiguousarray(pl.params[0], dtype=float)
-    x0 = np.array(np.broadcast_to(np.asarray(sc.x1_0, dtype=float), (sc.n_agents,)))
-    v0 = np.array(np.broadcast_to(np.asarray(sc.x2_0, dtype=float), (sc.n_agents,)))
+    drift = np.array(pl.params[0], dtype=float)  # the constant drift, as the run's
+    x0, v0 = np.array(sc.x1_0, dtype=float), np.array(sc.x2_0, dtype=float)
 
     def floor() -> tuple[float, np.ndarray, np.ndarray, int]:
         xa, xb = x0.copy(), v0.copy()
@@ -586,8 +584,9 @@ def _print_floor(out, sizes) -> None:
 
     out(f"\nthe floor, one thread (ns/agent-step of the time loop, medians of {FLOOR_REPEATS} "
         "alternated rounds in this process): the run with states and with the summary "
-        "against the mathematics alone (the same compiled functions without metrics, "
-        "records or policy; a target below it is out of reach of this mathematics here)")
+        "against the mathematics alone (the run's own loops of QPs and plant update, "
+        "without metrics, records or policy: a target below it needs faster mathematics, "
+        "not less bookkeeping)")
     for n, steps in FLOOR_RUNS:
         if n != 5 and n not in sizes:
             continue

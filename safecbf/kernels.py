@@ -287,31 +287,31 @@ def _run(k0, k1, every, policy, n_blocks, xa, xb, lead_pos, used_vel, csr, a0, p
 run_serial = njit(cache=CACHE, error_model=ERRORS, pipeline_class=_kernels.DistinctArrays)(_run)
 
 
-@njit(cache=CACHE, error_model=ERRORS)
+@njit(cache=CACHE, error_model=ERRORS, pipeline_class=_kernels.DistinctArrays)
 def mathematics_only(k0, k1, xa, xb, lead_pos, used_vel, csr, a0, per_agent, scalars, gain,
                      drift_now, dt, half_dt2):
     """Steps k0 to k1 - 1 of the mathematics alone, in place on ``xa``, ``xb`` (the bench's floor).
 
-    What every step of the run must compute, in one loop over agents, one thread: the
-    consensus errors, (3), the CLF and controller rows, the closed form and the plant update,
-    the functions of ``run_serial``. Nothing else: no metrics, records, statuses, rounding
-    allowance or infeasibility policy (an agent whose interval looks empty gets the closed
-    form's clamped input). Returns how many agent-steps looked feasible. Where every one
-    does, and the plant has no disturbance, ``xa`` and ``xb`` end as the run's states.
+    What every step of the run must compute, one thread, in the run's own loops and
+    compiled as ``run_serial`` is (no argument shares memory with another): the consensus
+    errors, then AGENT_QPS ((3), the CLF and controller rows, the closed form) and the plant
+    update of every agent. Nothing else: no metrics, records, statuses, rounding allowance or
+    infeasibility policy (an agent whose interval looks empty gets the closed form's clamped
+    input). Returns how many agent-steps looked feasible. Where every one does, and the
+    drift is constant, ``xa`` and ``xb`` end as the run's states.
     """
     n = xa.shape[0]
     xi, xi_dot = np.empty(n), np.empty(n)
+    w, delta, lower, upper = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    settled = np.empty(n, dtype=np.bool_)
     feasible = 0
-    STEP_SCALARS
     for k in range(k0, k1):
         C.consensus_errors_csr(csr.indptr, csr.indices, csr.data, a0, xa, xb, lead_pos[k],
                                used_vel[k], xi, xi_dot)
+        AGENT_QPS(0, n)
         for i in range(np.uint64(0), np.uint64(n)):
-            AGENT_ROWS
-            wi, _, oki, _, _, _, _ = closed_form(clf_ai, clf_bi, at_a, at0, sc)
-            feasible += oki
-            accel = gain[i] * wi + drift_now[i]
-            xa[i], xb[i] = plant_step(xa[i], xb[i], accel, dt, half_dt2)
+            PLANT_STEP
+            feasible += settled[i]
     return feasible
 
 
@@ -362,6 +362,15 @@ clf_bi = C.clf_condition(0.0, s)
 clf_ai = C.clf_condition(1.0, s) - clf_bi
 at0 = ROWS(0.0, s)
 at_a = C.tuple_difference(ROWS(1.0, s), at0)
+""",
+    # agent i's input w[i] applied to the plant over one period (the exact zero-order hold,
+    # :func:`~safecbf.simulate.plant_step`): xa[i], xb[i] updated, x1_old, x2_old, x2_new
+    # and accel kept for the metrics
+    "PLANT_STEP": """\
+x1_old, x2_old = xa[i], xb[i]
+accel = gain[i] * w[i] + drift_now[i]
+x1_new, x2_new = plant_step(x1_old, x2_old, accel, dt, half_dt2)
+xa[i], xb[i] = x1_new, x2_new
 """,
     # agent i's QP alone: AGENT_ROWS and the closed form with its rounding allowance.
     # Writes col_a, col_b (the rows' a and b) and clf_ai, clf_bi, wi, di, ok, lo, up.
@@ -417,10 +426,7 @@ if record_step:
         for i in range(np.uint64(LO), np.uint64(HI)):
             rec_lower[j, i], rec_upper[j, i] = lower[i], upper[i]
 for i in range(np.uint64(LO), np.uint64(HI)):
-    x1_old, x2_old = xa[i], xb[i]
-    accel = gain[i] * w[i] + drift_now[i]
-    x1_new, x2_new = plant_step(x1_old, x2_old, accel, dt, half_dt2)
-    xa[i], xb[i] = x1_new, x2_new
+    PLANT_STEP
     ACCUMULATE_INPUT(w[i], status[i], g[i], q[i], x1_old, x2_old, x2_new, accel, p[i])
 if record_next:
     for i in range(np.uint64(LO), np.uint64(HI)):

@@ -1484,12 +1484,7 @@ def simulate(
         mod = kernels_for_metrics(controller)
     setup_time = time.perf_counter() - setup_start  # compilation, not counted in step_time
 
-    t_grid = np.arange(n_total + 1) * sc.dt  # the first n_total + 1 instants of time_grid
-    lead_pos, lead_vel = sc.leader_state(t_grid)
-    if sc.n_steps + 1 > LEADER_CHECK_POINTS:  # the scenario checked only a sample
-        sc._check_leader_speed(t_grid, lead_vel)
-    used_vel = lead_vel if sc.leader_velocity_known else np.zeros_like(t_grid)
-    lead_pos, used_vel = np.ascontiguousarray(lead_pos), np.ascontiguousarray(used_vel)
+    t_grid, lead_pos, lead_vel, used_vel = leader_samples(sc, n_total)
 
     keep = record != "summary"
     full = record == "full"
@@ -1639,6 +1634,32 @@ def kernels_for_metrics(controller: str):
         return kernels.run_kernels(controller)
     except ScenarioError:
         return kernels.run_kernels("clf")
+
+
+def leader_samples(sc: Scenario, n_total: int) -> tuple[np.ndarray, ...]:
+    """Return the first ``n_total + 1`` instants, the leader's state and the velocity used.
+
+    The velocity the followers use is the leader's where the scenario says they know it,
+    else zero. The leader's speed is checked at every instant where the scenario checked
+    only a sample of them.
+
+    Parameters
+    ----------
+    sc : Scenario
+    n_total : int
+        Steps.
+
+    Returns
+    -------
+    t_grid, lead_pos, lead_vel, used_vel : ndarray, shape (n_total + 1,)
+        ``lead_pos`` and ``used_vel`` C-contiguous, as the compiled run takes them.
+    """
+    t_grid = np.arange(n_total + 1) * sc.dt  # the first n_total + 1 instants of time_grid
+    lead_pos, lead_vel = sc.leader_state(t_grid)
+    if sc.n_steps + 1 > LEADER_CHECK_POINTS:  # the scenario checked only a sample
+        sc._check_leader_speed(t_grid, lead_vel)
+    used_vel = lead_vel if sc.leader_velocity_known else np.zeros_like(t_grid)
+    return t_grid, np.ascontiguousarray(lead_pos), lead_vel, np.ascontiguousarray(used_vel)
 
 
 def _run_compiled(mod, sc, n_total, every, policy, n_threads, xa, xb, lead_pos, used_vel,

@@ -8,7 +8,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from safecbf import InfeasibleStepError, SimulationResult, simulate
+from safecbf import InfeasibleStepError, ScenarioError, SimulationResult, simulate
 from safecbf import constraints as C
 from safecbf.scenarios import PAPER_CONTROLLER, paper, ring
 
@@ -392,17 +392,20 @@ def test_the_benchmark_floor_computes_the_runs_mathematics(mixed_team):
     from safecbf.bench import mathematics_floor
 
     for sc, controller, steps in ((paper("fig3"), "qp2", 600), (mixed_team, "qp2", 600),
+                                  (paper("fig4").replace(T=1.0), "qp2", 1000),
                                   (ring(40, T=0.5), "qp1", 500)):
         f = mathematics_floor(sc, steps, repeats=1, controller=controller)
         assert f["same_states"], sc.name
         assert f["feasible_agent_steps"] == sc.n_agents * steps
         assert f["floor_ns"] > 0 and f["states_ns"] > 0 and f["summary_ns"] > 0
-    # QP1 is infeasible in fig2 from t = 11.627 s: the floor counts the run's infeasible steps
-    # (and ends in the same state: there the midpoint of the empty interval, clipped to the
-    # input bound, is the closed form's clamped input)
+    # QP1 is infeasible in fig2 from t = 11.627 s (and no step is rescued by the rounding
+    # allowance): the floor counts the run's infeasible steps. It even ends in the run's
+    # state, by a property of fig2: its empty intervals lie above the input bound q g, so
+    # the midpoint policy's input, clipped to the bound, is the closed form's clamped one.
     infeasible = simulate(paper("fig2"), "qp1", steps=12_000).summary()["infeasible"]["count"]
     f = mathematics_floor(paper("fig2"), 12_000, repeats=1, controller="qp1")
     assert infeasible > 0 and f["feasible_agent_steps"] == 5 * 12_000 - infeasible
+    assert f["same_states"]
 
 
 def test_the_benchmark_floor_refuses_a_disturbance():
@@ -411,5 +414,7 @@ def test_the_benchmark_floor_refuses_a_disturbance():
 
     sc = paper("fig3").replace(T=0.1, true_mass=None)
     sc = sc.replace(disturbance=outward(sc))
-    with pytest.raises(ValueError, match="the floor runs without a disturbance; scenario"):
+    with pytest.raises(ScenarioError, match="the floor runs without a disturbance; scenario") \
+            as caught:
         mathematics_floor(sc, 10, repeats=1)
+    assert caught.value.parameter == "scenario" and isinstance(caught.value, ValueError)
