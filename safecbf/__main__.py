@@ -73,7 +73,7 @@ def _fmt_summary(s: dict) -> str:
 
 
 def _whole_number(text: str) -> int:
-    """Return ``text`` as a whole number >= 1, else refuse it (``--jobs``)."""
+    """Return ``text`` as a whole number >= 1, else refuse it (``--jobs``, ``--draws``)."""
     try:
         value = int(text)
     except ValueError:
@@ -138,7 +138,7 @@ def _build_parser() -> argparse.ArgumentParser:
                     "claim needs, judge C2, C3, C5, C7, C8 in every scenario by the ledger's "
                     "criterion, print one line per claim and write the table (one row per "
                     "scenario).")
-    rob.add_argument("--draws", type=int, default=1000,
+    rob.add_argument("--draws", type=_whole_number, default=1000,
                      help="scenarios to draw (5 simulations each; default 1000)")
     rob.add_argument("--seed", type=int, default=0, help="seed of the draws (default 0)")
     rob.add_argument("--out", required=True, metavar="TABLE",
@@ -263,6 +263,8 @@ def read_sweep_file(path) -> dict:
     try:
         text = p.read_bytes()
         spec = tomllib.loads(text.decode()) if p.suffix.lower() == ".toml" else json.loads(text)
+    except FileNotFoundError:
+        raise ScenarioError(f"sweep file {p}: no such file", parameter="file") from None
     except (OSError, ValueError) as exc:
         raise ScenarioError(f"sweep file {p}: {type(exc).__name__}: {exc}",
                             parameter="file") from None

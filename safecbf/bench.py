@@ -8,9 +8,10 @@ Prints, row by row as each is measured:
    and runs once, the compiled code loaded from the disk cache; for the paper run the median
    of :data:`COLD_REPEATS` such processes) and the warm run, and the process's peak memory;
 2. the floor (:func:`mathematics_floor`), one thread, for the paper run and the ring of
-   10^4: the run with states and with the summary against the mathematics alone (the run's
-   own compiled loops of QPs and plant update, without metrics, records or infeasibility
-   policy), so that a target can be read against what the mathematics costs on this machine;
+   10^4 (or the largest smaller size given): the run with states and with the summary
+   against the mathematics alone (the run's own compiled loops of QPs and plant update,
+   without metrics, records or infeasibility policy), so that a target can be read against
+   what the mathematics costs on this machine;
 3. the per-QP peers: the exact solver's time per agent-step against cvxpy + Clarabel (the
    reference of :class:`~safecbf.qp.ClarabelQP`) and against Clarabel called directly with one
    solver reused for every QP (only its data updated);
@@ -62,7 +63,8 @@ COLD_REPEATS = 5
 #: Rounds of :func:`mathematics_floor` (each times the floor, the run with states and with
 #: the summary, in turn, so that a slow minute slows all three).
 FLOOR_REPEATS = 5
-#: Its runs: fig3's whole run, and a ring of 10^4 agents, as in the rows above.
+#: Its runs: fig3's whole run, and a ring of 10^4 agents, as in the rows above (with
+#: ``--sizes`` and no 10^4 among them: the largest size below it).
 FLOOR_RUNS = ((5, 50_000), (10_000, 1000))
 
 #: Runs of at most this many agent-steps time their warm run three times (the median): one
@@ -561,7 +563,8 @@ def _print_table(args) -> None:
     _print_floor(out, args.sizes)
     peers = qp_peers()
     exact = paper["ns_per_agent_step"] * 1e-9
-    out(f"\nper agent-QP: exact (compiled run, fig3) {exact * 1e9:.0f} ns; cvxpy + Clarabel "
+    out(f"\nper agent-QP: exact {exact * 1e9:.0f} ns (fig3's whole compiled run per "
+        f"agent-step, so at most the QP's time); cvxpy + Clarabel "
         f"{peers['cvxpy_clarabel_s'] * 1e6:.1f} us ({peers['cvxpy_clarabel_s'] / exact:.0f}x); "
         f"Clarabel direct, reused solver {peers['clarabel_direct_s'] * 1e6:.1f} us "
         f"({peers['clarabel_direct_s'] / exact:.0f}x)")
@@ -582,21 +585,23 @@ def _print_table(args) -> None:
 def _print_floor(out, sizes) -> None:
     from .scenarios import paper, ring
 
-    out(f"\nthe floor, one thread (ns/agent-step of the time loop, medians of {FLOOR_REPEATS} "
-        "alternated rounds in this process): the run with states and with the summary "
-        "against the mathematics alone (the run's own loops of QPs and plant update, "
-        "without metrics, records or policy: a target below it needs faster mathematics, "
-        "not less bookkeeping)")
-    for n, steps in FLOOR_RUNS:
-        if n != 5 and n not in sizes:
-            continue
+    out(f"\nthe floor, one thread: ns/agent-step of the time loop alone (the rows above time "
+        f"the whole simulate call),\nmedians of {FLOOR_REPEATS} alternated rounds in this "
+        "process. 'mathematics alone' is the run's own loops of QPs and plant update without "
+        "metrics,\nrecords or policy: a target below it needs faster mathematics, not less "
+        "bookkeeping around it")
+    rings = [n for n in sizes if n <= FLOOR_RUNS[1][0]]
+    runs = [FLOOR_RUNS[0]] + ([(max(rings), FLOOR_RUNS[1][1])] if rings else [])
+    for n, steps in runs:
         sc = paper("fig3") if n == 5 else ring(n, T=steps * 1e-3)
         f = mathematics_floor(sc, steps)
         label = "paper fig3" if n == 5 else f"ring {n}"
+        alone_ms = f["floor_ns"] * n * steps * 1e-6
         out(f"{label + f' x {steps}':>22} | states {f['states_ns']:6.1f} | summary "
-            f"{f['summary_ns']:6.1f} | mathematics alone {f['floor_ns']:6.1f} "
-            f"({f['floor_ns'] / f['states_ns']:.0%} of the states run) | ends in the run's "
-            f"state: {'yes' if f['same_states'] else 'no'} | load {_load()}")
+            f"{f['summary_ns']:6.1f} | mathematics alone {f['floor_ns']:6.1f} = "
+            f"{alone_ms:.0f} ms for the run ({f['floor_ns'] / f['states_ns']:.0%} of the "
+            f"states run) | ends in the run's state: {'yes' if f['same_states'] else 'no'} | "
+            f"load {_load()}")
 
 
 def _line(label: str, r: dict) -> str:

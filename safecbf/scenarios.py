@@ -360,7 +360,8 @@ def vary(base: Scenario, n: int | None = None, seed: int | None = None,
     ------
     ScenarioError
         If a name is not a Scenario field, a range is not a list or a (low, high) pair, or
-        ``n`` is not a whole number >= 1.
+        ``n`` is not a whole number >= 1; or if the scenario model refuses a combination
+        (the message names the scenario and its values, then the model's reason).
     """
     import dataclasses
     import itertools
@@ -401,4 +402,21 @@ def vary(base: Scenario, n: int | None = None, seed: int | None = None,
                 else:
                     combo[name] = values[int(rng.integers(len(values)))]
             combos.append(combo)
-    return [base.replace(name=f"{base.name}-{i}", **combo) for i, combo in enumerate(combos)]
+    out = []
+    for i, combo in enumerate(combos):
+        try:
+            out.append(base.replace(name=f"{base.name}-{i}", **combo))
+        except ScenarioError as exc:  # say which combination, the values as drawn
+            values = ", ".join(f"{k} = {_short(v)}" for k, v in combo.items())
+            raise ScenarioError(f"vary: scenario {base.name}-{i} ({values}): {exc}",
+                                parameter=exc.parameter, agent=exc.agent) from None
+    return out
+
+
+def _short(value) -> str:
+    """Return a drawn value as a message shows it: numbers to 6 significant digits."""
+    if isinstance(value, float | np.floating):
+        return f"{value:.6g}"
+    if isinstance(value, list | tuple | np.ndarray):
+        return "[" + ", ".join(_short(v) for v in value) + "]"
+    return repr(value)

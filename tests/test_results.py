@@ -450,6 +450,11 @@ def test_cli_help_is_plain_text(capsys):
     (("simulate", "fig3", "--steps", "1.5"), "invalid int value: '1.5'"),
     (("simulate", "fig9"), "invalid choice: 'fig9'"),
     (("simulate", "fig3", "--out", "x.json"), "one .npz file"),
+    (("robustness", "--draws", "-1", "--out", "r.csv"),
+     "argument --draws: '-1', expected a whole number >= 1"),
+    (("robustness", "--draws", "0", "--out", "r.csv"), "argument --draws: '0', expected"),
+    (("sweep", "no-such-sweep.toml", "--out", "t.csv"),
+     "error: sweep file no-such-sweep.toml: no such file"),
 ])
 def test_cli_errors_are_one_line(capsys, args, match):
     from safecbf.__main__ import main

@@ -148,6 +148,11 @@ def test_vary_grid_and_draws():
         vary(base, pp=[1.0])
     with pytest.raises(ScenarioError, match="give n= to draw"):
         vary(base, p=(2.0, 4.0))
+    # a combination the model refuses: the message names it, the model's reason follows
+    with pytest.raises(ScenarioError, match=r"^vary: scenario fig3-0 \(p = 2, alpha = 0\.1\): "
+                       r"agent 1 \(index 0\): true_mass") as caught:
+        vary(base, p=[2.0, 3.0], alpha=[0.1, 0.5])
+    assert caught.value.parameter == "true_mass" and caught.value.agent == 0
 
 
 def test_sweep_rows_equal_single_runs_in_one_process(scenarios):
