@@ -409,9 +409,9 @@ def mathematics_floor(scenario, steps: int, repeats: int = FLOOR_REPEATS,
     def floor() -> tuple[float, np.ndarray, np.ndarray, int]:
         xa, xb = x0.copy(), v0.copy()
         start = time.perf_counter()
-        feasible = mod.mathematics_only(0, steps, xa, xb, lead_pos, used_vel, csr, const["a0"],
-                             const["per_agent"], const["scalars"], pl.gain, drift, sc.dt,
-                             0.5 * sc.dt * sc.dt)
+        feasible = mod.mathematics_only(0, steps, xa, xb, lead_pos, used_vel, csr,
+                                        const["a0"], const["per_agent"], const["scalars"],
+                                        pl.gain, drift, sc.dt, 0.5 * sc.dt * sc.dt)
         return time.perf_counter() - start, xa, xb, feasible
 
     def run(record: str):
