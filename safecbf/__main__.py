@@ -22,6 +22,9 @@ EPILOG = """examples:
   python -m safecbf report
   python -m safecbf sweep sweep.toml --out table.csv
   python -m safecbf robustness --draws 1000 --out robustness.parquet
+  python -m safecbf course --out course
+  python -m safecbf grade submissions/ --out gradebook.csv
+  python -m safecbf warm
 
 Errors are reported in one line (exit status 2 for bad input or a failed run, 1 for an
 unexpected error, 130 on Ctrl-C); --debug shows the traceback. A run that stops early
@@ -91,7 +94,7 @@ def _build_parser() -> argparse.ArgumentParser:
     debug_help = "on an error, show the full traceback instead of one line"
     parser.add_argument("--debug", action="store_true", help=debug_help)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser,
-                                metavar="{simulate,sweep,robustness,report}")
+                                metavar="{simulate,sweep,robustness,report,course,grade,warm}")
     sim = sub.add_parser(
         "simulate", help="simulate a paper scenario and print a summary",
         description="Simulate one of the paper's scenarios and print a summary; with --out, "
@@ -162,6 +165,42 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="notebooks run at once, each in its own kernel (default: one per "
                           "core)")
     rep.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                     help=debug_help)
+    crs = sub.add_parser(
+        "course", help="write the graded assignments: student/, autograder/, solutions/",
+        description="Build the course from the notebooks as they are in the repository: "
+                    "student notebooks (every graded answer replaced by a scaffold, public "
+                    "tests and grader.check cells), autograder zips (hidden tests included; "
+                    "for 'otter run' and Gradescope) and the teacher's solutions.")
+    crs.add_argument("--out", default="course",
+                     help="course directory: new, empty, or an earlier course (anything else "
+                          "is refused); default course")
+    crs.add_argument("--jobs", type=_whole_number, default=None,
+                     help="notebooks assigned at once (default: one per core)")
+    crs.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                     help=debug_help)
+    grd = sub.add_parser(
+        "grade", help="grade submitted notebooks locally, write one gradebook",
+        description="Grade every notebook under SUBMISSIONS (one folder per student, or one "
+                    "notebook per student) with 'otter run', one per core at a time, and "
+                    "write a gradebook: one row per student, one column per question, with "
+                    "totals and a message for a notebook that failed to run.")
+    grd.add_argument("submissions", help="directory of submitted notebooks")
+    grd.add_argument("--out", default="gradebook.csv",
+                     help="gradebook CSV (an existing file is replaced only if it is a "
+                          "gradebook); default gradebook.csv")
+    grd.add_argument("--autograder", default="course/autograder",
+                     help="the autograder zips 'course' wrote (default course/autograder)")
+    grd.add_argument("--jobs", type=_whole_number, default=None,
+                     help="submissions graded at once (default: one per core)")
+    grd.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                     help=debug_help)
+    wrm = sub.add_parser(
+        "warm", help="compile every controller the notebooks use, into the disk cache",
+        description="Compile the exact solver's run for every controller the notebooks use, "
+                    "so that the first cell of a class (or a JupyterHub image) does not wait "
+                    "20-40 s per controller. Prints one line per controller.")
+    wrm.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                      help=debug_help)
     return parser
 
@@ -381,6 +420,30 @@ def _report(args) -> int:
     return 0
 
 
+def _course(args) -> int:
+    from .course import build_course
+
+    build_course(args.out, jobs=args.jobs)
+    return 0
+
+
+def _grade(args) -> int:
+    from .course import grade
+
+    table = grade(args.submissions, args.out, autograder=args.autograder, jobs=args.jobs)
+    failed = int((table["messages"] != "").sum())
+    print(f"wrote {args.out}: {len(table)} students"
+          + (f", {failed} with a message" if failed else ""))
+    return 0
+
+
+def _warm(args) -> int:
+    from .course import warm
+
+    warm()
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line.
 
@@ -407,6 +470,8 @@ def main(argv: list[str] | None = None) -> int:
             return _sweep(args)
         if args.command == "robustness":
             return _robustness(args)
+        if args.command in ("course", "grade", "warm"):
+            return {"course": _course, "grade": _grade, "warm": _warm}[args.command](args)
         return _report(args)
     except KeyboardInterrupt as exc:
         if args.debug:

@@ -39,6 +39,7 @@ import time
 from pathlib import Path
 
 from .claims import CLAIMS, VERDICTS
+from .course import for_edition
 from .errors import SafeCBFError
 from .execute import NotebookError, RunningKernels, run_notebook
 from .scenarios import (
@@ -70,7 +71,6 @@ MATHJAX_LOCAL_CONFIG = """MathJax.Hub.Config({menuSettings: {renderer: "NativeMM
                imageFont: null}});
 MathJax.Ajax.loadComplete("[MathJax]/config/safecbf.js");
 """
-ANSWER_TAG = "answer"
 #: Where a claim is not reproduced, what we think the reason is (no numbers: those are in
 #: the claim's record and the findings).
 WHY_NOT = {
@@ -104,18 +104,24 @@ class ReportError(SafeCBFError):
 
 
 # --------------------------------------------------------------------------- the target
-def _check_target(out: Path) -> None:
-    """Refuse a target that is a file, or a directory holding files we did not write."""
+def _check_target(out: Path, marker: str = MARKER, what: str = "report",
+                  error: type[SafeCBFError] = None) -> None:
+    """Refuse a target that is a file, or a directory holding files we did not write.
+
+    ``marker`` names the file that says safecbf wrote the directory (a report's, a
+    course's); ``what`` names the thing for the message; ``error`` is the class raised.
+    """
+    error = error or ReportError
     if out.exists() and not out.is_dir():
-        raise ReportError(f"--out {out} is a file, not a directory; the report is a directory "
-                          "of pages: choose a new directory, an empty one or an earlier report")
-    if out.is_dir() and not (out / MARKER).exists():
+        raise error(f"--out {out} is a file, not a directory; the {what} is a directory: "
+                    f"choose a new directory, an empty one or an earlier {what}")
+    if out.is_dir() and not (out / marker).exists():
         foreign = sorted(p.name for p in out.iterdir())
         if foreign:
             shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
-            raise ReportError(
+            raise error(
                 f"--out {out} holds files that safecbf did not write ({shown}); nothing was "
-                "touched. Choose a new or empty directory, or one holding an earlier report")
+                f"touched. Choose a new or empty directory, or one holding an earlier {what}")
 
 
 @contextlib.contextmanager
@@ -189,14 +195,10 @@ def _nav(env, pages: list[dict], index: int | None) -> str:
 
 def _notebook_html(nb, title: str, nav: str, edition: str) -> str:
     from nbconvert import HTMLExporter
-    from nbconvert.preprocessors import TagRemovePreprocessor
 
-    nb = _without_widgets(nb)
+    nb = for_edition(_without_widgets(nb), edition)  # answers, tests, report cells: teacher's
     exporter = HTMLExporter(template_name="lab")
     exporter.mathjax_url = f"mathjax/MathJax.js?config={MATHJAX_CONFIG}"
-    if edition == "student":
-        exporter.register_preprocessor(TagRemovePreprocessor(remove_cell_tags={ANSWER_TAG}),
-                                       enabled=True)
     body, _ = exporter.from_notebook_node(nb, resources={"metadata": {"name": title}})
     # require.js is fetched from a CDN by the lab template and only serves widgets, which
     # the static pages do not run; the report must open offline.

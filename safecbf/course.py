@@ -1,0 +1,716 @@
+"""The course: graded assignments built from the classroom notebooks, and a local gradebook.
+
+The notebooks in ``notebooks/`` are the teacher's: each graded question is written in
+otter-grader's notebook format (raw cells ``# BEGIN QUESTION`` … ``# END QUESTION`` around
+the prompt, the solution between ``# BEGIN SOLUTION`` and ``# END SOLUTION``, and its tests
+between ``# BEGIN TESTS`` and ``# END TESTS``; a test cell is hidden when its config says
+``hidden: true``). Two tags of ours mark what a student must not see:
+
+``answer``
+    a cell that answers a *Predict, then run* prompt (the prediction itself is graded in a
+    question before it);
+``report``
+    a cell that only serves the reproduction report (records, ledger entries).
+
+:func:`build_course` (``make course``, ``python -m safecbf course --out DIR``) runs
+``otter assign`` on every notebook that has a question and writes
+
+* ``student/NN_*.ipynb``: each solution replaced by a scaffold (``...`` where the student
+  writes), a ``grader.check("qN")`` cell after it, the public tests, and no answer, hidden
+  test, ``answer`` or ``report`` cell;
+* ``autograder/NN_*.zip``: the tests, hidden ones included, for ``otter run`` and Gradescope
+  (with this package's source and the pinned environment as its requirements);
+* ``solutions/NN_*.ipynb``: the teacher's notebooks, every answer present.
+
+:func:`grade` (``python -m safecbf grade SUBMISSIONS --out gradebook.csv``) runs
+``otter run`` on every submitted notebook, one per core at a time, and writes one row per
+student, one column per question and the totals. A notebook that fails to run gets zero for
+what it did not reach and a message in its row; nothing crashes the gradebook.
+
+:func:`for_edition` gives the cells a page of the report shows: the student's page has the
+scaffolds and none of the above; the teacher's has everything but otter's markers.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import SafeCBFError
+
+__all__ = [
+    "ANSWER_TAG", "COURSE_MARKER", "REPORT_TAG", "CourseError", "build_course",
+    "for_edition", "grade", "questions",
+]
+
+ROOT = Path(__file__).resolve().parent.parent
+NOTEBOOKS = ROOT / "notebooks"
+ANSWER_TAG = "answer"
+REPORT_TAG = "report"
+#: The key of our own cell metadata: ``{"mistake": {"old": ..., "new": ...}}`` on a solution
+#: cell plants a plausible mistake the hidden tests must catch (the course's tests use it);
+#: it never reaches a student notebook.
+META_KEY = "safecbf"
+#: The file that marks a directory as a course safecbf wrote (and may therefore replace).
+COURSE_MARKER = ".safecbf-course"
+#: Seconds one submission may take under ``otter run`` before it is stopped and scored zero.
+GRADE_TIMEOUT = 1800
+
+_BOUNDARY = re.compile(r"^\s*#\s*(ASSIGNMENT CONFIG|(BEGIN|END)\s+(QUESTION|SOLUTION|TESTS|PROMPT))"
+                       r"\b")
+_TEST_CONFIG = re.compile(r'^\s*"""\s*#\s*BEGIN TEST CONFIG(.*?)"""\s*#\s*END TEST CONFIG\s*\n?',
+                          re.S)
+_SOLUTION_MARK = re.compile(r"\s*#\s*(BEGIN SOLUTION( NO PROMPT)?|END SOLUTION|SOLUTION"
+                            r"( NO PROMPT)?|BEGIN PROMPT|END PROMPT)\s*$")
+
+
+class CourseError(SafeCBFError, ValueError):
+    """The course could not be built or graded: one line saying what and what to do."""
+
+
+# --------------------------------------------------------------------------- the cells
+def _tags(cell) -> list[str]:
+    return list(cell.get("metadata", {}).get("tags", []))
+
+
+def _boundary(cell) -> tuple[str, str] | None:
+    """``("BEGIN", "QUESTION")`` for otter's raw boundary cells, ``None`` for any other."""
+    if cell.cell_type != "raw":
+        return None
+    m = _BOUNDARY.match(cell.source)
+    if m is None:
+        return None
+    if m.group(1) == "ASSIGNMENT CONFIG":
+        return ("CONFIG", "ASSIGNMENT")
+    return (m.group(2), m.group(3))
+
+
+def roles(nb) -> list[str]:
+    """Return each cell's role: boundary, prompt, solution, test, answer, report or plain.
+
+    ``plain`` is a cell of the lesson that every edition shows.
+
+    Raises
+    ------
+    CourseError
+        If otter's boundaries are unbalanced or nested where they may not be.
+    """
+    out, stack = [], []
+    for k, cell in enumerate(nb.cells, start=1):
+        b = _boundary(cell)
+        if b is not None:
+            kind, what = b
+            if kind == "BEGIN":
+                if what in stack or (what != "QUESTION" and "QUESTION" not in stack):
+                    raise CourseError(f"cell {k}: '# BEGIN {what}' inside another {what} or "
+                                      "outside a question")
+                stack.append(what)
+            elif kind == "END":
+                if not stack or stack[-1] != what:
+                    raise CourseError(f"cell {k}: '# END {what}' without its '# BEGIN {what}'")
+                stack.pop()
+            out.append("boundary")
+            continue
+        tags = _tags(cell)
+        if "SOLUTION" in stack:
+            out.append("solution")
+        elif "TESTS" in stack:
+            out.append("test")
+        elif ANSWER_TAG in tags:
+            out.append("answer")
+        elif REPORT_TAG in tags:
+            out.append("report")
+        elif "QUESTION" in stack:
+            out.append("prompt")
+        else:
+            out.append("plain")
+    if stack:
+        raise CourseError(f"'# BEGIN {stack[-1]}' is never ended")
+    return out
+
+
+@dataclass
+class Question:
+    """One graded question of a notebook, as its tests define it."""
+
+    name: str
+    points: float
+    public: int = 0
+    hidden: int = 0
+    solution_cells: list[int] = field(default_factory=list)
+
+
+def questions(nb) -> list[Question]:
+    """Return the graded questions of a notebook in order, with points and test counts.
+
+    Raises
+    ------
+    CourseError
+        If a question has no name, no solution, no test or two questions share a name.
+    """
+    import yaml
+
+    found: list[Question] = []
+    current = None
+    for k, (cell, role) in enumerate(zip(nb.cells, roles(nb), strict=True)):
+        b = _boundary(cell)
+        if b == ("BEGIN", "QUESTION"):
+            config = yaml.safe_load(cell.source.split("\n", 1)[1] if "\n" in cell.source
+                                    else "") or {}
+            name = config.get("name")
+            if not name:
+                raise CourseError(f"cell {k + 1}: a question needs a 'name:'")
+            if any(q.name == name for q in found):
+                raise CourseError(f"cell {k + 1}: two questions are named {name!r}")
+            current = Question(name, float(config.get("points", 1)))
+            found.append(current)
+        elif b == ("END", "QUESTION"):
+            if not current.solution_cells or current.public + current.hidden == 0:
+                raise CourseError(f"question {current.name}: needs a solution and a test")
+            current = None
+        elif role == "solution":
+            current.solution_cells.append(k)
+        elif role == "test":
+            m = _TEST_CONFIG.match(cell.source)
+            hidden = bool(m and (yaml.safe_load(m.group(1)) or {}).get("hidden"))
+            if hidden:
+                current.hidden += 1
+            else:
+                current.public += 1
+    return found
+
+
+def scaffold(source: str) -> str:
+    """Return a solution cell as the student sees it: otter's own replacement."""
+    from otter.assign.solutions import replace_solutions
+
+    return "\n".join(replace_solutions(source.split("\n"), "python"))
+
+
+def _unmarked(source: str) -> str:
+    """Return a solution cell without otter's markers (teacher's page, solutions)."""
+    lines = []
+    for line in source.split("\n"):
+        bare = _SOLUTION_MARK.sub("", line)
+        if bare != line and not bare.strip():
+            continue  # a line that was only a marker
+        lines.append(bare)
+    return "\n".join(lines)
+
+
+def for_edition(nb, edition: str):
+    """Return the cells a page shows: a copy of the executed ``nb`` for one edition.
+
+    Parameters
+    ----------
+    nb : nbformat.NotebookNode
+        The teacher's notebook (executed or not).
+    edition : {"student", "teacher"}
+        ``"student"``: each solution as its scaffold without outputs, and no test, answer
+        or report cell. ``"teacher"``: every cell, the solutions without otter's markers.
+        Otter's boundary cells are left out of both.
+
+    Returns
+    -------
+    nbformat.NotebookNode
+    """
+    if edition not in ("student", "teacher"):
+        raise CourseError(f"edition = {edition!r}, expected 'student' or 'teacher'")
+    out = copy.deepcopy(nb)
+    cells = []
+    for cell, role in zip(out.cells, roles(nb), strict=True):
+        if role == "boundary":
+            continue
+        if edition == "student":
+            if role in ("test", "answer", "report"):
+                continue
+            if role == "solution":
+                if cell.cell_type == "code":
+                    cell.source, cell.outputs, cell.execution_count = \
+                        scaffold(cell.source), [], None
+                else:
+                    cell.source = "_Type your answer here, replacing this text._"
+        elif role == "solution" and cell.cell_type == "code":
+            cell.source = _unmarked(cell.source)
+        cells.append(cell)
+    out.cells = cells
+    return out
+
+
+# --------------------------------------------------------------------------- assign
+def assignment_config(stem: str, package: str | None) -> str:
+    """Return the ``# ASSIGNMENT CONFIG`` cell for notebook ``stem`` (one for all)."""
+    lines = ["# ASSIGNMENT CONFIG", f"name: {stem}", "run_tests: false", "solutions_pdf: false",
+             "export_cell: false", "check_all_cell: false", "init_cell: true",
+             "generate: true"]
+    if package is not None:
+        # Gradescope unpacks the zip into /autograder/source and installs requirements.txt:
+        # the pinned environment, then this package from the source shipped beside it.
+        lines += ["requirements: requirements.txt", "overwrite_requirements: false",
+                  "files:", f"  - {package}"]
+    return "\n".join(lines) + "\n"
+
+
+def _read_all(notebooks: list[Path]) -> list[tuple[Path, object, int]]:
+    """``(path, notebook, number of graded questions)`` for each notebook, checked."""
+    import nbformat
+
+    out = []
+    for path in notebooks:
+        nb = nbformat.read(path, as_version=4)
+        try:
+            n = len(questions(nb))
+        except CourseError as exc:
+            raise CourseError(f"notebook {path.name}: {exc}") from None
+        out.append((path, nb, n))
+    return out
+
+
+#: How the teacher's notebooks link the mathematics (JupyterLab opens it from the
+#: repository), and how a course's notebooks do: a copy of it sits beside them.
+MATHEMATICS_LINK = "../reports/mathematics.md"
+
+
+def _self_contained(nb) -> None:
+    """Point a notebook's links to the mathematics at the copy beside it."""
+    for c in nb.cells:
+        if c.cell_type == "markdown":
+            c.source = c.source.replace(f"]({MATHEMATICS_LINK}", "](mathematics.md")
+
+
+def _requirements(package: str) -> str:
+    pins = [line for line in (ROOT / "environment.txt").read_text().splitlines()
+            if line and not line.startswith(("#", "-e"))]
+    return "\n".join(pins + [f"/autograder/source/files/{package}"]) + "\n"
+
+
+def _sdist(into: Path) -> Path:
+    """Pack this package's source (an sdist pip can install) for the autograder zips."""
+    import tarfile
+
+    from . import __version__
+
+    name = f"safecbf-{__version__}"
+    path = into / f"{name}.tar.gz"
+    members = [ROOT / "pyproject.toml", ROOT / "README.md",
+               *sorted((ROOT / "safecbf").glob("*.py"))]
+    with tarfile.open(path, "w:gz") as tar:
+        for f in members:
+            tar.add(f, arcname=f"{name}/{f.relative_to(ROOT)}")
+    return path
+
+
+def _student_cleaned(nb):
+    """Remove the ``answer`` and ``report`` cells, our metadata and every output."""
+    nb.cells = [c for c in nb.cells if not {ANSWER_TAG, REPORT_TAG} & set(_tags(c))]
+    for c in nb.cells:
+        c.metadata.pop(META_KEY, None)  # a planted mistake would give the answer away
+        if c.cell_type == "code":
+            c.outputs, c.execution_count = [], None
+    _self_contained(nb)
+    return nb
+
+
+def _solutions_cleaned(nb):
+    """Otter's solutions notebook without otter's markers: every answer, no output."""
+    nb.cells = [c for c in nb.cells if _boundary(c) is None]
+    for c in nb.cells:
+        if c.cell_type == "code":
+            c.source = _unmarked(c.source)
+            c.outputs, c.execution_count = [], None
+    _self_contained(nb)
+    return nb
+
+
+def _write_notebook(nb, path: Path) -> None:
+    import nbformat
+
+    tmp = path.with_name(f".{path.name}.tmp")
+    nbformat.write(nb, tmp)
+    os.replace(tmp, path)
+
+
+def _otter_assign(master: Path, result: Path) -> None:
+    """Run ``otter assign`` quietly; its own output only when it fails."""
+    proc = subprocess.run([sys.executable, "-m", "otter", "assign", "--no-run-tests",
+                           "--no-pdfs", str(master), str(result)],
+                          capture_output=True, text=True, cwd=master.parent)
+    if proc.returncode != 0:
+        tail = (proc.stderr.strip() or proc.stdout.strip()).splitlines()
+        raise CourseError(f"otter assign failed on {master.name}: "
+                          f"{tail[-1] if tail else 'no message'}")
+
+
+def build_course(out="course", notebooks: list[Path] | None = None, jobs: int | None = None,
+                 progress=print) -> Path:
+    """Write the course: student notebooks, autograder zips and solutions, into ``out``.
+
+    Parameters
+    ----------
+    out : str or Path
+        Target directory: new, empty, or a course written earlier (anything else is refused,
+        never emptied); replaced only when the whole build succeeds.
+    notebooks : list of Path, optional
+        The teacher's notebooks (default: every ``notebooks/*.ipynb``); one without a
+        graded question is copied into ``student/`` and ``solutions/`` as a lesson
+        (without ``answer`` and ``report`` cells in ``student/``), so that links between
+        the notebooks work there; each edition has a copy of the mathematics page beside it.
+    jobs : int, optional
+        ``otter assign`` processes at once (default: one per core).
+    progress : callable, optional
+        Receives one line per notebook written.
+
+    Returns
+    -------
+    Path
+        ``out``, holding ``student/``, ``autograder/`` and ``solutions/``.
+
+    Raises
+    ------
+    CourseError
+        If ``out`` is refused, a notebook's questions are malformed, or otter fails.
+    """
+    from .report import _check_target, _swap
+
+    out = Path(out).resolve()
+    notebooks = sorted(NOTEBOOKS.glob("*.ipynb")) if notebooks is None else \
+        [Path(p) for p in notebooks]
+    found = _read_all(notebooks)
+    if not any(n for _, _, n in found):
+        raise CourseError("no notebook has a graded question ('# BEGIN QUESTION')")
+    _check_target(out, COURSE_MARKER, "course", CourseError)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
+    try:
+        work = tmp / ".work"
+        for sub in ("student", "autograder", "solutions", ".work"):
+            (tmp / sub).mkdir()
+        package = _sdist(work)
+        (work / "requirements.txt").write_text(_requirements(package.name))
+
+        def assign(item):
+            import nbformat
+
+            path, nb, n = item
+            if n == 0:  # a lesson without graded questions: the same in both editions
+                _write_notebook(_student_cleaned(copy.deepcopy(nb)), tmp / "student" / path.name)
+                _write_notebook(_solutions_cleaned(copy.deepcopy(nb)),
+                                tmp / "solutions" / path.name)
+                return path, n
+            master = copy.deepcopy(nb)
+            master.cells.insert(0, nbformat.v4.new_raw_cell(
+                assignment_config(path.stem, package.name)))
+            mdir = work / path.stem
+            mdir.mkdir()
+            shutil.copy(package, mdir / package.name)
+            shutil.copy(work / "requirements.txt", mdir / "requirements.txt")
+            nbformat.write(master, mdir / path.name)
+            _otter_assign(mdir / path.name, mdir / "dist")
+            dist = mdir / "dist"
+            for edition, clean in (("student", _student_cleaned),
+                                   ("solutions", _solutions_cleaned)):
+                made = dist / ("student" if edition == "student" else "autograder") / path.name
+                _write_notebook(clean(nbformat.read(made, as_version=4)),
+                                tmp / edition / path.name)
+            zips = sorted((dist / "autograder").glob("*.zip"))
+            shutil.move(zips[-1], tmp / "autograder" / f"{path.stem}.zip")
+            return path, n
+
+        with ThreadPoolExecutor(max_workers=jobs or os.cpu_count() or 1) as pool:
+            futures = [pool.submit(assign, item) for item in found]
+            for k, future in enumerate(as_completed(futures), start=1):
+                path, n = future.result()
+                what = f"{n} graded questions" if n else "a lesson, no graded question"
+                progress(f"[{k}/{len(found)}] {path.stem}: {what}")
+        shutil.rmtree(work)
+        for edition in ("student", "solutions"):
+            shutil.copy(ROOT / "reports" / "mathematics.md", tmp / edition / "mathematics.md")
+        (tmp / COURSE_MARKER).write_text("This directory is a course written by safecbf; "
+                                         "`python -m safecbf course` may replace it.\n")
+        _swap(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    progress(f"course: {out} (student/, autograder/, solutions/)")
+    return out
+
+
+# --------------------------------------------------------------------------- grade
+@dataclass
+class Graded:
+    """One submission's scores: question -> (score, max), and what went wrong, if anything."""
+
+    student: str
+    assignment: str
+    scores: dict = field(default_factory=dict)
+    message: str = ""
+
+
+def _assignment_of(path: Path) -> str:
+    import json
+
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8")).get("metadata", {})
+        name = meta.get("otter", {}).get("assignment_name")
+    except (OSError, ValueError, AttributeError):
+        name = None
+    return name or path.stem
+
+
+def _submissions(root: Path) -> list[tuple[str, Path]]:
+    """``(student, notebook)`` pairs: ``root/STUDENT/NN_*.ipynb`` or ``root/STUDENT.ipynb``."""
+    found = []
+    for path in sorted(root.rglob("*.ipynb")):
+        rel = path.relative_to(root)
+        if any(part.startswith(".") for part in rel.parts):
+            continue  # checkpoints and hidden folders
+        student = rel.parts[0] if len(rel.parts) > 1 else path.stem
+        found.append((student, path))
+    return found
+
+
+def _error_in(nb) -> str:
+    """Return the first error a graded notebook raised, as one line (``""`` if none)."""
+    for k, cell in enumerate(getattr(nb, "cells", []) or [], start=1):
+        for o in cell.get("outputs", []) if cell.get("cell_type") == "code" else []:
+            if o.get("output_type") == "error":
+                return f"cell {k} raised {o.get('ename')}: {o.get('evalue', '')}".strip()
+    return ""
+
+
+def _grade_one(student: str, path: Path, zips: dict, timeout: float) -> Graded:
+    import json
+    import pickle
+
+    assignment = _assignment_of(path)
+    row = Graded(student, assignment)
+    zip_path = zips.get(assignment)
+    if zip_path is None:
+        row.message = (f"{path.name}: no autograder for assignment {assignment!r} "
+                       f"(have {', '.join(sorted(zips))})")
+        return row
+    with tempfile.TemporaryDirectory(prefix="safecbf-grade-") as d:
+        work = Path(d)
+        shutil.copy(path, work / path.name)
+        results = work / "results"
+        results.mkdir()
+        try:
+            proc = subprocess.run(
+                [sys.executable, "-m", "otter", "run", "--no-logo", "-p", "-a", str(zip_path),
+                 "-o", str(results), str(work / path.name)],
+                capture_output=True, text=True, cwd=work, timeout=timeout,
+                start_new_session=True)
+        except subprocess.TimeoutExpired:
+            row.message = f"{path.name}: stopped after {timeout:g} s; scored zero"
+            return row
+        rfile = results / "results.json"
+        if proc.returncode != 0 or not rfile.exists():
+            tail = (proc.stderr.strip() or proc.stdout.strip()).splitlines()
+            row.message = (f"{path.name}: could not be graded ("
+                           f"{tail[-1] if tail else 'otter run wrote no results'}); "
+                           "scored zero")
+            return row
+        data = json.loads(rfile.read_text())
+        for t in data.get("tests", []):
+            if t.get("max_score") is not None and t.get("name") != "Public Tests":
+                row.scores[t["name"]] = (float(t.get("score") or 0.0), float(t["max_score"]))
+        pkl = results / "results.pkl"
+        if pkl.exists():
+            with contextlib.suppress(Exception):
+                with open(pkl, "rb") as f:
+                    error = _error_in(getattr(pickle.load(f), "notebook", None))
+                if error:
+                    row.message = f"{path.name}: {error}"
+    return row
+
+
+def grade(submissions, out="gradebook.csv", autograder="course/autograder",
+          jobs: int | None = None, timeout: float = GRADE_TIMEOUT, progress=print):
+    """Grade every submitted notebook with ``otter run`` and write the gradebook.
+
+    Parameters
+    ----------
+    submissions : str or Path
+        A directory: one folder per student holding the notebooks as assigned
+        (``alice/03_constraint_families.ipynb``), or one notebook per student
+        (``alice.ipynb``). The assignment is read from the notebook (otter's metadata), else
+        from its file name.
+    out : str or Path
+        The gradebook CSV; written atomically, and never over a file that is not a gradebook
+        this function wrote unless it is one (its first column is ``student``).
+    autograder : str or Path
+        The directory of autograder zips :func:`build_course` wrote.
+    jobs : int, optional
+        Submissions graded at once (default: one per core).
+    timeout : float
+        Seconds one submission may take.
+    progress : callable, optional
+        Receives one line per graded submission.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per student: ``ASSIGNMENT:qN`` scores, ``ASSIGNMENT:total``, ``total``,
+        ``max``, and ``messages``.
+    """
+    root, out, autograder = Path(submissions), Path(out), Path(autograder)
+    if not root.is_dir():
+        raise CourseError(f"submissions {root}: no such directory")
+    zips = {p.stem: p.resolve() for p in sorted(autograder.glob("*.zip"))}
+    if not zips:
+        raise CourseError(f"autograder {autograder}: no autograder zip there; run "
+                          "'python -m safecbf course' first")
+    found = _submissions(root)
+    if not found:
+        raise CourseError(f"submissions {root}: no notebook there")
+    _check_gradebook(out)
+    start = time.perf_counter()
+    rows: list[Graded] = []
+    with ThreadPoolExecutor(max_workers=jobs or os.cpu_count() or 1) as pool:
+        futures = {pool.submit(_grade_one, s, p, zips, timeout): (s, p) for s, p in found}
+        for k, future in enumerate(as_completed(futures), start=1):
+            student, path = futures[future]
+            try:
+                row = future.result()
+            except Exception as exc:  # a grader failure is a row's message, never a crash
+                row = Graded(student, _assignment_of(path),
+                             message=f"{path.name}: {type(exc).__name__}: {exc}")
+            rows.append(row)
+            got = sum(s for s, _ in row.scores.values())
+            most = sum(m for _, m in row.scores.values())
+            progress(f"[{k}/{len(found)}] {student} {path.name}: {got:g}/{most:g}"
+                     + (f" ({row.message})" if row.message else "")
+                     + f"  {time.perf_counter() - start:.0f} s")
+    table = _gradebook(rows, zips)
+    _write_csv_atomically(table, out)
+    return table
+
+
+def _max_points(zip_path: Path) -> dict:
+    """Question -> points, read from an autograder zip's test files."""
+    import ast
+    import zipfile
+
+    points = {}
+    with zipfile.ZipFile(zip_path) as z:
+        for name in sorted(z.namelist()):
+            if name.startswith("tests/") and name.endswith(".py"):
+                text = z.read(name).decode()
+                tree = ast.parse(text)
+                for node in tree.body:
+                    if isinstance(node, ast.Assign) and any(
+                            getattr(t, "id", None) == "test" for t in node.targets):
+                        test = ast.literal_eval(node.value)
+                        points[test["name"]] = float(test.get("points", 1))
+    return points
+
+
+def _gradebook(rows: list[Graded], zips: dict):
+    import pandas as pd
+
+    students = sorted({r.student for r in rows})
+    assignments = sorted({r.assignment for r in rows if r.assignment in zips})
+    maxima = {a: _max_points(zips[a]) for a in assignments}
+    records = []
+    for student in students:
+        mine = {r.assignment: r for r in rows if r.student == student}
+        rec = {"student": student}
+        total = most = 0.0
+        messages = []
+        for a in assignments:
+            r = mine.get(a)
+            sub = 0.0
+            for q, m in maxima[a].items():
+                score = r.scores.get(q, (0.0, m))[0] if r is not None else float("nan")
+                rec[f"{a}:{q}"] = score
+                sub += 0.0 if r is None else score
+                most += m
+            rec[f"{a}:total"] = sub if r is not None else float("nan")
+            total += sub
+        for r in mine.values():
+            if r.assignment not in zips or r.message:
+                messages.append(r.message)
+        rec.update(total=total, max=most, messages="; ".join(m for m in messages if m))
+        records.append(rec)
+    return pd.DataFrame.from_records(records)
+
+
+def _check_gradebook(out: Path) -> None:
+    """Refuse to write over a file that is not a gradebook; check the place is writable."""
+    if out.exists():
+        if out.is_dir():
+            raise CourseError(f"--out {out} is a directory; give the gradebook's file name")
+        with open(out, encoding="utf-8", errors="replace") as f:
+            first = f.readline()
+        if not first.startswith("student,"):
+            raise CourseError(f"--out {out} exists and is not a gradebook; nothing was "
+                              "touched. Choose another name or remove it")
+    parent = out.resolve().parent
+    if not parent.is_dir():
+        raise CourseError(f"--out {out}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise CourseError(f"--out {out}: cannot write in {parent}")
+
+
+def _write_csv_atomically(table, out: Path) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.resolve().parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+            table.to_csv(f, index=False)
+        os.replace(tmp, out)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+# --------------------------------------------------------------------------- warm
+def warm(controllers=None, progress=print) -> dict:
+    """Compile the exact solver's run of every controller into the disk cache.
+
+    A classroom's first cells would otherwise each wait 20-40 s for Numba, once per
+    controller and machine; ``make lab`` and ``python -m safecbf warm`` (for a JupyterHub
+    image) run this first. A controller already in the cache loads in about a second.
+
+    Parameters
+    ----------
+    controllers : list of str, optional
+        Default: every registered controller (``safecbf.qp.CONTROLLERS``).
+    progress : callable, optional
+        Receives one line per controller.
+
+    Returns
+    -------
+    dict
+        Controller -> seconds it took.
+    """
+    from .disturbances import outward
+    from .kernels import cache_dir
+    from .qp import CONTROLLERS
+    from .scenarios import paper
+    from .simulate import simulate
+
+    names = list(CONTROLLERS) if controllers is None else list(controllers)
+    base = paper("fig3")
+    windy = base.replace(true_mass=None, dt=1e-2)
+    windy = windy.replace(disturbance=outward(windy))
+    seconds = {}
+    progress(f"compiling {len(names)} controllers into {cache_dir()} (20-40 s each the first "
+             "time, about a second once cached)")
+    for k, name in enumerate(names, start=1):
+        start = time.perf_counter()
+        res = simulate(base, name, steps=3, progress=False)
+        _ = res.row_margins  # the rows recomputed from the states: compiled too
+        simulate(windy, name, steps=3, progress=False)  # a drift that drives the plant
+        seconds[name] = time.perf_counter() - start
+        progress(f"[{k}/{len(names)}] {name}: ready ({seconds[name]:.1f} s)")
+    return seconds
