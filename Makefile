@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 export MPLBACKEND := Agg
 
-.PHONY: venv test lint report report-teacher lab bench freeze clean
+.PHONY: venv test lint report report-teacher course lab lab-teacher warm bench freeze clean
 
 venv: $(VENV)/.installed
 
@@ -28,8 +28,24 @@ report: venv
 report-teacher: venv
 	@$(PY) -m safecbf report --teacher --out reports/build-teacher
 
-# The notebooks in JupyterLab, with the project's kernel (the one in .venv).
-lab: venv
+# The graded assignments: course/student (what students open), course/autograder (zips for
+# otter run and Gradescope), course/solutions (the teacher's).
+course: venv
+	@$(PY) -m safecbf course --out course
+
+# Every controller the notebooks use compiled into the disk cache (20-40 s each, once per
+# machine), so that no first cell waits; a JupyterHub image build runs this too.
+warm: venv
+	@$(PY) -m safecbf warm
+
+# The student notebooks in JupyterLab, with the project's kernel (the one in .venv), after
+# compiling every controller; the course is built first if it is missing.
+lab: venv warm
+	@test -f course/.safecbf-course || $(PY) -m safecbf course --out course
+	$(VENV)/bin/jupyter lab course/student
+
+# The teacher's notebooks (every answer, the report's cells) in JupyterLab.
+lab-teacher: venv warm
 	$(VENV)/bin/jupyter lab notebooks
 
 # BENCH_ARGS=--long runs the issue's full targets (N = 10^5 x 10^4 steps, 1000-scenario sweep).

@@ -7,6 +7,8 @@ Prints, row by row as each is measured:
    agent-step, bytes recorded per agent-step, a cold run (a new process that imports safecbf
    and runs once, the compiled code loaded from the disk cache; for the paper run the median
    of :data:`COLD_REPEATS` such processes) and the warm run, and the process's peak memory;
+   and what a classroom's first cell waits on an empty cache (:func:`empty_cache_first_run`:
+   import, compile and run in a new process; with ``--long`` also ``python -m safecbf warm``);
 2. the floor (:func:`mathematics_floor`), one thread, for the paper run and the ring of
    10^4 (or the largest smaller size given): the run with states and with the summary
    against the mathematics alone (the run's own compiled loops of QPs and plant update,
@@ -35,6 +37,7 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 from numba import njit
@@ -185,6 +188,37 @@ def paper_cold(repeats: int = COLD_REPEATS) -> dict:
         for key in times:
             times[key].append(row[key])
     return times
+
+
+def empty_cache_first_run(warm_all: bool = False) -> dict:
+    """Time what a classroom's first cell waits: fig3 in a new process on an empty cache.
+
+    Parameters
+    ----------
+    warm_all : bool
+        Also time ``python -m safecbf warm`` (every controller) on another empty cache.
+
+    Returns
+    -------
+    dict
+        ``first_s`` (import, compile of QP2's run, the run) and, with ``warm_all``,
+        ``warm_all_s``; each in a new process whose ``SAFECBF_CACHE_DIR`` is a new directory.
+    """
+    import tempfile
+
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="safecbf-bench-cache-") as d:
+        env = dict(os.environ, SAFECBF_CACHE_DIR=str(Path(d) / "first"))
+        row = subprocess.run([sys.executable, "-c", _CHILD, "5", "50000", "states", "0"],
+                             capture_output=True, text=True, check=True, env=env).stdout
+        out["first_s"] = json.loads(row.strip().splitlines()[-1])["cold_s"]
+        if warm_all:
+            env["SAFECBF_CACHE_DIR"] = str(Path(d) / "warm")
+            start = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "safecbf", "warm"], capture_output=True,
+                           check=True, env=env)
+            out["warm_all_s"] = time.perf_counter() - start
+    return out
 
 
 def paper_warm(repeats: int = 5) -> tuple[float, float]:
@@ -553,6 +587,12 @@ def _print_table(args) -> None:
         f"{statistics.median(cold['import_s']):.2f} s" + (
             "; PYTHONDONTWRITEBYTECODE is set, so every module is compiled from source "
             "(about 0.1 s more)" if os.environ.get("PYTHONDONTWRITEBYTECODE") else ""))
+    first = empty_cache_first_run(warm_all=args.long)
+    out(f"{'':>22}   empty cache (a classroom's first cell): fig3 in a new process "
+        f"{first['first_s']:.1f} s, QP2's run compiled" + (
+            f"; 'python -m safecbf warm' of every controller {first['warm_all_s']:.0f} s"
+            if "warm_all_s" in first else " ('--long' also times 'python -m safecbf warm')")
+        + f"  load {_load()}")
     for n in args.sizes:
         steps, record = runs.get(n, (1000, "states"))
         row = measure_run(n, steps, record)

@@ -358,8 +358,9 @@ def build_course(out="course", notebooks: list[Path] | None = None, jobs: int | 
     Parameters
     ----------
     out : str or Path
-        Target directory: new, empty, or a course written earlier (anything else is refused,
-        never emptied); replaced only when the whole build succeeds.
+        Target directory: new, empty, or a course written earlier whose files are all as
+        written (a foreign or changed file, a student's saved work say, is refused and named;
+        nothing is emptied); replaced only when the whole build succeeds.
     notebooks : list of Path, optional
         The teacher's notebooks (default: every ``notebooks/*.ipynb``); one without a
         graded question is copied into ``student/`` and ``solutions/`` as a lesson
@@ -380,7 +381,7 @@ def build_course(out="course", notebooks: list[Path] | None = None, jobs: int | 
     CourseError
         If ``out`` is refused, a notebook's questions are malformed, or otter fails.
     """
-    from .report import _check_target, _swap
+    from .report import _swap
 
     out = Path(out).resolve()
     notebooks = sorted(NOTEBOOKS.glob("*.ipynb")) if notebooks is None else \
@@ -388,7 +389,7 @@ def build_course(out="course", notebooks: list[Path] | None = None, jobs: int | 
     found = _read_all(notebooks)
     if not any(n for _, _, n in found):
         raise CourseError("no notebook has a graded question ('# BEGIN QUESTION')")
-    _check_target(out, COURSE_MARKER, "course", CourseError)
+    _check_course_target(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
     try:
@@ -435,13 +436,64 @@ def build_course(out="course", notebooks: list[Path] | None = None, jobs: int | 
         shutil.rmtree(work)
         for edition in ("student", "solutions"):
             shutil.copy(ROOT / "reports" / "mathematics.md", tmp / edition / "mathematics.md")
-        (tmp / COURSE_MARKER).write_text("This directory is a course written by safecbf; "
-                                         "`python -m safecbf course` may replace it.\n")
+        _write_marker(tmp)
+        _check_course_target(out)  # again: a student may have saved a notebook meanwhile
         _swap(tmp, out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     progress(f"course: {out} (student/, autograder/, solutions/)")
     return out
+
+
+def _digest(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _write_marker(directory: Path) -> None:
+    """List every file of a finished course with its checksum, in the course's marker."""
+    import json
+
+    files = {str(p.relative_to(directory)): _digest(p)
+             for p in sorted(directory.rglob("*")) if p.is_file()}
+    (directory / COURSE_MARKER).write_text(json.dumps(
+        {"written_by": "safecbf course: 'python -m safecbf course' may replace this directory "
+                       "while every file in it is as listed here", "files": files},
+        indent=1) + "\n")
+
+
+def _check_course_target(out: Path) -> None:
+    """Refuse a target unless it is new, empty, or a course whose files are all as written.
+
+    Students work in ``course/student`` (``make lab``): a notebook saved there since the
+    course was built is theirs, so the course is not replaced; the message names it.
+    """
+    import json
+
+    if out.exists() and not out.is_dir():
+        raise CourseError(f"--out {out} is a file, not a directory; choose a new directory, "
+                          "an empty one or an earlier course")
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    try:
+        listed = json.loads((out / COURSE_MARKER).read_text())["files"]
+    except (OSError, ValueError, KeyError, TypeError):
+        first = sorted(p.name for p in out.iterdir())[0]
+        raise CourseError(f"--out {out} holds files that safecbf did not write ({first}); "
+                          "nothing was touched. Choose a new or empty directory, or an "
+                          "earlier course") from None
+    for p in sorted(out.rglob("*")):
+        rel = str(p.relative_to(out))
+        if p.is_dir() or rel == COURSE_MARKER:
+            continue
+        if rel not in listed:
+            raise CourseError(f"--out {out}: {rel} is not part of the course safecbf wrote "
+                              "(a file of yours?); nothing was touched. Move it, or choose "
+                              "another --out")
+        if _digest(p) != listed[rel]:
+            raise CourseError(f"--out {out}: {rel} was changed since safecbf wrote it (your "
+                              "work?); nothing was touched. Move it, or choose another --out")
 
 
 # --------------------------------------------------------------------------- grade
@@ -483,13 +535,14 @@ def _error_in(nb) -> str:
     for k, cell in enumerate(getattr(nb, "cells", []) or [], start=1):
         for o in cell.get("outputs", []) if cell.get("cell_type") == "code" else []:
             if o.get("output_type") == "error":
-                return f"cell {k} raised {o.get('ename')}: {o.get('evalue', '')}".strip()
+                first = (cell.get("source", "").strip().splitlines() or [""])[0][:40]
+                return (f"the cell starting {first!r} raised {o.get('ename')}: "
+                        f"{o.get('evalue', '')}").strip()
     return ""
 
 
 def _grade_one(student: str, path: Path, zips: dict, timeout: float) -> Graded:
     import json
-    import pickle
 
     assignment = _assignment_of(path)
     row = Graded(student, assignment)
@@ -523,11 +576,13 @@ def _grade_one(student: str, path: Path, zips: dict, timeout: float) -> Graded:
         for t in data.get("tests", []):
             if t.get("max_score") is not None and t.get("name") != "Public Tests":
                 row.scores[t["name"]] = (float(t.get("score") or 0.0), float(t["max_score"]))
-        pkl = results / "results.pkl"
+        pkl = work / "results.pkl"  # otter run -p writes it where it runs, with dill
         if pkl.exists():
             with contextlib.suppress(Exception):
+                import dill
+
                 with open(pkl, "rb") as f:
-                    error = _error_in(getattr(pickle.load(f), "notebook", None))
+                    error = _error_in(getattr(dill.load(f), "notebook", None))
                 if error:
                     row.message = f"{path.name}: {error}"
     return row
@@ -714,3 +769,65 @@ def warm(controllers=None, progress=print) -> dict:
         seconds[name] = time.perf_counter() - start
         progress(f"[{k}/{len(names)}] {name}: ready ({seconds[name]:.1f} s)")
     return seconds
+
+
+# --------------------------------------------------------------------------- checking a course
+def with_mistakes(nb, names=None):
+    """Return a copy of a solutions notebook with planted mistakes applied.
+
+    Each solution cell whose metadata holds ``{"safecbf": {"mistake": {"old", "new"}}}`` gets
+    ``old`` replaced by ``new``: the plausible mistake its question's hidden test must catch.
+    A teacher checks a question's tests with it, and the course's tests check every one.
+
+    Parameters
+    ----------
+    nb : nbformat.NotebookNode
+        A notebook of ``solutions/`` (or the teacher's).
+    names : iterable of str, optional
+        The questions whose mistakes to plant (default: every question's).
+
+    Returns
+    -------
+    nbformat.NotebookNode
+
+    Raises
+    ------
+    CourseError
+        If a mistake's ``old`` text is not exactly once in its cell, or a named question has
+        no planted mistake.
+    """
+    out = copy.deepcopy(nb)
+    wanted = None if names is None else set(names)
+    planted = set()
+    for k, cell in enumerate(out.cells, start=1):
+        m = cell.metadata.get(META_KEY, {}).get("mistake")
+        if m is None:
+            continue
+        owner = _question_of(out.cells, k - 1)
+        if wanted is not None and owner not in wanted:
+            continue
+        count = cell.source.count(m["old"])
+        if count != 1:
+            raise CourseError(f"cell {k}: the planted mistake's old text {m['old']!r} occurs "
+                              f"{count} times, expected once")
+        cell.source = cell.source.replace(m["old"], m["new"])
+        planted.add(owner)
+    if wanted is not None and wanted - planted:
+        raise CourseError(f"no planted mistake for question(s) {sorted(wanted - planted)}")
+    return out
+
+
+def _question_of(cells, index: int) -> str | None:
+    """Return the question of a cell: the next ``grader.check`` after it, or its block's."""
+    import yaml
+
+    for cell in cells[index:]:
+        g = re.fullmatch(r'\s*grader\.check\("(\w+)"\)\s*', cell.source)
+        if g:
+            return g.group(1)
+        if _boundary(cell) == ("END", "QUESTION"):
+            break
+    for cell in reversed(cells[:index]):
+        if _boundary(cell) == ("BEGIN", "QUESTION"):
+            return (yaml.safe_load(cell.source.split("\n", 1)[1]) or {}).get("name")
+    return None

@@ -1,0 +1,356 @@
+"""The course: assignments built from the notebooks, graded by otter, into one gradebook.
+
+The small tests build a course from a notebook written here (two questions, an answer cell
+and a report cell) and grade it; the course tests build the course from the repository's
+notebooks and grade, for every graded notebook, its solutions (full marks), its untouched
+student notebook (zero, and it runs without error) and its solutions with every planted
+mistake (zero on every question, while the public tests pass: the mistakes are plausible).
+"""
+
+import json
+import re
+import shutil
+import zipfile
+from pathlib import Path
+
+import nbformat
+import pandas as pd
+import pytest
+
+from safecbf import course
+from safecbf.course import CourseError
+
+ROOT = Path(__file__).parent.parent
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
+GRADED = [p for p in NOTEBOOKS if p.stem[:2] in {f"{k:02d}" for k in range(1, 9)}]
+
+v4 = nbformat.v4
+
+
+def _text(path: Path) -> str:
+    """Every cell's source and the whole notebook's JSON (metadata included), as text."""
+    nb = nbformat.read(path, as_version=4)
+    return "\n".join(c.source for c in nb.cells) + "\n" + path.read_text()
+
+
+def _question(name, points, prompt, solution, public, hidden, mistake):
+    sol = v4.new_code_cell(solution)
+    sol.metadata["safecbf"] = {"mistake": dict(zip(("old", "new"), mistake, strict=True))}
+    return [
+        v4.new_raw_cell(f"# BEGIN QUESTION\nname: {name}\npoints: {points}"),
+        v4.new_markdown_cell(prompt),
+        v4.new_raw_cell("# BEGIN SOLUTION"), sol, v4.new_raw_cell("# END SOLUTION"),
+        v4.new_raw_cell("# BEGIN TESTS"),
+        v4.new_code_cell('""" # BEGIN TEST CONFIG\npoints: 0\n""" # END TEST CONFIG\n' + public),
+        v4.new_code_cell(f'""" # BEGIN TEST CONFIG\nhidden: true\npoints: {points}\n'
+                         '""" # END TEST CONFIG\n' + hidden),
+        v4.new_raw_cell("# END TESTS"), v4.new_raw_cell("# END QUESTION"),
+    ]
+
+
+def small_notebook():
+    """Two graded questions on the paper's braking distance, an answer and a report cell."""
+    cells = [
+        v4.new_markdown_cell("# 01 · Braking\n\n[the mathematics](../reports/mathematics.md#s2)"),
+        v4.new_code_cell("from safecbf.scenarios import paper\nsc = paper('fig3')\n"
+                         "a = float(sc.g[0] * sc.q[0] - sc.alpha[0])  # usable deceleration"),
+        *_question("q1", 2, "Define `distance`, the braking distance from speed 2.",
+                   "# BEGIN SOLUTION\ndistance = 2.0 ** 2 / (2 * a)\n"
+                   "print(f'from speed 2 the agent stops within {distance:.3f}')\n"
+                   "# END SOLUTION",
+                   "assert isinstance(distance, float)",
+                   "assert abs(distance - 4.0 / (2 * a)) < 1e-12",
+                   ("/ (2 * a)", "/ a")),
+        *_question("q2", 3, "Define `speeds`, the speeds from which the agent stops in 1.",
+                   "speeds = (2 * a * 1.0) ** 0.5  # SOLUTION",
+                   "assert isinstance(speeds, float)",
+                   "assert abs(speeds - (2 * a) ** 0.5) < 1e-12",
+                   ("(2 * a * 1.0)", "(a * 1.0)")),
+        v4.new_code_cell("print('THE-ANSWER-TEXT')", metadata={"tags": ["answer"]}),
+        v4.new_code_cell("print('REPORT-ONLY')", metadata={"tags": ["report"]}),
+        v4.new_code_cell("print('the lesson goes on')"),
+    ]
+    nb = v4.new_notebook(cells=cells)
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3",
+                                 "language": "python"}
+    return nb
+
+
+@pytest.fixture(scope="module")
+def small_course(tmp_path_factory):
+    d = tmp_path_factory.mktemp("small")
+    (d / "notebooks").mkdir()
+    nbformat.write(small_notebook(), d / "notebooks" / "01_braking.ipynb")
+    lesson = v4.new_notebook(cells=[v4.new_markdown_cell("# 00 · A lesson"),
+                                    v4.new_code_cell("print(1)", metadata={"tags": ["report"]})])
+    nbformat.write(lesson, d / "notebooks" / "00_lesson.ipynb")
+    lines = []
+    out = course.build_course(d / "course", notebooks=sorted((d / "notebooks").glob("*")),
+                              progress=lines.append)
+    return d, out, lines
+
+
+def test_roles_and_questions_of_a_notebook():
+    nb = small_notebook()
+    roles = course.roles(nb)
+    assert roles.count("solution") == 2 and roles.count("test") == 4
+    assert roles.count("answer") == 1 and roles.count("report") == 1
+    qs = course.questions(nb)
+    assert [(q.name, q.points, q.public, q.hidden) for q in qs] == [
+        ("q1", 2.0, 1, 1), ("q2", 3.0, 1, 1)]
+
+
+@pytest.mark.parametrize("cut, message", [
+    (lambda cells: [c for c in cells if c.source != "# END SOLUTION"][:], "END QUESTION"),
+    (lambda cells: cells[:-4], "never ended"),
+    (lambda cells: [v4.new_raw_cell("# END TESTS"), *cells], "without its"),
+])
+def test_unbalanced_blocks_are_one_line_errors(cut, message):
+    nb = small_notebook()
+    nb.cells = cut(nb.cells)
+    with pytest.raises(CourseError, match=message) as info:
+        course.questions(nb)
+    assert "\n" not in str(info.value) and isinstance(info.value, ValueError)
+
+
+def test_student_page_has_scaffolds_and_no_answer_teacher_page_has_everything():
+    nb = small_notebook()
+    student = course.for_edition(nb, "student")
+    teacher = course.for_edition(nb, "teacher")
+    s_text = "\n".join(c.source for c in student.cells)
+    t_text = "\n".join(c.source for c in teacher.cells)
+    assert "distance = ...\n" not in s_text and "...\n" in s_text + "\n"
+    assert "speeds = ..." in s_text
+    for secret in ("2.0 ** 2 / (2 * a)", "THE-ANSWER-TEXT", "REPORT-ONLY", "hidden: true",
+                   "BEGIN QUESTION"):
+        assert secret not in s_text, secret
+    for shown in ("2.0 ** 2 / (2 * a)", "THE-ANSWER-TEXT", "REPORT-ONLY",
+                  "speeds = (2 * a * 1.0) ** 0.5"):
+        assert shown in t_text, shown
+    assert "BEGIN SOLUTION" not in t_text and "# SOLUTION" not in t_text
+    assert "the lesson goes on" in s_text and "the lesson goes on" in t_text
+
+
+def test_course_holds_student_autograder_and_solutions(small_course):
+    d, out, lines = small_course
+    assert lines[-1].startswith("course: ") and any("2 graded questions" in x for x in lines)
+    assert sorted(p.name for p in (out / "student").iterdir()) == [
+        "00_lesson.ipynb", "01_braking.ipynb", "mathematics.md"]
+    student = _text(out / "student" / "01_braking.ipynb")
+    for secret in ("2.0 ** 2 / (2 * a)", "THE-ANSWER-TEXT", "REPORT-ONLY", '"mistake"',
+                   "(2 * a) ** 0.5) < 1e-12"):  # the hidden test's text
+        assert secret not in student, secret
+    assert 'grader.check("q1")' in student and "speeds = ..." in student
+    assert "](mathematics.md#s2)" in student  # the copy beside it opens in JupyterLab
+    assert "print(1)" not in _text(out / "student" / "00_lesson.ipynb")
+    solutions = _text(out / "solutions" / "01_braking.ipynb")
+    assert "THE-ANSWER-TEXT" in solutions and "2.0 ** 2 / (2 * a)" in solutions
+    with zipfile.ZipFile(out / "autograder" / "01_braking.zip") as z:
+        names = z.namelist()
+        assert {"tests/q1.py", "tests/q2.py", "otter_config.json"} <= set(names)
+        assert "hidden': True" in z.read("tests/q1.py").decode()
+        assert any(n.startswith("files/safecbf-") for n in names)
+        env = z.read("environment.yml").decode()  # the requirements, as Gradescope installs
+        assert "- /autograder/source/files/safecbf-" in env and "- numba==" in env
+    marker = json.loads((out / course.COURSE_MARKER).read_text())
+    assert "student/01_braking.ipynb" in marker["files"]
+
+
+def test_a_course_is_replaced_only_while_every_file_is_as_written(small_course, tmp_path):
+    d, out, _ = small_course
+    copy = tmp_path / "course"
+    shutil.copytree(out, copy)
+    course.build_course(copy, notebooks=[d / "notebooks" / "01_braking.ipynb"],
+                        progress=lambda _: None)  # unchanged: replaced
+    saved = copy / "student" / "01_braking.ipynb"
+    saved.write_text(saved.read_text().replace("speeds = ...", "speeds = 1.0"))
+    with pytest.raises(CourseError, match="student/01_braking.ipynb was changed"):
+        course.build_course(copy, notebooks=[d / "notebooks" / "01_braking.ipynb"])
+    assert "speeds = 1.0" in saved.read_text()  # the student's work is kept
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(CourseError, match="did not write .notes.txt."):
+        course.build_course(foreign, notebooks=[d / "notebooks" / "01_braking.ipynb"])
+    assert (foreign / "notes.txt").read_text() == "mine"
+
+
+def _submit(root: Path, student: str, nb) -> None:
+    (root / student).mkdir(parents=True, exist_ok=True)
+    nbformat.write(nb, root / student / "01_braking.ipynb")
+
+
+def test_grade_gives_the_expected_gradebook(small_course, tmp_path):
+    d, out, _ = small_course
+    solutions = nbformat.read(out / "solutions" / "01_braking.ipynb", as_version=4)
+    subs = tmp_path / "subs"
+    _submit(subs, "alice", solutions)
+    _submit(subs, "bob", nbformat.read(out / "student" / "01_braking.ipynb", as_version=4))
+    _submit(subs, "carol", course.with_mistakes(solutions, ["q1"]))
+    raising = course.with_mistakes(solutions, [])
+    first = next(c for c in raising.cells if c.source.startswith("speeds"))
+    first.source = "raise RuntimeError('a student error')\n" + first.source
+    _submit(subs, "dave", raising)
+    (subs / "erin").mkdir()
+    (subs / "erin" / "01_braking.ipynb").write_text("{not a notebook")
+    lines = []
+    table = course.grade(subs, tmp_path / "gradebook.csv", autograder=out / "autograder",
+                         progress=lines.append)
+    assert len(lines) == 5 and all(re.match(r"\[\d/5\] \w+ 01_braking", x) for x in lines)
+    got = table.set_index("student")
+    assert list(got.columns) == ["01_braking:q1", "01_braking:q2", "01_braking:total",
+                                 "total", "max", "messages"]
+    expected = {"alice": (2, 3), "bob": (0, 0), "carol": (0, 3), "dave": (2, 0),
+                "erin": (0, 0)}
+    for student, (q1, q2) in expected.items():
+        row = got.loc[student]
+        assert (row["01_braking:q1"], row["01_braking:q2"]) == (q1, q2), (student, row)
+        assert row["total"] == q1 + q2 and row["max"] == 5
+    assert got.loc["alice", "messages"] == "" and got.loc["bob", "messages"] == ""
+    assert "RuntimeError: a student error" in got.loc["dave", "messages"]
+    assert "could not be graded" in got.loc["erin", "messages"]
+    on_disk = pd.read_csv(tmp_path / "gradebook.csv", keep_default_na=False)
+    assert list(on_disk["student"]) == ["alice", "bob", "carol", "dave", "erin"]
+
+
+def test_grade_refuses_to_write_over_a_file_that_is_not_a_gradebook(small_course, tmp_path):
+    _, out, _ = small_course
+    mine = tmp_path / "grades.csv"
+    mine.write_text("name,grade\nalice,A\n")
+    (tmp_path / "subs").mkdir()
+    nbformat.write(small_notebook(), tmp_path / "subs" / "alice.ipynb")
+    with pytest.raises(CourseError, match="is not a gradebook"):
+        course.grade(tmp_path / "subs", mine, autograder=out / "autograder")
+    assert mine.read_text() == "name,grade\nalice,A\n"
+    with pytest.raises(CourseError, match="no autograder zip"):
+        course.grade(tmp_path / "subs", tmp_path / "g.csv", autograder=tmp_path)
+    with pytest.raises(CourseError, match="no such directory"):
+        course.grade(tmp_path / "nothing", tmp_path / "g.csv", autograder=out / "autograder")
+
+
+def test_a_planted_mistake_must_be_in_its_cell_once():
+    nb = small_notebook()
+    sol = next(c for c in nb.cells if "distance =" in c.source and c.cell_type == "code")
+    sol.metadata["safecbf"]["mistake"]["old"] = "not in the cell"
+    with pytest.raises(CourseError, match="occurs 0 times"):
+        course.with_mistakes(nb)
+    with pytest.raises(CourseError, match=r"no planted mistake for question\(s\) \['q9'\]"):
+        course.with_mistakes(small_notebook(), ["q9"])
+
+
+# --------------------------------------------------------------------------- the real course
+def _solution_lines(nb) -> list[str]:
+    """Lines of the solutions (what the scaffolds replace), long enough to be telling."""
+    lines = []
+    for cell, role in zip(nb.cells, course.roles(nb), strict=True):
+        if role == "solution" and cell.cell_type == "code":
+            scaffold = set(course.scaffold(cell.source).split("\n"))
+            lines += [x.strip() for x in cell.source.split("\n")
+                      if x not in scaffold and len(x.strip()) > 12
+                      and not x.strip().startswith("#")]
+    return lines
+
+
+@pytest.mark.parametrize("path", GRADED, ids=lambda p: p.stem)
+def test_each_notebook_is_an_assignment_with_plausible_mistakes(path):
+    nb = nbformat.read(path, as_version=4)
+    qs = course.questions(nb)
+    assert len(qs) >= 2, f"{path.stem}: {len(qs)} graded questions"
+    for q in qs:
+        assert q.public >= 1 and q.hidden == 1, (q.name, q.public, q.hidden)
+    cells = nb.cells
+    roles = course.roles(nb)
+    mistakes = {}
+    for k, (cell, role) in enumerate(zip(cells, roles, strict=True)):
+        m = cell.metadata.get("safecbf", {}).get("mistake")
+        if m is not None:
+            assert role == "solution", (path.stem, k)
+            mistakes[course._question_of(cells, k)] = m
+        if role == "test":  # public tests are worth nothing, hidden ones all the points
+            cfg = re.search(r"BEGIN TEST CONFIG(.*?)END TEST CONFIG", cell.source, re.S)
+            assert cfg, (path.stem, k, "a test without its config")
+            hidden = "hidden: true" in cfg.group(1)
+            points = float(re.search(r"points:\s*([\d.]+)", cfg.group(1)).group(1))
+            assert hidden or points == 0, (path.stem, k, "a public test worth points")
+    assert set(mistakes) == {q.name for q in qs}, (path.stem, sorted(mistakes))
+    course.with_mistakes(nb)  # each old text once in its cell
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_report_cells_are_leaves(path):
+    """A report cell is left out of student notebooks: nothing after it may need it."""
+    import ast
+
+    nb = nbformat.read(path, as_version=4)
+    roles = course.roles(nb)
+    defined: dict[str, int] = {}
+    for k, (cell, role) in enumerate(zip(nb.cells, roles, strict=True)):
+        if cell.cell_type != "code" or role in ("test", "boundary"):
+            continue
+        try:
+            tree = ast.parse(cell.source)
+        except SyntaxError:
+            continue
+        used = {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)
+                and isinstance(n.ctx, ast.Load)}
+        if role not in ("report", "answer"):
+            leaked = sorted(u for u in used if u in defined)
+            assert not leaked, (f"cell {k + 1} uses {leaked}, defined by the report/answer "
+                                f"cell {defined[leaked[0]] + 1}")
+        assigned = {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)
+                    and isinstance(n.ctx, ast.Store)}
+        for name in assigned:
+            if role in ("report", "answer"):
+                defined.setdefault(name, k)
+            else:
+                defined.pop(name, None)  # defined again by the lesson: its own from here
+
+
+@pytest.fixture(scope="session")
+def real_course(tmp_path_factory):
+    """The course from the repository's notebooks, and three submissions per notebook."""
+    d = tmp_path_factory.mktemp("course")
+    out = course.build_course(d / "course", progress=lambda _: None)
+    subs = d / "subs"
+    for path in GRADED:
+        solutions = nbformat.read(out / "solutions" / path.name, as_version=4)
+        for who, nb in (("solutions", solutions), ("mistaken", course.with_mistakes(solutions)),
+                        ("untouched", nbformat.read(out / "student" / path.name,
+                                                    as_version=4))):
+            (subs / who).mkdir(parents=True, exist_ok=True)
+            nbformat.write(nb, subs / who / path.name)
+    table = course.grade(subs, d / "gradebook.csv", autograder=out / "autograder",
+                         progress=lambda _: None)
+    return out, table.set_index("student")
+
+
+@pytest.mark.course
+@pytest.mark.parametrize("path", GRADED, ids=lambda p: p.stem)
+def test_solutions_full_marks_untouched_zero_mistakes_caught(real_course, path):
+    out, book = real_course
+    cols = [c for c in book.columns if c.startswith(f"{path.stem}:q")]
+    assert len(cols) >= 2, cols
+    points = {c: float(book.loc["solutions", c]) for c in cols}
+    qs = {q.name: q.points for q in course.questions(nbformat.read(path, as_version=4))}
+    assert points == {f"{path.stem}:{q}": p for q, p in qs.items()}, "solutions: full marks"
+    assert all(book.loc["untouched", c] == 0 for c in cols), "untouched: zero"
+    assert all(book.loc["mistaken", c] == 0 for c in cols), \
+        {c: book.loc["mistaken", c] for c in cols}
+    for who in ("solutions", "untouched", "mistaken"):
+        assert path.name not in book.loc[who, "messages"], (who, book.loc[who, "messages"])
+
+
+@pytest.mark.course
+@pytest.mark.parametrize("path", GRADED, ids=lambda p: p.stem)
+def test_student_notebooks_hold_no_answer(real_course, path):
+    out, _ = real_course
+    teacher = nbformat.read(path, as_version=4)
+    student = _text(out / "student" / path.name)
+    solutions = _text(out / "solutions" / path.name)
+    lines = _solution_lines(teacher)
+    assert lines
+    for line in lines:
+        assert line not in student, line
+        assert line in solutions, line
+    assert '"answer"' not in student and '"report"' not in student
+    assert "hidden: true" not in student and '"mistake"' not in student
