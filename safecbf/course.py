@@ -532,7 +532,7 @@ def _submissions(root: Path) -> list[tuple[str, Path]]:
 
 def _error_in(nb) -> str:
     """Return the first error a graded notebook raised, as one line (``""`` if none)."""
-    for k, cell in enumerate(getattr(nb, "cells", []) or [], start=1):
+    for cell in getattr(nb, "cells", []) or []:
         for o in cell.get("outputs", []) if cell.get("cell_type") == "code" else []:
             if o.get("output_type") == "error":
                 first = (cell.get("source", "").strip().splitlines() or [""])[0][:40]

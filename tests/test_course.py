@@ -207,7 +207,7 @@ def test_grade_gives_the_expected_gradebook(small_course, tmp_path):
         assert (row["01_braking:q1"], row["01_braking:q2"]) == (q1, q2), (student, row)
         assert row["total"] == q1 + q2 and row["max"] == 5
     assert got.loc["alice", "messages"] == "" and got.loc["bob", "messages"] == ""
-    assert "RuntimeError: a student error" in got.loc["dave", "messages"]
+    assert "raised RuntimeError: a student error" in got.loc["dave", "messages"]
     assert "could not be graded" in got.loc["erin", "messages"]
     on_disk = pd.read_csv(tmp_path / "gradebook.csv", keep_default_na=False)
     assert list(on_disk["student"]) == ["alice", "bob", "carol", "dave", "erin"]
