@@ -471,12 +471,13 @@ def animate_team(results: dict, frames: int = 40, dpi: int = 50, every_s: float 
 
 
 #: Matplotlib's animation player draws its buttons with Font Awesome icons fetched from a
-#: CDN; offline, the same buttons get these characters instead.
+#: CDN; offline, the same buttons get these characters instead, all of them in DejaVu Sans
+#: (the media symbols U+23ED and U+23EE are not, and render as empty boxes).
 _PLAYER_ICONS = {
-    "fa fa-minus": "&minus;", "fa fa-plus": "+", "fa fa-fast-backward": "&#9198;",
+    "fa fa-minus": "&minus;", "fa fa-plus": "+", "fa fa-fast-backward": "&#124;&#9664;&#9664;",
     "fa fa-step-backward": "&#9664;&#124;", "fa fa-play fa-flip-horizontal": "&#9664;",
     "fa fa-pause": "&#10074;&#10074;", "fa fa-play": "&#9654;",
-    "fa fa-step-forward": "&#124;&#9654;", "fa fa-fast-forward": "&#9197;",
+    "fa fa-step-forward": "&#124;&#9654;", "fa fa-fast-forward": "&#9654;&#9654;&#124;",
 }
 
 
@@ -506,3 +507,43 @@ def offline_jshtml(anim, default_mode: str = "once") -> str:
     for cls, char in _PLAYER_ICONS.items():
         html = html.replace(f'<i class="{cls}"></i>', char)
     return html
+
+
+def barrier_panels(result: SimulationResult, every: int = 10, title: str = ""):
+    r"""Draw each barrier in its own panel, one line per agent: small multiples.
+
+    Three panels share the time axis: :math:`h^+_{ri}`, :math:`h^-_{ri}` and :math:`h_{si}`,
+    each with one line per agent and the zero line (the edge of the safe set), so a panel
+    holds at most ``N + 1`` lines; one legend, to the right of the top panel.
+
+    Parameters
+    ----------
+    result : SimulationResult
+        A simulation.
+    every : int
+        Plot every ``every``-th sample.
+    title : str
+        Figure title.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    fig, axes = plt.subplots(3, 1, figsize=(WIDTH, 7.5), sharex=True, layout="constrained")
+    t = result.t[::every]
+    panels = ((r"$h^+_{ri}$ (braking towards $+p_i$)", result.h_r_plus),
+              (r"$h^-_{ri}$ (braking towards $-p_i$)", result.h_r_minus),
+              (r"$h_{si}$ (velocity)", result.h_s))
+    for ax, (name, values) in zip(axes, panels, strict=True):
+        for i in range(result.n_agents):
+            ax.plot(t, values[::every, i], color=COLORS[i % 10], lw=1.2, label=f"agent {i + 1}")
+        ax.axhline(0.0, color="k", ls="--", lw=1.5, label="0: the edge of the safe set")
+        ax.set_yscale("symlog", linthresh=0.05)
+        ax.set_ylim(bottom=-0.01)
+        ax.set_ylabel(name, fontsize=12)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("t [s]")
+    legend_outside(axes[0], fontsize=11)
+    if title:
+        fig.suptitle(title)
+    return fig
