@@ -90,18 +90,28 @@ def test_teacher_edition_shows_answers_and_student_edition_does_not():
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_each_notebook_opens_with_objectives_and_has_exercises(path):
+def test_each_notebook_opens_with_objectives_time_prerequisites_and_references(path):
     nb = nbformat.read(path, as_version=4)
     head = "\n".join(c.source for c in nb.cells[:3])
     assert "## Learning objectives" in head and "**Prerequisites.**" in head
+    assert re.search(r"\*\*Time\.\*\* about \d+ min", head), "no time estimate"
     assert "doi.org/10.1109/TAC.2023.3283697" in head and "Ames" in head
-    exercises = next(c.source for c in nb.cells if c.source.startswith("## Exercises"))
-    n = len(re.findall(r"^\d\. ", exercises, re.M))
-    assert 2 <= n <= 3, exercises
-    assert "Predict, then run" in exercises
-    answers = [c for c in nb.cells if "answer" in c.metadata.get("tags", [])]
-    assert len(answers) == n
-    assert all(c.metadata.get("jupyter", {}).get("source_hidden") for c in answers)
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_predictions_are_graded_before_the_run_and_answers_are_hidden(path):
+    """A "Predict, then run" prompt is a graded question: the prediction is checked first."""
+    from safecbf import course
+
+    nb = nbformat.read(path, as_version=4)
+    roles = course.roles(nb)
+    for k, (cell, role) in enumerate(zip(nb.cells, roles, strict=True)):
+        if cell.cell_type == "markdown" and "Predict, then run" in cell.source:
+            assert role == "prompt", f"cell {k + 1}: a prediction outside a graded question"
+        if role == "answer":
+            assert cell.metadata.get("jupyter", {}).get("source_hidden"), k + 1
+    assert not any("mathematics.html" in c.source for c in nb.cells if c.cell_type == "markdown"), \
+        "link the mathematics as ../reports/mathematics.md (JupyterLab opens it)"
 
 
 def test_sliders_in_at_least_three_notebooks():

@@ -7,6 +7,7 @@ student notebook (zero, and it runs without error) and its solutions with every 
 mistake (zero on every question, while the public tests pass: the mistakes are plausible).
 """
 
+import contextlib
 import json
 import re
 import shutil
@@ -354,3 +355,29 @@ def test_student_notebooks_hold_no_answer(real_course, path):
         assert line in solutions, line
     assert '"answer"' not in student and '"report"' not in student
     assert "hidden: true" not in student and '"mistake"' not in student
+
+
+def test_warm_compiles_every_controller_with_a_line_each(capsys):
+    from safecbf.__main__ import main
+    from safecbf.qp import CONTROLLERS
+
+    assert main(["warm"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith(f"compiling {len(CONTROLLERS)} controllers into ")
+    assert [re.sub(r" \(.*", "", x) for x in lines[1:]] == [
+        f"[{k}/{len(CONTROLLERS)}] {name}: ready" for k, name in enumerate(CONTROLLERS, 1)]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["grade", "no-such-dir"], "submissions no-such-dir: no such directory"),
+    (["grade", ".", "--jobs", "0"], "--jobs: '0', expected a whole number >= 1"),
+    (["course", "--out", "README.md"], "is a file, not a directory"),
+])
+def test_course_and_grade_errors_are_one_line(argv, message, capsys):
+    from safecbf.__main__ import main
+
+    with pytest.raises(SystemExit) if "--jobs" in argv else contextlib.nullcontext():
+        status = main(argv)
+        assert status == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err, err
