@@ -38,6 +38,7 @@ import threading
 import time
 from pathlib import Path
 
+from . import site
 from .claims import CLAIMS, VERDICTS
 from .course import for_edition
 from .errors import SafeCBFError
@@ -52,7 +53,8 @@ from .scenarios import (
 )
 from .simulate import versions
 
-__all__ = ["EDITIONS", "MARKER", "ReportError", "build_report", "render_index"]
+__all__ = ["EDITIONS", "MARKER", "ReportError", "build_report", "render_index",
+           "render_pages"]
 
 ROOT = Path(__file__).resolve().parent.parent
 NOTEBOOKS = ROOT / "notebooks"
@@ -187,13 +189,25 @@ def _jinja():
                               undefined=jinja2.StrictUndefined, keep_trailing_newline=True)
 
 
-def _nav(env, pages: list[dict], index: int | None) -> str:
+#: The course page and the mathematics page: the first and last stops of the navigation,
+#: around the notebooks.
+COURSE_PAGE = {"href": "course.html", "title": "course"}
+MATHEMATICS_PAGE = {"href": "mathematics.html", "title": "mathematics"}
+
+
+def _sequence(page_list: list[dict]) -> list[dict]:
+    """Return the pages in reading order: the course page, the notebooks, the mathematics."""
+    return [COURSE_PAGE, *page_list, MATHEMATICS_PAGE]
+
+
+def _nav(env, pages: list[dict], index: int | None, bottom: bool = False) -> str:
     prev = pages[index - 1] if index is not None and index > 0 else None
     nxt = pages[index + 1] if index is not None and index + 1 < len(pages) else None
-    return env.get_template("nav.html.j2").render(prev=prev, next=nxt)
+    return env.get_template("nav.html.j2").render(prev=prev, next=nxt, bottom=bottom)
 
 
-def _notebook_html(nb, title: str, nav: str, edition: str) -> str:
+def _notebook_html(nb, title: str, nav: str, edition: str, bottom: str = "") -> str:
+    """One notebook's page: ``nav`` at the top, ``bottom`` at the end, links to the pages."""
     from nbconvert import HTMLExporter
 
     nb = for_edition(_without_widgets(nb), edition)  # answers, tests, report cells: teacher's
@@ -203,7 +217,11 @@ def _notebook_html(nb, title: str, nav: str, edition: str) -> str:
     # require.js is fetched from a CDN by the lab template and only serves widgets, which
     # the static pages do not run; the report must open offline.
     body = body.replace(f'<script src="{exporter.require_js_url}"></script>', "")
-    return re.sub(r"(<body[^>]*>)", lambda m: m.group(1) + nav, body, count=1)
+    body = body.replace("</head>", '<link rel="stylesheet" href="style.css">\n</head>', 1)
+    body = re.sub(r"(<body[^>]*>)", lambda m: m.group(1) + nav, body, count=1)
+    if bottom:
+        body = body.replace("</body>", bottom + "\n</body>", 1)
+    return site.rewrite_links(body)
 
 
 #: The MIME type of a live ipywidgets view: it needs a running kernel (and, in a static page,
@@ -226,12 +244,38 @@ def _without_widgets(nb):
 
 
 def _mathematics_html(env, nav_pages: list[dict]) -> str:
-    from nbconvert.filters.markdown_mistune import markdown2html_mistune
+    """Render the mathematics page; ``nav_pages`` is the reading order (:func:`_sequence`).
 
+    Its headings carry the ids JupyterLab gives them (the heading's text, spaces as ``-``),
+    so a notebook's ``../reports/mathematics.md#anchor`` finds the same heading in both.
+    """
     text = (REPORTS / "mathematics.md").read_text(encoding="utf-8")
+    k = nav_pages.index(MATHEMATICS_PAGE)
     return env.get_template("page.html.j2").render(
         title="safecbf: the mathematics", mathjax_config=MATHJAX_CONFIG,
-        content=_markup(markdown2html_mistune(text)), prev=None, next=None)
+        content=_markup(site.markdown_html(text)),
+        prev=nav_pages[k - 1] if k > 0 else None,
+        next=nav_pages[k + 1] if k + 1 < len(nav_pages) else None)
+
+
+def _course_html(env, notebooks: list[Path], pages: dict, nav_pages: list[dict],
+                 edition: str) -> str:
+    """Render the course's landing page: every unit as its notebook describes itself."""
+    units = []
+    for u in site.units(notebooks):
+        units.append({"stem": u.stem, "title": u.title, "href": pages[u.stem],
+                      "minutes": u.minutes, "questions": u.questions, "points": u.points,
+                      "objectives": [_markup(site.inline_html(o)) for o in u.objectives],
+                      "prerequisites": _markup(site.inline_html(u.prerequisites))
+                      if u.prerequisites else ""})
+    minutes = [u["minutes"] for u in units]
+    total = sum(minutes) if minutes and None not in minutes else None  # all stated, or none
+    k = nav_pages.index(COURSE_PAGE)
+    return env.get_template("course.html.j2").render(
+        title="safecbf: the course", mathjax_config=MATHJAX_CONFIG, edition=edition,
+        units=units, total_minutes=total,
+        prev=nav_pages[k - 1] if k > 0 else None,
+        next=nav_pages[k + 1] if k + 1 < len(nav_pages) else None)
 
 
 def _markup(html: str):
@@ -462,7 +506,7 @@ def render_index(record_dir, timings: dict | None = None, pages: dict | None = N
     page_list = [{"href": p, "title": k} for k, p in pages.items()]
     return env.get_template("index.html.j2").render(
         title="safecbf: reproduction report", mathjax_config=MATHJAX_CONFIG, prev=None,
-        next=page_list[0] if page_list else None, edition=edition,
+        next=COURSE_PAGE, edition=edition,
         built=f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M UTC}", commit=_git_commit(),
         pages=page_list, summary=_summary(claims, safety, measurements["solver-agreement"]),
         claims=ledger, safety=safety, agreement=measurements["solver-agreement"]["text"],
@@ -573,6 +617,57 @@ def _merge_records(parts: Path, records: Path, notebooks: list[Path]) -> None:
     shutil.rmtree(parts, ignore_errors=True)
 
 
+def _notebook_page(env, sequence: list[dict], k: int, nb, stem: str, edition: str) -> str:
+    """Notebook ``k``'s page, with the navigation of its place (after the course page)."""
+    return _notebook_html(nb, stem, _nav(env, sequence, k + 1), edition,
+                          bottom=_nav(env, sequence, k + 1, bottom=True))
+
+
+def _finish_pages(env, converted: dict, notebooks: list[Path], records: Path,
+                  edition: str) -> dict:
+    """Add the course and mathematics pages to the notebooks' and fill every page's caveats.
+
+    ``converted`` maps each notebook's page name to its HTML. Raises :class:`ReportError`
+    for a page citing a measurement that no notebook of the build recorded.
+    """
+    pages = {path.stem: f"{path.stem}.html" for path in notebooks}
+    sequence = _sequence([{"href": p, "title": k} for k, p in pages.items()])
+    out = dict(converted)
+    out["course.html"] = _course_html(env, notebooks, pages, sequence, edition)
+    out["mathematics.html"] = _mathematics_html(env, sequence)
+    measured = site.measurements(records)
+    return {name: site.fill_measurements(html, measured, name, ReportError)
+            for name, html in out.items()}
+
+
+def render_pages(executed: dict, notebooks: list[Path], records, edition: str) -> dict:
+    """Render every page but the index from executed notebooks and a build's records.
+
+    Parameters
+    ----------
+    executed : dict
+        Notebook stem -> executed notebook (``build_report(executed=...)`` fills one).
+    notebooks : list of Path
+        The notebooks, in the report's order.
+    records : str or Path
+        The build's records.
+    edition : {"student", "teacher"}
+
+    Returns
+    -------
+    dict
+        Page file name -> HTML, as the build writes them (the tests render the teacher's
+        edition of a student's build this way, without running a notebook again).
+    """
+    env = _jinja()
+    pages = {path.stem: f"{path.stem}.html" for path in notebooks}
+    sequence = _sequence([{"href": p, "title": k} for k, p in pages.items()])
+    converted = {pages[path.stem]: _notebook_page(env, sequence, k, executed[path.stem],
+                                                  path.stem, edition)
+                 for k, path in enumerate(notebooks)}
+    return _finish_pages(env, converted, notebooks, Path(records), edition)
+
+
 def _build_into(tmp: Path, notebooks: list[Path], timeout: int, edition: str,
                 start: float, executed: dict | None = None, jobs: int = 1) -> None:
     records = tmp / "records"
@@ -582,7 +677,9 @@ def _build_into(tmp: Path, notebooks: list[Path], timeout: int, edition: str,
     env = _jinja()
     pages = {path.stem: f"{path.stem}.html" for path in notebooks}
     page_list = [{"href": p, "title": k} for k, p in pages.items()]
+    sequence = _sequence(page_list)  # the course page, the notebooks, the mathematics
     timings = {}
+    converted = {}  # notebook page -> HTML
     width = max((len(p.stem) for p in notebooks), default=0)
 
     def done(k: int, nb, seconds: float) -> None:
@@ -590,16 +687,17 @@ def _build_into(tmp: Path, notebooks: list[Path], timeout: int, edition: str,
         timings[path.stem] = seconds
         if executed is not None:
             executed[path.stem] = nb
-        html = _notebook_html(nb, path.stem, _nav(env, page_list, k), edition)
-        (tmp / pages[path.stem]).write_text(html, encoding="utf-8")
+        # converted now, while the other notebooks run; written once the records are in
+        converted[pages[path.stem]] = _notebook_page(env, sequence, k, nb, path.stem, edition)
         _progress(f"[{len(timings)}/{len(notebooks)}] {path.stem:{width}s} {seconds:5.1f} s")
 
     _run_notebooks(notebooks, parts, timeout, jobs, done)
     _merge_records(parts, records, notebooks)
     timings = {path.stem: timings[path.stem] for path in notebooks}  # in the notebooks' order
+    for name, html in _finish_pages(env, converted, notebooks, records, edition).items():
+        (tmp / name).write_text(html, encoding="utf-8")
     _copy_mathjax(tmp)
     shutil.copy(REPORTS / "style.css", tmp / "style.css")
-    (tmp / "mathematics.html").write_text(_mathematics_html(env, page_list), encoding="utf-8")
     index = render_index(records, timings, pages, time.perf_counter() - start, edition)
     (tmp / "index.html").write_text(index, encoding="utf-8")
     (tmp / MARKER).write_text("This directory is a report written by safecbf; "

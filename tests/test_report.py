@@ -341,8 +341,8 @@ def test_pages_do_not_depend_on_the_number_of_jobs(report, tmp_path, capfd):
         records = sorted(p.name for p in (index.parent / "records").iterdir())
         assert records == sorted(p.name for p in (report.parent / "records").iterdir())
     assert built[1] == built[3] and sorted(built[1]) == [
-        "first.html", "last.html", "mathematics.html", "replay.html", "second.html",
-        "third.html"]
+        "course.html", "first.html", "last.html", "mathematics.html", "replay.html",
+        "second.html", "third.html"]
 
 
 def test_two_notebooks_of_one_name_or_a_broken_file_are_one_line_errors(tmp_path):
