@@ -50,7 +50,7 @@ from .errors import SafeCBFError
 
 __all__ = [
     "ANSWER_TAG", "COURSE_MARKER", "REPORT_TAG", "CourseError", "build_course",
-    "for_edition", "grade", "questions",
+    "for_edition", "grade", "grading_plan", "questions", "warm", "with_mistakes",
 ]
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -247,6 +247,97 @@ def for_edition(nb, edition: str):
     return out
 
 
+# --------------------------------------------------------------------------- dependencies
+#: otter's tag for a cell its grading leaves out (the student still runs it in Jupyter).
+IGNORE_TAG = "otter_ignore"
+
+
+def _names(source: str) -> tuple[set, set] | None:
+    """Return the names a cell's code takes from outside and defines (``None``: not Python).
+
+    A name the cell both uses and defines counts as its own, not as taken from outside (a
+    loop variable, say). A name counts as defined by assignment, ``def``, ``class``,
+    ``import``, ``for``/``with`` targets, and also by an assignment into it (``d[k] = v``,
+    ``obj.x = v``): a cell that mutates an object a question needs is needed too.
+    """
+    import ast
+
+    try:
+        tree = ast.parse(source)
+    except SyntaxError:
+        return None
+    used, defined = set(), set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Name):
+            (defined if isinstance(node.ctx, (ast.Store, ast.Del)) else used).add(node.id)
+        elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            defined.add(node.name)
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            for alias in node.names:
+                defined.add((alias.asname or alias.name).split(".")[0])
+        elif isinstance(node, (ast.Subscript, ast.Attribute)) and isinstance(
+                node.ctx, ast.Store):
+            base = node.value
+            while isinstance(base, (ast.Subscript, ast.Attribute)):
+                base = base.value
+            if isinstance(base, ast.Name):
+                defined.add(base.id)
+    return used - defined, defined
+
+
+def grading_plan(nb) -> set[int]:
+    """Return the indices of the lesson cells grading can leave out, after checking the rest.
+
+    Grading needs the questions' solution and test cells and, transitively, every earlier
+    cell that defines a name they use; any other code cell (a figure, a slider, a long
+    run, an answer or report cell) is tagged ``otter_ignore`` in the course, so that
+    ``otter run`` skips it (the student still runs it in Jupyter). A cell that is not plain
+    Python is always kept.
+
+    Raises
+    ------
+    CourseError
+        If a lesson cell outside a question uses a name a solution defines: in the student's
+        notebook that name is the student's (an unanswered ``...`` at first), and the cell
+        would fail or show the student's mistake as the lesson's.
+    """
+    roles_ = roles(nb)
+    info = [(_names(c.source) if c.cell_type == "code" else (set(), set())) for c in nb.cells]
+    answered: dict[str, int] = {}  # name -> the solution cell that defines it
+    for k, (cell, role) in enumerate(zip(nb.cells, roles_, strict=True)):
+        if cell.cell_type != "code" or info[k] is None:
+            continue
+        used, defined = info[k]
+        if role == "plain":
+            clash = sorted(n for n in used if n in answered)
+            if clash:
+                raise CourseError(
+                    f"cell {k + 1} uses {clash[0]!r}, the student's answer in cell "
+                    f"{answered[clash[0]] + 1}: in the student's notebook it would fail or "
+                    "carry the student's mistake; compute it in the cell itself or in the "
+                    "question")
+            for n in defined:
+                answered.pop(n, None)
+        elif role == "solution":
+            for n in defined:
+                answered[n] = k
+    needed: set[str] = set()
+    keep: set[int] = set()
+    for k in range(len(nb.cells) - 1, -1, -1):
+        cell, role = nb.cells[k], roles_[k]
+        if cell.cell_type != "code":
+            continue
+        if info[k] is None or role in ("solution", "test"):
+            keep.add(k)
+        elif role in ("plain", "prompt") and info[k][1] & needed:
+            keep.add(k)
+        if k in keep and info[k] is not None:
+            needed |= info[k][0]
+    return {k for k, (c, r) in enumerate(zip(nb.cells, roles_, strict=True))
+            if c.cell_type == "code" and r in ("plain", "prompt", "answer", "report")
+            and k not in keep}
+
+
 # --------------------------------------------------------------------------- assign
 def assignment_config(stem: str, package: str | None) -> str:
     """Return the ``# ASSIGNMENT CONFIG`` cell for notebook ``stem`` (one for all)."""
@@ -256,7 +347,9 @@ def assignment_config(stem: str, package: str | None) -> str:
     if package is not None:
         # Gradescope unpacks the zip into /autograder/source and installs requirements.txt:
         # the pinned environment, then this package from the source shipped beside it.
-        lines += ["requirements: requirements.txt", "overwrite_requirements: false",
+        # the Python the pins are for (otter's image would use its own default)
+        lines += [f"python_version: \"{sys.version_info.major}.{sys.version_info.minor}\"",
+                  "requirements: requirements.txt", "overwrite_requirements: false",
                   "files:", f"  - {package}"]
     return "\n".join(lines) + "\n"
 
@@ -409,6 +502,10 @@ def build_course(out="course", notebooks: list[Path] | None = None, jobs: int | 
                                 tmp / "solutions" / path.name)
                 return path, n
             master = copy.deepcopy(nb)
+            for j in grading_plan(nb):  # figures, sliders, long runs: otter run skips them
+                tags = master.cells[j].metadata.setdefault("tags", [])
+                if IGNORE_TAG not in tags:
+                    tags.append(IGNORE_TAG)
             master.cells.insert(0, nbformat.v4.new_raw_cell(
                 assignment_config(path.stem, package.name)))
             mdir = work / path.stem

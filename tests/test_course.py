@@ -153,6 +153,7 @@ def test_course_holds_student_autograder_and_solutions(small_course):
         assert any(n.startswith("files/safecbf-") for n in names)
         env = z.read("environment.yml").decode()  # the requirements, as Gradescope installs
         assert "- /autograder/source/files/safecbf-" in env and "- numba==" in env
+        assert "python=3.11" in env  # the Python environment.txt pins
     marker = json.loads((out / course.COURSE_MARKER).read_text())
     assert "student/01_braking.ipynb" in marker["files"]
 
@@ -381,3 +382,25 @@ def test_course_and_grade_errors_are_one_line(argv, message, capsys):
         assert status == 2
     err = capsys.readouterr().err.strip()
     assert message in err and "\n" not in err, err
+
+
+def test_grading_skips_the_lesson_cells_no_question_needs():
+    nb = small_notebook()
+    skipped = course.grading_plan(nb)
+    by_source = {nb.cells[k].source for k in skipped}
+    assert by_source == {"print('THE-ANSWER-TEXT')", "print('REPORT-ONLY')",
+                         "print('the lesson goes on')"}  # the setup cell defines `a`: kept
+    nb.cells.append(v4.new_code_cell("print(distance * 2)"))
+    with pytest.raises(CourseError, match="cell 26 uses 'distance', the student's answer"):
+        course.grading_plan(nb)
+    nb.cells[-1].source = "distance = 3.0\nprint(distance * 2)"  # the lesson's own: fine
+    course.grading_plan(nb)
+
+
+def test_the_course_tags_what_grading_skips(small_course):
+    _, out, _ = small_course
+    for edition in ("student", "solutions"):
+        nb = nbformat.read(out / edition / "01_braking.ipynb", as_version=4)
+        skipped = [c.source for c in nb.cells if "otter_ignore" in c.metadata.get("tags", [])]
+        assert "print('the lesson goes on')" in skipped
+        assert not any("paper('fig3')" in s for s in skipped)
