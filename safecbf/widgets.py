@@ -15,7 +15,7 @@ from . import constraints as C
 from .analysis import feasible_region
 from .plots import COLORS, WIDTH, legend_outside
 
-__all__ = ["braking_explorer", "bounds_explorer", "sliders", "theorem1_explorer"]
+__all__ = ["braking_explorer", "bounds_explorer", "sliders", "start_at", "theorem1_explorer"]
 
 
 def theorem1_explorer(scenario, T: float = 30.0, dt: float = 5e-3):
@@ -184,3 +184,26 @@ def sliders(update, **ranges):
                                              value=lo + step * round((hi - lo) / (2 * step)))
                 for name, (lo, hi, step) in ranges.items()}
     return ipywidgets.interactive(show, **controls)
+
+
+def start_at(live, **values):
+    """Move the sliders :func:`sliders` built to ``values`` (the scenario's, say); redraws once.
+
+    Parameters
+    ----------
+    live : ipywidgets.interactive or None
+        What :func:`sliders` returned (None in a headless kernel: nothing to move).
+    **values
+        Slider name -> the value it opens at.
+
+    Returns
+    -------
+    ipywidgets.interactive or None
+        ``live``, to display (the last expression of a cell).
+    """
+    if live is None:
+        return None
+    for control in live.children:
+        if getattr(control, "description", None) in values:
+            control.value = float(values[control.description])
+    return live
