@@ -242,15 +242,21 @@ def test_a_planted_mistake_must_be_in_its_cell_once():
 
 # --------------------------------------------------------------------------- the real course
 def _solution_lines(nb) -> list[str]:
-    """Lines of the solutions (what the scaffolds replace), long enough to be telling."""
+    """Lines of the solutions (what the scaffolds replace), long enough to be telling.
+
+    Without otter's markers (as the teacher's edition shows them); a line the lesson itself
+    shows in a cell outside the questions is no secret and is left out.
+    """
+    roles = course.roles(nb)
+    lesson = "\n".join(c.source for c, r in zip(nb.cells, roles, strict=True) if r == "plain")
     lines = []
-    for cell, role in zip(nb.cells, course.roles(nb), strict=True):
+    for cell, role in zip(nb.cells, roles, strict=True):
         if role == "solution" and cell.cell_type == "code":
             scaffold = set(course.scaffold(cell.source).split("\n"))
-            lines += [x.strip() for x in cell.source.split("\n")
+            lines += [course._unmarked(x).strip() for x in cell.source.split("\n")
                       if x not in scaffold and len(x.strip()) > 12
                       and not x.strip().startswith("#")]
-    return lines
+    return [x for x in lines if x and x not in lesson]
 
 
 @pytest.mark.parametrize("path", GRADED, ids=lambda p: p.stem)
@@ -404,3 +410,20 @@ def test_the_course_tags_what_grading_skips(small_course):
         skipped = [c.source for c in nb.cells if "otter_ignore" in c.metadata.get("tags", [])]
         assert "print('the lesson goes on')" in skipped
         assert not any("paper('fig3')" in s for s in skipped)
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_student_pages_hold_no_answer_and_no_report_cell_teacher_pages_both(path):
+    """What the report's two editions show of each notebook (course.for_edition)."""
+    nb = nbformat.read(path, as_version=4)
+    roles = course.roles(nb)
+    hidden = [c.source for c, r in zip(nb.cells, roles, strict=True)
+              if r in ("answer", "report", "test") and c.source.strip()]
+    student = "\n".join(c.source for c in course.for_edition(nb, "student").cells)
+    teacher = "\n".join(c.source for c in course.for_edition(nb, "teacher").cells)
+    for source in hidden:
+        assert source not in student, source[:60]
+        assert source in teacher, source[:60]
+    for line in _solution_lines(nb):
+        assert line not in student and line in teacher, line
+    assert "BEGIN QUESTION" not in student + teacher and "# END SOLUTION" not in teacher
