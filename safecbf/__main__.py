@@ -430,7 +430,12 @@ def _course(args) -> int:
 def _grade(args) -> int:
     from .course import grade
 
-    table = grade(args.submissions, args.out, autograder=args.autograder, jobs=args.jobs)
+    try:
+        table = grade(args.submissions, args.out, autograder=args.autograder, jobs=args.jobs)
+    except KeyboardInterrupt as exc:
+        if args.debug:
+            raise
+        return 143 if isinstance(exc, _Terminated) else 130  # grade said what it kept
     failed = int((table["messages"] != "").sum())
     print(f"wrote {args.out}: {len(table)} students"
           + (f", {failed} with a message" if failed else ""))

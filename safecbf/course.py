@@ -638,7 +638,54 @@ def _error_in(nb) -> str:
     return ""
 
 
-def _grade_one(student: str, path: Path, zips: dict, timeout: float) -> Graded:
+class _Graders:
+    """The ``otter run`` processes running now, so that Ctrl-C can stop every one.
+
+    Each runs in a session of its own (a kernel it starts dies with its group), so the
+    terminal's Ctrl-C does not reach it: :meth:`stop` kills the groups.
+    """
+
+    def __init__(self):
+        import threading
+
+        self._lock, self._procs, self.stopped = threading.Lock(), set(), False
+
+    def run(self, argv, cwd, timeout):
+        with self._lock:
+            if self.stopped:
+                raise KeyboardInterrupt
+            proc = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True, start_new_session=True)
+            self._procs.add(proc)
+        try:
+            out, err = proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self._kill(proc)
+            proc.communicate()
+            raise
+        finally:
+            with self._lock:
+                self._procs.discard(proc)
+        if self.stopped:
+            raise KeyboardInterrupt
+        return proc.returncode, out, err
+
+    @staticmethod
+    def _kill(proc) -> None:
+        import signal
+
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(proc.pid, signal.SIGKILL)
+
+    def stop(self) -> None:
+        with self._lock:
+            self.stopped = True
+            for proc in list(self._procs):
+                self._kill(proc)
+
+
+def _grade_one(student: str, path: Path, zips: dict, timeout: float,
+               graders: _Graders) -> Graded:
     import json
 
     assignment = _assignment_of(path)
@@ -654,17 +701,15 @@ def _grade_one(student: str, path: Path, zips: dict, timeout: float) -> Graded:
         results = work / "results"
         results.mkdir()
         try:
-            proc = subprocess.run(
+            code, out, err = graders.run(
                 [sys.executable, "-m", "otter", "run", "--no-logo", "-p", "-a", str(zip_path),
-                 "-o", str(results), str(work / path.name)],
-                capture_output=True, text=True, cwd=work, timeout=timeout,
-                start_new_session=True)
+                 "-o", str(results), str(work / path.name)], work, timeout)
         except subprocess.TimeoutExpired:
             row.message = f"{path.name}: stopped after {timeout:g} s; scored zero"
             return row
         rfile = results / "results.json"
-        if proc.returncode != 0 or not rfile.exists():
-            tail = (proc.stderr.strip() or proc.stdout.strip()).splitlines()
+        if code != 0 or not rfile.exists():
+            tail = (err.strip() or out.strip()).splitlines()
             row.message = (f"{path.name}: could not be graded ("
                            f"{tail[-1] if tail else 'otter run wrote no results'}); "
                            "scored zero")
@@ -727,12 +772,17 @@ def grade(submissions, out="gradebook.csv", autograder="course/autograder",
     _check_gradebook(out)
     start = time.perf_counter()
     rows: list[Graded] = []
-    with ThreadPoolExecutor(max_workers=jobs or os.cpu_count() or 1) as pool:
-        futures = {pool.submit(_grade_one, s, p, zips, timeout): (s, p) for s, p in found}
+    graders = _Graders()
+    pool = ThreadPoolExecutor(max_workers=jobs or os.cpu_count() or 1)
+    try:
+        futures = {pool.submit(_grade_one, s, p, zips, timeout, graders): (s, p)
+                   for s, p in found}
         for k, future in enumerate(as_completed(futures), start=1):
             student, path = futures[future]
             try:
                 row = future.result()
+            except KeyboardInterrupt:
+                raise
             except Exception as exc:  # a grader failure is a row's message, never a crash
                 row = Graded(student, _assignment_of(path),
                              message=f"{path.name}: {type(exc).__name__}: {exc}")
@@ -742,9 +792,35 @@ def grade(submissions, out="gradebook.csv", autograder="course/autograder",
             progress(f"[{k}/{len(found)}] {student} {path.name}: {got:g}/{most:g}"
                      + (f" ({row.message})" if row.message else "")
                      + f"  {time.perf_counter() - start:.0f} s")
+    except KeyboardInterrupt:
+        pool.shutdown(wait=False, cancel_futures=True)
+        graders.stop()
+        pool.shutdown(wait=True)
+        _keep_partial(rows, zips, out, len(found))
+        raise
+    pool.shutdown(wait=True)
     table = _gradebook(rows, zips)
     _write_csv_atomically(table, out)
     return table
+
+
+def _keep_partial(rows: list, zips: dict, out: Path, total: int) -> None:
+    """On Ctrl-C, write the submissions graded so far beside ``out`` (never over another's)."""
+    import sys as _sys
+
+    if not rows:
+        print(f"interrupted: no submission was graded; {out} not written", file=_sys.stderr)
+        return
+    partial = out.with_name(f"{out.stem}.partial{out.suffix or '.csv'}")
+    try:
+        _check_gradebook(partial)
+        _write_csv_atomically(_gradebook(rows, zips), partial)
+    except (CourseError, OSError) as exc:
+        print(f"interrupted: {len(rows)} of {total} submissions graded, not saved ({exc})",
+              file=_sys.stderr)
+        return
+    print(f"interrupted: {len(rows)} of {total} submissions graded, saved to {partial}; "
+          f"{out} not written", file=_sys.stderr)
 
 
 def _max_points(zip_path: Path) -> dict:

@@ -427,3 +427,34 @@ def test_student_pages_hold_no_answer_and_no_report_cell_teacher_pages_both(path
     for line in _solution_lines(nb):
         assert line not in student and line in teacher, line
     assert "BEGIN QUESTION" not in student + teacher and "# END SOLUTION" not in teacher
+
+
+def test_ctrl_c_keeps_the_submissions_graded_so_far(small_course, tmp_path):
+    """SIGINT after the first row: the rows so far in gradebook.partial.csv, no grader left."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    _, out, _ = small_course
+    solutions = nbformat.read(out / "solutions" / "01_braking.ipynb", as_version=4)
+    subs = tmp_path / "subs"
+    for who in ("alice", "bob", "carol"):
+        _submit(subs, who, solutions)
+    book = tmp_path / "gradebook.csv"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "safecbf", "grade", str(subs), "--out", str(book),
+         "--autograder", str(out / "autograder"), "--jobs", "1"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+        start_new_session=True)
+    first = proc.stdout.readline()
+    assert first.startswith("[1/3] "), first
+    os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C reaches the whole group
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "interrupted: 1 of 3 submissions graded, saved to" in err and "\n" not in err.strip()
+    assert not book.exists()
+    partial = pd.read_csv(tmp_path / "gradebook.partial.csv", keep_default_na=False)
+    assert len(partial) == 1 and partial["total"].iloc[0] == 5
+    left = subprocess.run(["pgrep", "-f", f"otter run .*{subs}"], capture_output=True, text=True)
+    assert left.stdout.strip() == "", "an otter run is still running"
