@@ -430,12 +430,20 @@ def _course(args) -> int:
 def _grade(args) -> int:
     from .course import grade
 
+    # A closed terminal ends the grading as SIGTERM does: every grader stopped, rows kept.
+    try:
+        previous = signal.signal(signal.SIGHUP, _on_sigterm)
+    except ValueError:  # not the main thread
+        previous = None
     try:
         table = grade(args.submissions, args.out, autograder=args.autograder, jobs=args.jobs)
     except KeyboardInterrupt as exc:
         if args.debug:
             raise
         return 143 if isinstance(exc, _Terminated) else 130  # grade said what it kept
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGHUP, previous)
     failed = int((table["messages"] != "").sum())
     print(f"wrote {args.out}: {len(table)} students"
           + (f", {failed} with a message" if failed else ""))

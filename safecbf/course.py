@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import os
 import re
 import shutil
@@ -50,7 +51,8 @@ from .errors import SafeCBFError
 
 __all__ = [
     "ANSWER_TAG", "COURSE_MARKER", "REPORT_TAG", "CourseError", "build_course",
-    "for_edition", "grade", "grading_plan", "questions", "warm", "with_mistakes",
+    "check_lessons", "for_edition", "grade", "questions", "skippable", "warm",
+    "with_mistakes",
 ]
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -165,14 +167,21 @@ def questions(nb) -> list[Question]:
     for k, (cell, role) in enumerate(zip(nb.cells, roles(nb), strict=True)):
         b = _boundary(cell)
         if b == ("BEGIN", "QUESTION"):
-            config = yaml.safe_load(cell.source.split("\n", 1)[1] if "\n" in cell.source
-                                    else "") or {}
+            try:
+                config = yaml.safe_load(cell.source.split("\n", 1)[1] if "\n" in cell.source
+                                        else "") or {}
+                points = config.get("points", 1)
+                points = sum(points) if isinstance(points, list) else float(points)
+            except (yaml.YAMLError, AttributeError, TypeError, ValueError) as exc:
+                said = " ".join(str(exc).split())
+                raise CourseError(f"cell {k + 1}: the question's config is not 'name: qN' "
+                                  f"and 'points: P' lines ({said})") from None
             name = config.get("name")
             if not name:
                 raise CourseError(f"cell {k + 1}: a question needs a 'name:'")
             if any(q.name == name for q in found):
                 raise CourseError(f"cell {k + 1}: two questions are named {name!r}")
-            current = Question(name, float(config.get("points", 1)))
+            current = Question(name, float(points))
             found.append(current)
         elif b == ("END", "QUESTION"):
             if not current.solution_cells or current.public + current.hidden == 0:
@@ -250,92 +259,210 @@ def for_edition(nb, edition: str):
 # --------------------------------------------------------------------------- dependencies
 #: otter's tag for a cell its grading leaves out (the student still runs it in Jupyter).
 IGNORE_TAG = "otter_ignore"
+#: Calls whose effect is on the process rather than on a name (a seed, the import path,
+#: matplotlib's settings, warnings): a cell making one is always run.
+_PROCESS_CALLS = re.compile(r"(^|\.)(seed|chdir|setrecursionlimit|set_printoptions|"
+                            r"filterwarnings|simplefilter)$|^(sys|os)\.|rcParams|"
+                            r"^matplotlib\.use$")
 
 
-def _names(source: str) -> tuple[set, set] | None:
-    """Return the names a cell's code takes from outside and defines (``None``: not Python).
+class _Cell:
+    """What a cell's code takes from outside (``used``), binds and changes.
 
-    A name the cell both uses and defines counts as its own, not as taken from outside (a
-    loop variable, say). A name counts as defined by assignment, ``def``, ``class``,
-    ``import``, ``for``/``with`` targets, and also by an assignment into it (``d[k] = v``,
-    ``obj.x = v``): a cell that mutates an object a question needs is needed too.
+    ``bound``: the names bound at the cell's top level (assignment, ``def``, ``class``,
+    ``import``, loop and ``with`` targets, ``global``); names bound inside a function body
+    are that function's. ``changed``: the names it changes in place (``d[k] = v``,
+    ``obj.x = v``, ``obj.method(...)``). ``imports``: the names it imports. A name the cell
+    both uses and binds counts as its own. ``always`` marks a cell whose effect no name
+    shows: a star import, a ``global`` statement, a call of :data:`_PROCESS_CALLS`.
+    ``python`` is False for a cell that is not plain Python (a magic).
     """
+
+    def __init__(self, source: str):
+        import ast
+
+        self.used, self.bound, self.changed, self.imports = set(), set(), set(), set()
+        self.stored: set[str] = set()  # the names assigned into: d[k] = v, obj.x = v
+        self.always, self.python = False, True
+        try:
+            tree = ast.parse(source)
+        except SyntaxError:
+            self.python = False
+            return
+
+        def local_names(fn) -> set[str]:
+            """Return a function's own names: its arguments and what its body binds."""
+            args = fn.args
+            names = {a.arg for a in (*args.posonlyargs, *args.args, *args.kwonlyargs)}
+            names |= {a.arg for a in (args.vararg, args.kwarg) if a is not None}
+            for node in ast.walk(fn):
+                if isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
+                    names.add(node.id)
+            return names
+
+        def visit(node, depth, scope=frozenset()):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef,
+                                 ast.Lambda)):
+                if depth == 0 and not isinstance(node, ast.Lambda):
+                    self.bound.add(node.name)
+                inner = scope | (local_names(node) if not isinstance(node, ast.ClassDef)
+                                 else set())
+                for child in ast.iter_child_nodes(node):
+                    visit(child, depth + 1, inner)
+                return
+            if isinstance(node, ast.Name):
+                if isinstance(node.ctx, ast.Load):
+                    if node.id not in scope:
+                        self.used.add(node.id)
+                elif depth == 0:
+                    self.bound.add(node.id)
+            elif isinstance(node, (ast.Import, ast.ImportFrom)):
+                for alias in node.names:
+                    if alias.name == "*":
+                        self.always = True
+                    elif depth == 0:
+                        self.imports.add((alias.asname or alias.name).split(".")[0])
+            elif isinstance(node, ast.Global):
+                self.always = True
+                self.bound.update(node.names)
+            elif isinstance(node, (ast.Subscript, ast.Attribute)) and isinstance(
+                    node.ctx, ast.Store):
+                base = _base(node)
+                if base is not None:
+                    self.changed.add(base)
+                    self.stored.add(base)
+            elif isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute):
+                if _PROCESS_CALLS.search(_dotted(node.func)):
+                    self.always = True
+                base = _base(node.func)
+                if base is not None:
+                    self.changed.add(base)
+            for child in ast.iter_child_nodes(node):
+                visit(child, depth, scope)
+
+        visit(tree, 0)
+        self.bound |= self.imports
+        self.used -= self.bound  # a name it binds itself is its own
+
+    @property
+    def defined(self) -> set[str]:
+        """The names a later cell may take from this one: bound or changed here."""
+        return self.bound | self.changed
+
+
+def _base(node) -> str | None:
     import ast
 
-    try:
-        tree = ast.parse(source)
-    except SyntaxError:
-        return None
-    used, defined = set(), set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Name):
-            (defined if isinstance(node.ctx, (ast.Store, ast.Del)) else used).add(node.id)
-        elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
-            defined.add(node.name)
-        elif isinstance(node, (ast.Import, ast.ImportFrom)):
-            for alias in node.names:
-                defined.add((alias.asname or alias.name).split(".")[0])
-        elif isinstance(node, (ast.Subscript, ast.Attribute)) and isinstance(
-                node.ctx, ast.Store):
-            base = node.value
-            while isinstance(base, (ast.Subscript, ast.Attribute)):
-                base = base.value
-            if isinstance(base, ast.Name):
-                defined.add(base.id)
-    return used - defined, defined
+    while isinstance(node, (ast.Subscript, ast.Attribute, ast.Call)):
+        node = node.func if isinstance(node, ast.Call) else node.value
+    return node.id if isinstance(node, ast.Name) else None
 
 
-def grading_plan(nb) -> set[int]:
-    """Return the indices of the lesson cells grading can leave out, after checking the rest.
+def _dotted(node) -> str:
+    import ast
 
-    Grading needs the questions' solution and test cells and, transitively, every earlier
-    cell that defines a name they use; any other code cell (a figure, a slider, a long
-    run, an answer or report cell) is tagged ``otter_ignore`` in the course, so that
-    ``otter run`` skips it (the student still runs it in Jupyter). A cell that is not plain
-    Python is always kept.
+    parts = []
+    while isinstance(node, ast.Attribute):
+        parts.append(node.attr)
+        node = node.value
+    if isinstance(node, ast.Name):
+        parts.append(node.id)
+    return ".".join(reversed(parts))
+
+
+def check_lessons(nb) -> None:
+    """Refuse a lesson cell that uses what a solution defines.
+
+    In the student's notebook that name is the student's (an unanswered ``...`` at first):
+    the lesson cell would fail there, or carry the student's mistake as the lesson's.
 
     Raises
     ------
     CourseError
-        If a lesson cell outside a question uses a name a solution defines: in the student's
-        notebook that name is the student's (an unanswered ``...`` at first), and the cell
-        would fail or show the student's mistake as the lesson's.
+        Naming the cell, the name and the solution cell (counted from 1).
     """
-    roles_ = roles(nb)
-    info = [(_names(c.source) if c.cell_type == "code" else (set(), set())) for c in nb.cells]
     answered: dict[str, int] = {}  # name -> the solution cell that defines it
-    for k, (cell, role) in enumerate(zip(nb.cells, roles_, strict=True)):
-        if cell.cell_type != "code" or info[k] is None:
+    for k, (cell, role) in enumerate(zip(nb.cells, roles(nb), strict=True)):
+        if cell.cell_type != "code":
             continue
-        used, defined = info[k]
+        info = _Cell(cell.source)
         if role == "plain":
-            clash = sorted(n for n in used if n in answered)
+            clash = sorted(n for n in info.used if n in answered)
             if clash:
                 raise CourseError(
                     f"cell {k + 1} uses {clash[0]!r}, the student's answer in cell "
                     f"{answered[clash[0]] + 1}: in the student's notebook it would fail or "
                     "carry the student's mistake; compute it in the cell itself or in the "
                     "question")
-            for n in defined:
+            for n in info.defined:
                 answered.pop(n, None)
         elif role == "solution":
-            for n in defined:
+            for n in info.defined:
                 answered[n] = k
-    needed: set[str] = set()
-    keep: set[int] = set()
+
+
+_ANSWER_CELL_TAGS = ("otter_answer_cell", "otter_assign_solution_cell")
+
+
+def skippable(nb, test_names) -> set[int]:
+    """Return the cells of a submission whose run no grade depends on.
+
+    Grading needs the answer cells (otter's tags), otter's own cells (its initialisation
+    and the ``grader.check`` calls) and, transitively, every earlier cell that defines or
+    changes a name they or the tests use, or that acts on the process or assigns into
+    something imported (:class:`_Cell`), and every cell before a magic; any other code
+    cell (a figure, a slider, a long run) can be left out of ``otter run``
+    (:data:`IGNORE_TAG`). The plan is made on the submission itself, so a cell of the
+    lesson the student's answer uses is run, and so is a cell the student added or changed
+    that such an answer needs.
+
+    Parameters
+    ----------
+    nb : nbformat.NotebookNode
+        The submitted notebook.
+    test_names : set of str
+        The names the question's tests use.
+    """
+    cells = [(_Cell(c.source) if c.cell_type == "code" else None) for c in nb.cells]
+    last_magic = max((k for k, c in enumerate(cells) if c is not None and not c.python),
+                     default=-1)
+    imported = set().union(*(c.imports for c in cells if c is not None))
+    needed = set(test_names)
+    keep = set(range(last_magic + 1))  # nothing before a magic is left out
     for k in range(len(nb.cells) - 1, -1, -1):
-        cell, role = nb.cells[k], roles_[k]
-        if cell.cell_type != "code":
+        info, cell = cells[k], nb.cells[k]
+        if info is None:
             continue
-        if info[k] is None or role in ("solution", "test"):
+        tags = set(cell.metadata.get("tags", []))
+        own = bool(tags & set(_ANSWER_CELL_TAGS)) or "grader.check(" in cell.source \
+            or "import otter" in cell.source
+        into_module = info.stored & imported  # a registry's entry, a module's setting
+        if own or info.always or into_module or k in keep or info.defined & needed:
             keep.add(k)
-        elif role in ("plain", "prompt") and info[k][1] & needed:
-            keep.add(k)
-        if k in keep and info[k] is not None:
-            needed |= info[k][0]
-    return {k for k, (c, r) in enumerate(zip(nb.cells, roles_, strict=True))
-            if c.cell_type == "code" and r in ("plain", "prompt", "answer", "report")
-            and k not in keep}
+            needed |= info.used
+    return {k for k, info in enumerate(cells) if info is not None and k not in keep}
+
+
+@functools.lru_cache(maxsize=64)
+def _test_names(zip_path: Path) -> frozenset[str]:
+    """Every name an autograder's tests use (their doctest lines, parsed)."""
+    import ast
+    import zipfile
+
+    names: set[str] = set()
+    with zipfile.ZipFile(zip_path) as z:
+        for name in z.namelist():
+            if not (name.startswith("tests/") and name.endswith(".py")):
+                continue
+            for node in ast.parse(z.read(name).decode()).body:
+                if isinstance(node, ast.Assign) and any(
+                        getattr(t, "id", None) == "test" for t in node.targets):
+                    for suite in ast.literal_eval(node.value).get("suites", []):
+                        for case in suite.get("cases", []):
+                            code = "\n".join(line[4:] for line in case["code"].splitlines()
+                                             if line.startswith((">>> ", "... ")))
+                            names |= _Cell(code).used | _Cell(code).defined
+    return names
 
 
 # --------------------------------------------------------------------------- assign
@@ -360,7 +487,11 @@ def _read_all(notebooks: list[Path]) -> list[tuple[Path, object, int]]:
 
     out = []
     for path in notebooks:
-        nb = nbformat.read(path, as_version=4)
+        try:
+            nb = nbformat.read(path, as_version=4)
+        except Exception as exc:
+            said = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise CourseError(f"notebook {path}: cannot be read ({said})") from None
         try:
             n = len(questions(nb))
         except CourseError as exc:
@@ -485,6 +616,9 @@ def build_course(out="course", notebooks: list[Path] | None = None, jobs: int | 
     _check_course_target(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; a course is for the class
     try:
         work = tmp / ".work"
         for sub in ("student", "autograder", "solutions", ".work"):
@@ -501,11 +635,8 @@ def build_course(out="course", notebooks: list[Path] | None = None, jobs: int | 
                 _write_notebook(_solutions_cleaned(copy.deepcopy(nb)),
                                 tmp / "solutions" / path.name)
                 return path, n
+            check_lessons(nb)
             master = copy.deepcopy(nb)
-            for j in grading_plan(nb):  # figures, sliders, long runs: otter run skips them
-                tags = master.cells[j].metadata.setdefault("tags", [])
-                if IGNORE_TAG not in tags:
-                    tags.append(IGNORE_TAG)
             master.cells.insert(0, nbformat.v4.new_raw_cell(
                 assignment_config(path.stem, package.name)))
             mdir = work / path.stem
@@ -580,17 +711,26 @@ def _check_course_target(out: Path) -> None:
         raise CourseError(f"--out {out} holds files that safecbf did not write ({first}); "
                           "nothing was touched. Choose a new or empty directory, or an "
                           "earlier course") from None
+    changed, foreign = [], []
     for p in sorted(out.rglob("*")):
-        rel = str(p.relative_to(out))
-        if p.is_dir() or rel == COURSE_MARKER:
+        rel = p.relative_to(out).as_posix()
+        if rel == COURSE_MARKER or (p.is_dir() and any(p.iterdir())):
             continue
         if rel not in listed:
-            raise CourseError(f"--out {out}: {rel} is not part of the course safecbf wrote "
-                              "(a file of yours?); nothing was touched. Move it, or choose "
-                              "another --out")
-        if _digest(p) != listed[rel]:
-            raise CourseError(f"--out {out}: {rel} was changed since safecbf wrote it (your "
-                              "work?); nothing was touched. Move it, or choose another --out")
+            foreign.append(rel + ("/" if p.is_dir() else ""))
+        elif _digest(p) != listed[rel]:
+            changed.append(rel)
+    if changed or foreign:
+        def listed_(names):
+            names = sorted(names, key=lambda r: (not r.endswith(".ipynb"), r))
+            return ", ".join(names[:4]) + (f" and {len(names) - 4} more"
+                                           if len(names) > 4 else "")
+
+        parts = ([f"changed since safecbf wrote them: {listed_(changed)}"] if changed else [])
+        parts += ([f"not written by safecbf: {listed_(foreign)} (Jupyter's checkpoints, "
+                   "otter's .OTTER_LOG, or yours)"] if foreign else [])
+        raise CourseError(f"--out {out}: {'; '.join(parts)}; nothing was touched. Move them "
+                          "(a student's work?), or choose another --out")
 
 
 # --------------------------------------------------------------------------- grade
@@ -602,6 +742,7 @@ class Graded:
     assignment: str
     scores: dict = field(default_factory=dict)
     message: str = ""
+    path: Path | None = None
 
 
 def _assignment_of(path: Path) -> str:
@@ -616,20 +757,30 @@ def _assignment_of(path: Path) -> str:
 
 
 def _submissions(root: Path) -> list[tuple[str, Path]]:
-    """``(student, notebook)`` pairs: ``root/STUDENT/NN_*.ipynb`` or ``root/STUDENT.ipynb``."""
+    """``(student, notebook)`` pairs: ``root/STUDENT/NN_*.ipynb`` or ``root/STUDENT.ipynb``.
+
+    The student is the folder that holds the notebook, as a path below ``root``
+    (``section1/dan``), or the notebook's name when it lies in ``root`` itself.
+    """
     found = []
     for path in sorted(root.rglob("*.ipynb")):
         rel = path.relative_to(root)
         if any(part.startswith(".") for part in rel.parts):
             continue  # checkpoints and hidden folders
-        student = rel.parts[0] if len(rel.parts) > 1 else path.stem
+        student = rel.parent.as_posix() if len(rel.parts) > 1 else path.stem
         found.append((student, path))
     return found
+
+
+#: otter's own cells in a submission: an error there is otter's, not the student's.
+_OTTER_CELL = re.compile(r"import otter|grader\.check\(")
 
 
 def _error_in(nb) -> str:
     """Return the first error a graded notebook raised, as one line (``""`` if none)."""
     for cell in getattr(nb, "cells", []) or []:
+        if _OTTER_CELL.search(cell.get("source", "")):
+            continue
         for o in cell.get("outputs", []) if cell.get("cell_type") == "code" else []:
             if o.get("output_type") == "error":
                 first = (cell.get("source", "").strip().splitlines() or [""])[0][:40]
@@ -654,7 +805,8 @@ class _Graders:
         with self._lock:
             if self.stopped:
                 raise KeyboardInterrupt
-            proc = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.PIPE,
+            env = dict(os.environ, TMPDIR=str(cwd))  # otter's own temporary files: ours
+            proc = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.PIPE, env=env,
                                     stderr=subprocess.PIPE, text=True, start_new_session=True)
             self._procs.add(proc)
         try:
@@ -684,12 +836,28 @@ class _Graders:
                 self._kill(proc)
 
 
+def _for_grading(path: Path, target: Path, zip_path: Path) -> None:
+    """Copy a submission for ``otter run``, its cells no grade depends on tagged to skip."""
+    import nbformat
+
+    try:
+        nb = nbformat.read(path, as_version=4)
+    except Exception:  # not a notebook: otter says so, in the row's message
+        shutil.copy(path, target)
+        return
+    for k in skippable(nb, _test_names(zip_path)):
+        tags = nb.cells[k].metadata.setdefault("tags", [])
+        if IGNORE_TAG not in tags:
+            tags.append(IGNORE_TAG)
+    nbformat.write(nb, target)
+
+
 def _grade_one(student: str, path: Path, zips: dict, timeout: float,
                graders: _Graders) -> Graded:
     import json
 
     assignment = _assignment_of(path)
-    row = Graded(student, assignment)
+    row = Graded(student, assignment, path=path)
     zip_path = zips.get(assignment)
     if zip_path is None:
         row.message = (f"{path.name}: no autograder for assignment {assignment!r} "
@@ -697,13 +865,16 @@ def _grade_one(student: str, path: Path, zips: dict, timeout: float,
         return row
     with tempfile.TemporaryDirectory(prefix="safecbf-grade-") as d:
         work = Path(d)
-        shutil.copy(path, work / path.name)
+        # Under the assignment's own name (otter's first cell opens it by that name, so a
+        # renamed copy grades as well), with the cells no grade needs marked for otter.
+        submitted = work / f"{assignment}.ipynb"
+        _for_grading(path, submitted, zip_path)
         results = work / "results"
         results.mkdir()
         try:
             code, out, err = graders.run(
                 [sys.executable, "-m", "otter", "run", "--no-logo", "-p", "-a", str(zip_path),
-                 "-o", str(results), str(work / path.name)], work, timeout)
+                 "-o", str(results), str(submitted)], work, timeout)
         except subprocess.TimeoutExpired:
             row.message = f"{path.name}: stopped after {timeout:g} s; scored zero"
             return row
@@ -715,9 +886,18 @@ def _grade_one(student: str, path: Path, zips: dict, timeout: float,
                            "scored zero")
             return row
         data = json.loads(rfile.read_text())
+        unscored = []
         for t in data.get("tests", []):
-            if t.get("max_score") is not None and t.get("name") != "Public Tests":
-                row.scores[t["name"]] = (float(t.get("score") or 0.0), float(t["max_score"]))
+            if t.get("name") == "Public Tests":
+                continue
+            if t.get("max_score") is None:  # "Autograder Failed", ...: otter's, not a 0
+                unscored.append(str(t.get("name")))
+                continue
+            row.scores[t["name"]] = (float(t.get("score") or 0.0), float(t["max_score"]))
+        if unscored or not row.scores:
+            row.message = (f"{path.name}: otter reported {', '.join(unscored) or 'no score'}"
+                           "; scored zero")
+            return row
         pkl = work / "results.pkl"  # otter run -p writes it where it runs, with dill
         if pkl.exists():
             with contextlib.suppress(Exception):
@@ -792,15 +972,22 @@ def grade(submissions, out="gradebook.csv", autograder="course/autograder",
             progress(f"[{k}/{len(found)}] {student} {path.name}: {got:g}/{most:g}"
                      + (f" ({row.message})" if row.message else "")
                      + f"  {time.perf_counter() - start:.0f} s")
-    except KeyboardInterrupt:
+    except BaseException as exc:  # Ctrl-C, SIGTERM, a broken pipe: stop every grader
         pool.shutdown(wait=False, cancel_futures=True)
         graders.stop()
         pool.shutdown(wait=True)
-        _keep_partial(rows, zips, out, len(found))
+        if isinstance(exc, KeyboardInterrupt):
+            _keep_partial(rows, zips, out, len(found))
         raise
     pool.shutdown(wait=True)
     table = _gradebook(rows, zips)
-    _write_csv_atomically(table, out)
+    try:
+        _check_gradebook(out)  # again: the grading took a while, and the place may change
+        _write_csv_atomically(table, out)
+    except (CourseError, OSError) as exc:
+        rescue = Path(tempfile.gettempdir()) / f"{out.stem}.unsaved-{os.getpid()}.csv"
+        _write_csv_atomically(table, rescue)
+        raise CourseError(f"{exc}; the gradebook was saved to {rescue}") from None
     return table
 
 
@@ -824,25 +1011,57 @@ def _keep_partial(rows: list, zips: dict, out: Path, total: int) -> None:
 
 
 def _max_points(zip_path: Path) -> dict:
-    """Question -> points, read from an autograder zip's test files."""
+    """Question -> points, read from an autograder zip's test files.
+
+    A question's points are its ``points`` (a number, or a list summed); without them, the
+    sum of its cases' points, else one point a case (as otter scores it).
+    """
     import ast
     import zipfile
 
     points = {}
     with zipfile.ZipFile(zip_path) as z:
         for name in sorted(z.namelist()):
-            if name.startswith("tests/") and name.endswith(".py"):
-                text = z.read(name).decode()
-                tree = ast.parse(text)
-                for node in tree.body:
-                    if isinstance(node, ast.Assign) and any(
-                            getattr(t, "id", None) == "test" for t in node.targets):
-                        test = ast.literal_eval(node.value)
-                        points[test["name"]] = float(test.get("points", 1))
+            if not (name.startswith("tests/") and name.endswith(".py")):
+                continue
+            for node in ast.parse(z.read(name).decode()).body:
+                if isinstance(node, ast.Assign) and any(
+                        getattr(t, "id", None) == "test" for t in node.targets):
+                    test = ast.literal_eval(node.value)
+                    total = test.get("points")
+                    if isinstance(total, (list, tuple)):
+                        total = sum(float(x) for x in total)
+                    if total is None:
+                        cases = [c for suite in test.get("suites", [])
+                                 for c in suite.get("cases", [])]
+                        given = [c.get("points") for c in cases if c.get("points")]
+                        total = sum(given) if given else len(cases)
+                    points[test["name"]] = float(total)
     return points
 
 
+def _natural(name: str):
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
+
+
+def _chosen(rows: list[Graded]) -> tuple[Graded, str]:
+    """One row for a student's assignment submitted in several notebooks, and why."""
+    if len(rows) == 1:
+        return rows[0], ""
+
+    def rank(r):
+        named = r.path is not None and r.path.stem == r.assignment
+        mtime = r.path.stat().st_mtime if r.path is not None and r.path.exists() else 0.0
+        return (named, mtime)
+
+    best = max(rows, key=rank)
+    others = ", ".join(sorted(r.path.name for r in rows if r is not best))
+    return best, (f"{rows[0].assignment}: graded {best.path.name} (named as assigned, else "
+                  f"the newest); also submitted {others}, not counted")
+
+
 def _gradebook(rows: list[Graded], zips: dict):
+    """One row per student, one column per question (in the assignments' order), totals."""
     import pandas as pd
 
     students = sorted({r.student for r in rows})
@@ -850,24 +1069,32 @@ def _gradebook(rows: list[Graded], zips: dict):
     maxima = {a: _max_points(zips[a]) for a in assignments}
     records = []
     for student in students:
-        mine = {r.assignment: r for r in rows if r.student == student}
+        mine = [r for r in rows if r.student == student]
         rec = {"student": student}
         total = most = 0.0
         messages = []
         for a in assignments:
-            r = mine.get(a)
+            subs = sorted((r for r in mine if r.assignment == a),
+                          key=lambda r: str(r.path))
+            r, why = _chosen(subs) if subs else (None, "")
+            if why:
+                messages.append(why)
             sub = 0.0
-            for q, m in maxima[a].items():
-                score = r.scores.get(q, (0.0, m))[0] if r is not None else float("nan")
-                rec[f"{a}:{q}"] = score
-                sub += 0.0 if r is None else score
+            for q in sorted(maxima[a], key=_natural):
+                m = maxima[a][q]
+                if r is not None:
+                    score = r.scores.get(q, (0.0, m))[0]
+                    sub += score
+                rec[f"{a}:{q}"] = round(score, 5) if r is not None else float("nan")
                 most += m
-            rec[f"{a}:total"] = sub if r is not None else float("nan")
+            rec[f"{a}:total"] = round(sub, 5) if r is not None else float("nan")
             total += sub
-        for r in mine.values():
-            if r.assignment not in zips or r.message:
+            if r is not None and r.message:
                 messages.append(r.message)
-        rec.update(total=total, max=most, messages="; ".join(m for m in messages if m))
+        for r in sorted(mine, key=lambda r: str(r.path)):
+            if r.assignment not in zips and r.message:
+                messages.append(r.message)
+        rec.update(total=round(total, 5), max=round(most, 5), messages="; ".join(messages))
         records.append(rec)
     return pd.DataFrame.from_records(records)
 
@@ -878,10 +1105,10 @@ def _check_gradebook(out: Path) -> None:
         if out.is_dir():
             raise CourseError(f"--out {out} is a directory; give the gradebook's file name")
         with open(out, encoding="utf-8", errors="replace") as f:
-            first = f.readline()
-        if not first.startswith("student,"):
-            raise CourseError(f"--out {out} exists and is not a gradebook; nothing was "
-                              "touched. Choose another name or remove it")
+            first = f.readline().rstrip("\r\n")
+        if not (first.startswith("student,") and first.endswith(",total,max,messages")):
+            raise CourseError(f"--out {out} exists and is not a gradebook safecbf wrote; "
+                              "nothing was touched. Choose another name or remove it")
     parent = out.resolve().parent
     if not parent.is_dir():
         raise CourseError(f"--out {out}: directory {parent} does not exist")
@@ -894,6 +1121,9 @@ def _write_csv_atomically(table, out: Path) -> None:
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
             table.to_csv(f, index=False)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private; a gradebook is shared
         os.replace(tmp, out)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -55,6 +55,7 @@ def small_notebook():
         v4.new_markdown_cell("# 01 · Braking\n\n[the mathematics](../reports/mathematics.md#s2)"),
         v4.new_code_cell("from safecbf.scenarios import paper\nsc = paper('fig3')\n"
                          "a = float(sc.g[0] * sc.q[0] - sc.alpha[0])  # usable deceleration"),
+        v4.new_code_cell("b = 7.0  # the lesson's, which no solution uses"),
         *_question("q1", 2, "Define `distance`, the braking distance from speed 2.",
                    "# BEGIN SOLUTION\ndistance = 2.0 ** 2 / (2 * a)\n"
                    "print(f'from speed 2 the agent stops within {distance:.3f}')\n"
@@ -164,9 +165,14 @@ def test_a_course_is_replaced_only_while_every_file_is_as_written(small_course, 
     shutil.copytree(out, copy)
     course.build_course(copy, notebooks=[d / "notebooks" / "01_braking.ipynb"],
                         progress=lambda _: None)  # unchanged: replaced
+    assert not (copy / "student" / "00_lesson.ipynb").exists()
     saved = copy / "student" / "01_braking.ipynb"
     saved.write_text(saved.read_text().replace("speeds = ...", "speeds = 1.0"))
-    with pytest.raises(CourseError, match="student/01_braking.ipynb was changed"):
+    (copy / "student" / ".OTTER_LOG").write_text("x")  # what grader.check leaves
+    (copy / "student" / "mine").mkdir()
+    with pytest.raises(CourseError, match=r"changed since safecbf wrote them: student/01_"
+                       r"braking.ipynb; not written by safecbf: student/.OTTER_LOG, "
+                       r"student/mine/ \(Jupyter's"):
         course.build_course(copy, notebooks=[d / "notebooks" / "01_braking.ipynb"])
     assert "speeds = 1.0" in saved.read_text()  # the student's work is kept
     foreign = tmp_path / "mine"
@@ -185,9 +191,11 @@ def _submit(root: Path, student: str, nb) -> None:
 def test_grade_gives_the_expected_gradebook(small_course, tmp_path):
     d, out, _ = small_course
     solutions = nbformat.read(out / "solutions" / "01_braking.ipynb", as_version=4)
+    student = nbformat.read(out / "student" / "01_braking.ipynb", as_version=4)
     subs = tmp_path / "subs"
-    _submit(subs, "alice", solutions)
-    _submit(subs, "bob", nbformat.read(out / "student" / "01_braking.ipynb", as_version=4))
+    _submit(subs, "section1/alice", solutions)  # a folder of folders: the student's path
+    _submit(subs, "bob", student)
+    nbformat.write(solutions, subs / "bob" / "01_braking-Copy1.ipynb")  # a duplicate
     _submit(subs, "carol", course.with_mistakes(solutions, ["q1"]))
     raising = course.with_mistakes(solutions, [])
     first = next(c for c in raising.cells if c.source.startswith("speeds"))
@@ -195,24 +203,55 @@ def test_grade_gives_the_expected_gradebook(small_course, tmp_path):
     _submit(subs, "dave", raising)
     (subs / "erin").mkdir()
     (subs / "erin" / "01_braking.ipynb").write_text("{not a notebook")
+    own = course.with_mistakes(solutions, [])  # a right answer through the lesson's `b`
+    cell = next(c for c in own.cells if "distance = 2.0 ** 2" in c.source)
+    cell.source = cell.source.replace("distance = 2.0 ** 2 / (2 * a)",
+                                      "distance = 2.0 ** 2 / (2 * a) + b - 7.0")
+    _submit(subs, "fay", own)
+    nbformat.write(solutions, subs / "hal.ipynb")  # renamed, and not in a folder
     lines = []
     table = course.grade(subs, tmp_path / "gradebook.csv", autograder=out / "autograder",
                          progress=lines.append)
-    assert len(lines) == 5 and all(re.match(r"\[\d/5\] \w+ 01_braking", x) for x in lines)
+    assert len(lines) == 8 and all(re.match(r"\[\d/8\] [\w/]+ [\w-]+\.ipynb", x) for x in lines)
     got = table.set_index("student")
     assert list(got.columns) == ["01_braking:q1", "01_braking:q2", "01_braking:total",
                                  "total", "max", "messages"]
-    expected = {"alice": (2, 3), "bob": (0, 0), "carol": (0, 3), "dave": (2, 0),
-                "erin": (0, 0)}
-    for student, (q1, q2) in expected.items():
-        row = got.loc[student]
-        assert (row["01_braking:q1"], row["01_braking:q2"]) == (q1, q2), (student, row)
+    expected = {"section1/alice": (2, 3), "bob": (0, 0), "carol": (0, 3), "dave": (2, 0),
+                "erin": (0, 0), "fay": (2, 3), "hal": (2, 3)}
+    assert sorted(got.index) == sorted(expected)
+    for who, (q1, q2) in expected.items():
+        row = got.loc[who]
+        assert (row["01_braking:q1"], row["01_braking:q2"]) == (q1, q2), (who, row)
         assert row["total"] == q1 + q2 and row["max"] == 5
-    assert got.loc["alice", "messages"] == "" and got.loc["bob", "messages"] == ""
+    for who in ("section1/alice", "carol", "fay", "hal"):
+        assert got.loc[who, "messages"] == "", (who, got.loc[who, "messages"])
+    assert "graded 01_braking.ipynb (named as assigned" in got.loc["bob", "messages"]
+    assert "also submitted 01_braking-Copy1.ipynb" in got.loc["bob", "messages"]
     assert "raised RuntimeError: a student error" in got.loc["dave", "messages"]
     assert "could not be graded" in got.loc["erin", "messages"]
     on_disk = pd.read_csv(tmp_path / "gradebook.csv", keep_default_na=False)
-    assert list(on_disk["student"]) == ["alice", "bob", "carol", "dave", "erin"]
+    assert list(on_disk["student"]) == sorted(expected)
+    assert (tmp_path / "gradebook.csv").stat().st_mode & 0o044  # readable by the class
+
+
+def test_points_of_a_question_as_otter_scores_them(tmp_path):
+    import zipfile
+
+    tests = {"q1": {"name": "q1", "points": None, "suites": [{"cases": [
+                 {"code": ">>> 1", "points": 2}, {"code": ">>> 2", "points": 1}]}]},
+             "q2": {"name": "q2", "points": None, "suites": [{"cases": [
+                 {"code": ">>> 1"}, {"code": ">>> 2"}]}]},
+             "q10": {"name": "q10", "points": [1, 2], "suites": []}}
+    with zipfile.ZipFile(tmp_path / "a.zip", "w") as z:
+        for name, test in tests.items():
+            z.writestr(f"tests/{name}.py", f"OK_FORMAT = True\ntest = {test!r}\n")
+    assert course._max_points(tmp_path / "a.zip") == {"q1": 3.0, "q10": 3.0, "q2": 2.0}
+    assert sorted(["q10", "q2", "q1"], key=course._natural) == ["q1", "q2", "q10"]
+    nb = small_notebook()
+    nb.cells[3].source = "# BEGIN QUESTION\nname: q1\npoints: : 2"
+    with pytest.raises(CourseError, match=r"cell 4: the question's config") as info:
+        course.questions(nb)
+    assert "\n" not in str(info.value)
 
 
 def test_grade_refuses_to_write_over_a_file_that_is_not_a_gradebook(small_course, tmp_path):
@@ -383,33 +422,52 @@ def test_warm_compiles_every_controller_with_a_line_each(capsys):
 def test_course_and_grade_errors_are_one_line(argv, message, capsys):
     from safecbf.__main__ import main
 
-    with pytest.raises(SystemExit) if "--jobs" in argv else contextlib.nullcontext():
+    with pytest.raises(SystemExit) if "--jobs" in argv else contextlib.nullcontext() as info:
         status = main(argv)
-        assert status == 2
+    assert (info.value.code if info is not None else status) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and "\n" not in err, err
 
 
-def test_grading_skips_the_lesson_cells_no_question_needs():
-    nb = small_notebook()
-    skipped = course.grading_plan(nb)
-    by_source = {nb.cells[k].source for k in skipped}
-    assert by_source == {"print('THE-ANSWER-TEXT')", "print('REPORT-ONLY')",
-                         "print('the lesson goes on')"}  # the setup cell defines `a`: kept
-    nb.cells.append(v4.new_code_cell("print(distance * 2)"))
-    with pytest.raises(CourseError, match="cell 26 uses 'distance', the student's answer"):
-        course.grading_plan(nb)
-    nb.cells[-1].source = "distance = 3.0\nprint(distance * 2)"  # the lesson's own: fine
-    course.grading_plan(nb)
-
-
-def test_the_course_tags_what_grading_skips(small_course):
+def test_grading_skips_the_lesson_cells_no_grade_needs(small_course):
     _, out, _ = small_course
-    for edition in ("student", "solutions"):
-        nb = nbformat.read(out / edition / "01_braking.ipynb", as_version=4)
-        skipped = [c.source for c in nb.cells if "otter_ignore" in c.metadata.get("tags", [])]
-        assert "print('the lesson goes on')" in skipped
-        assert not any("paper('fig3')" in s for s in skipped)
+    zip_path = out / "autograder" / "01_braking.zip"
+    nb = nbformat.read(out / "student" / "01_braking.ipynb", as_version=4)
+    names = course._test_names(zip_path)
+    assert {"distance", "speeds", "a"} <= names
+    skipped = {nb.cells[k].source for k in course.skippable(nb, names)}
+    assert skipped == {"b = 7.0  # the lesson's, which no solution uses",
+                       "print('the lesson goes on')"}  # `a`'s cell is kept: the tests use it
+    answer = next(c for c in nb.cells if c.source == "speeds = ...")
+    answer.source = "speeds = ((2 * a * 1.0) ** 0.5) * b / 7.0"  # the student uses `b`
+    skipped = {nb.cells[k].source for k in course.skippable(nb, names)}
+    assert skipped == {"print('the lesson goes on')"}
+
+
+@pytest.mark.parametrize("source", [
+    "from math import *", "np.random.seed(0)", "sys.path.insert(0, '.')",
+    "plt.rcParams['font.size'] = 14", "CONTROLLERS['mine'] = c", "global k\nk = 1",
+    "%time x = 1", "params.update(k=2)",
+])
+def test_grading_keeps_cells_whose_effect_no_name_shows(source):
+    cells = [v4.new_code_cell("import numpy as np, sys\nimport matplotlib.pyplot as plt\n"
+                              "from safecbf.qp import CONTROLLERS\nparams = {}\nc = 1"),
+             v4.new_code_cell(source), v4.new_code_cell("print('a figure')"),
+             v4.new_code_cell("answer = params  # SOLUTION",
+                              metadata={"tags": ["otter_answer_cell"]})]
+    nb = v4.new_notebook(cells=cells)
+    assert course.skippable(nb, {"answer"}) == {2}, source
+
+
+def test_a_lesson_cell_may_not_use_a_student_s_answer():
+    nb = small_notebook()
+    nb.cells.append(v4.new_code_cell("print(distance * 2)"))
+    with pytest.raises(CourseError, match="cell 27 uses 'distance', the student's answer"):
+        course.check_lessons(nb)
+    nb.cells[-1].source = "distance = 3.0\nprint(distance * 2)"  # the lesson's own: fine
+    course.check_lessons(nb)
+    nb.cells[-1].source = "def f(t):\n    distance = t\n    return distance\nprint(f(2))"
+    course.check_lessons(nb)  # a function's local name is not the student's answer
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
@@ -456,5 +514,7 @@ def test_ctrl_c_keeps_the_submissions_graded_so_far(small_course, tmp_path):
     assert not book.exists()
     partial = pd.read_csv(tmp_path / "gradebook.partial.csv", keep_default_na=False)
     assert len(partial) == 1 and partial["total"].iloc[0] == 5
-    left = subprocess.run(["pgrep", "-f", f"otter run .*{subs}"], capture_output=True, text=True)
+    zip_path = out / "autograder" / "01_braking.zip"  # on every grader's command line
+    left = subprocess.run(["pgrep", "-f", f"otter run .*{zip_path}"], capture_output=True,
+                          text=True)
     assert left.stdout.strip() == "", "an otter run is still running"
