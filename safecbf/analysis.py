@@ -17,8 +17,9 @@ from .scenario import Scenario
 
 __all__ = [
     "HEADLESS_ENV", "RECORD_DIR_ENV", "feasible_region", "garbage_collector_paused", "gc_pauses",
-    "record_figure", "record_finding", "record_measurement", "record_safety", "safety_margins",
-    "solver_agreement", "write_record",
+    "record_figure", "record_finding", "record_measurement", "record_robustness_study",
+    "record_safety", "record_sampled_data_study", "safety_margins", "solver_agreement",
+    "write_record",
 ]
 
 #: Environment variable naming the directory where notebooks write their measurements.

@@ -11,9 +11,9 @@ from .qp import solve_agent_qp
 from .scenario import Scenario
 from .simulate import SimulationResult
 
-__all__ = ["animate_team", "barrier_panel", "compare_qp1_qp2", "draw_bounds", "draw_graph",
-           "feasibility_map", "figure_panels", "infeasible_timeline", "interval_panel",
-           "interval_picture", "legend_outside", "offline_jshtml"]
+__all__ = ["animate_team", "barrier_panel", "barrier_panels", "compare_qp1_qp2", "draw_bounds",
+           "draw_graph", "feasibility_map", "figure_panels", "infeasible_timeline",
+           "interval_panel", "interval_picture", "legend_outside", "offline_jshtml"]
 
 COLORS = plt.get_cmap("tab10").colors
 
