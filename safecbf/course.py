@@ -381,7 +381,8 @@ def check_lessons(nb) -> None:
     CourseError
         Naming the cell, the name and the solution cell (counted from 1).
     """
-    answered: dict[str, int] = {}  # name -> the solution cell that defines it
+    answered: dict[str, int] = {}  # name -> the solution cell that binds it
+    lesson: set[str] = set()  # what the lesson itself has bound so far
     for k, (cell, role) in enumerate(zip(nb.cells, roles(nb), strict=True)):
         if cell.cell_type != "code":
             continue
@@ -394,11 +395,13 @@ def check_lessons(nb) -> None:
                     f"{answered[clash[0]] + 1}: in the student's notebook it would fail or "
                     "carry the student's mistake; compute it in the cell itself or in the "
                     "question")
-            for n in info.defined:
+            for n in info.bound:
                 answered.pop(n, None)
+            lesson |= info.bound
         elif role == "solution":
-            for n in info.defined:
-                answered[n] = k
+            for n in info.bound:  # a module the lesson imported already stays the lesson's
+                if not (n in info.imports and n in lesson):
+                    answered[n] = k
 
 
 _ANSWER_CELL_TAGS = ("otter_answer_cell", "otter_assign_solution_cell")
@@ -437,7 +440,8 @@ def skippable(nb, test_names) -> set[int]:
         own = bool(tags & set(_ANSWER_CELL_TAGS)) or "grader.check(" in cell.source \
             or "import otter" in cell.source
         into_module = info.stored & imported  # a registry's entry, a module's setting
-        if own or info.always or into_module or k in keep or info.defined & needed:
+        gives = info.bound | (info.changed - imported)  # np.linspace(...) changes no np
+        if own or info.always or into_module or k in keep or gives & needed:
             keep.add(k)
             needed |= info.used
     return {k for k, info in enumerate(cells) if info is not None and k not in keep}
@@ -461,7 +465,7 @@ def _test_names(zip_path: Path) -> frozenset[str]:
                         for case in suite.get("cases", []):
                             code = "\n".join(line[4:] for line in case["code"].splitlines()
                                              if line.startswith((">>> ", "... ")))
-                            names |= _Cell(code).used | _Cell(code).defined
+                            names |= _Cell(code).used  # what a test takes from the notebook
     return names
 
 
