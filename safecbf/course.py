@@ -1238,3 +1238,42 @@ def _question_of(cells, index: int) -> str | None:
         if _boundary(cell) == ("BEGIN", "QUESTION"):
             return (yaml.safe_load(cell.source.split("\n", 1)[1]) or {}).get("name")
     return None
+
+
+@contextlib.contextmanager
+def refusing(module, *names, unless=None):
+    """Make ``module.NAME`` raise while a student's function runs, in a hidden test.
+
+    A question that asks the student to compute a row, a bound or a problem themselves
+    checks with it that the answer does not just call the library's own function (which the
+    test then compares it with). ``unless(*args, **kwargs)`` lets a call through (say,
+    ``cvxpy_problem`` for another controller, which a solution may use for its local
+    information). A name imported before (``from safecbf.constraints import f``) is not
+    refused: the check catches the one-line call through the module, not every route.
+
+    Parameters
+    ----------
+    module : module
+        Where the refused functions are looked up (``safecbf.constraints``, ``safecbf``).
+    *names : str
+        The functions refused.
+    unless : callable, optional
+        A call for which it returns true goes through.
+    """
+    saved = {name: getattr(module, name) for name in names}
+
+    def refused(name, real):
+        def call(*args, **kwargs):
+            if unless is not None and unless(*args, **kwargs):
+                return real(*args, **kwargs)
+            raise AssertionError(f"{module.__name__}.{name} was called: the question asks "
+                                 "you to compute it yourself")
+        return call
+
+    for name, real in saved.items():
+        setattr(module, name, refused(name, real))
+    try:
+        yield
+    finally:
+        for name, real in saved.items():
+            setattr(module, name, real)
