@@ -7,8 +7,11 @@ Main entry points: :class:`Scenario`, :func:`scenarios.paper`, :func:`solve_step
 :func:`simulate`, :func:`sweep` (with :func:`scenarios.vary`).
 """
 
-from . import constraints, scenarios
-from .control import StepController, solve_step
+from .control.exact import solve_exact
+from .control.problem import QPData, QPSolution, build_qp
+from .control.reference import cvxpy_problem as cvxpy_problem  # the families as a cvxpy problem
+from .control.rows import CONTROLLERS
+from .control.step import StepController, solve_step
 from .errors import (
     InfeasibleStepError,
     ResultFileError,
@@ -16,13 +19,13 @@ from .errors import (
     ScenarioError,
     SolverFailureError,
 )
-from .qp import CONTROLLERS, QPData, QPSolution, build_qp, solve_exact
-from .qp import cvxpy_problem as cvxpy_problem  # the families as a cvxpy problem
-from .scenario import CosineLeader, Scenario
-from .simulate import SimulationResult, simulate, simulate_desired_dynamics
-from .sweep import sweep
-
-__version__ = "0.1.0"
+from .model import constraints, scenarios
+from .model.scenario import CosineLeader, Scenario
+from .run.desired import simulate_desired_dynamics
+from .run.driver import simulate
+from .run.result import SimulationResult
+from .run.sweeps import sweep
+from .version import __version__ as __version__
 
 __all__ = [
     "CONTROLLERS",

@@ -70,7 +70,7 @@ def _fmt_summary(s: dict) -> str:
         (f"per-agent QP time: mean {s['qp_time_mean_s'] * 1e6:.2f} us, "
          f"max {s['qp_time_max_s'] * 1e6:.2f} us" if s["solver"] == "clarabel" else
          f"wall time per simulated step: {s['step_time_mean_s'] * 1e6:.2f} us (the whole run "
-         "compiled; single QPs are not timed: safecbf.control.time_qps times them)"),
+         "compiled; single QPs are not timed: safecbf.control.step.time_qps times them)"),
     ]
     return "\n".join(lines)
 
@@ -87,7 +87,7 @@ def _whole_number(text: str) -> int:
 
 
 def _build_parser() -> argparse.ArgumentParser:
-    from .scenarios import FIGURES
+    from .model.scenarios import FIGURES
 
     parser = OneLineParser(prog="python -m safecbf", description=DESCRIPTION, epilog=EPILOG,
                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -137,7 +137,7 @@ def _build_parser() -> argparse.ArgumentParser:
     rob = sub.add_parser(
         "robustness", help="does each claim survive the reconstruction? random scenarios",
         description="Draw scenarios in which every reconstructed parameter varies over a "
-                    "defensible range (safecbf.robustness.RANGES), run the controllers each "
+                    "defensible range (safecbf.study.robustness.RANGES), run the controllers each "
                     "claim needs, judge C2, C3, C5, C7, C8 in every scenario by the ledger's "
                     "criterion, print one line per claim and write the table (one row per "
                     "scenario).")
@@ -202,6 +202,18 @@ def _build_parser() -> argparse.ArgumentParser:
                     "20-40 s per controller. Prints one line per controller.")
     wrm.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                      help=debug_help)
+    ker = sub.add_parser(
+        "kernel", help="print the compiled module a controller runs, as Numba compiles it",
+        description="Print the Python module generated for a controller's compiled step and "
+                    "run (safecbf.control.compiled, safecbf.run.compiled): the templates with "
+                    "every snippet line expanded, exactly as the cache holds it, so that it "
+                    "can be read and diffed. Nothing is compiled.")
+    ker.add_argument("--show", required=True, metavar="CONTROLLER",
+                     help="a registered controller: clf, qp1, qp2, qp2_sd or one you added")
+    ker.add_argument("--part", choices=("step", "run", "both"), default="both",
+                     help="the step (one instant), the run (many steps), or both (default)")
+    ker.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                     help=debug_help)
     return parser
 
 
@@ -230,8 +242,9 @@ def _save_partial(exc: BaseException, out) -> str:
 
 
 def _simulate(args) -> int:
-    from .scenarios import PAPER_CONTROLLER, paper
-    from .simulate import check_writable, simulate
+    from .model.scenarios import PAPER_CONTROLLER, paper
+    from .run.driver import simulate
+    from .run.result_file import check_writable
 
     sc = paper(args.scenario)
     changes = {k: getattr(args, k) for k in ("T", "dt") if getattr(args, k) is not None}
@@ -296,7 +309,7 @@ def read_sweep_file(path) -> dict:
     import tomllib
 
     from .errors import ScenarioError
-    from .scenarios import PAPER_CONTROLLER, paper, vary
+    from .model.scenarios import PAPER_CONTROLLER, paper, vary
 
     p = Path(path)
     try:
@@ -353,7 +366,7 @@ def _write_table(table, out: str, complete: bool = True) -> None:
 
 
 def _sweep(args) -> int:
-    from .sweep import sweep
+    from .run.sweeps import sweep
 
     out = args.out
     problem = _check_table_name(out)
@@ -389,7 +402,7 @@ def _sweep(args) -> int:
 
 
 def _robustness(args) -> int:
-    from . import robustness
+    from .study import robustness
 
     problem = _check_table_name(args.out)
     if problem:
@@ -408,7 +421,7 @@ def _robustness(args) -> int:
 
 
 def _report(args) -> int:
-    from .report import build_report
+    from .pages.report import build_report
 
     try:
         build_report(args.out, edition="teacher" if args.teacher else "student",
@@ -421,14 +434,14 @@ def _report(args) -> int:
 
 
 def _course(args) -> int:
-    from .course import build_course
+    from .pages.course import build_course
 
     build_course(args.out, jobs=args.jobs)
     return 0
 
 
 def _grade(args) -> int:
-    from .course import grade
+    from .pages.course import grade
 
     # A closed terminal ends the grading as SIGTERM does: every grader stopped, rows kept.
     try:
@@ -451,9 +464,28 @@ def _grade(args) -> int:
 
 
 def _warm(args) -> int:
-    from .course import warm
+    from .pages.course import warm
 
     warm()
+    return 0
+
+
+def _kernel(args) -> int:
+    from .control import codegen
+    from .control import compiled as step
+    from .control.rows import CONTROLLERS, check_controller
+    from .run import compiled as run
+
+    controller = check_controller(args.show)
+    rows = CONTROLLERS[controller].rows
+    parts = [("step", step), ("run", run)]
+    for kind, module in parts if args.part == "both" else [p for p in parts if p[0] == args.part]:
+        text = module.module_text()
+        name = codegen.module_name(kind, controller, text, (rows, *module.ROOTS))
+        print(f"# === the compiled {kind} of {controller!r}: {module.__name__} generates it; "
+              f"ROWS is {rows.__module__}.{rows.__qualname__}\n"
+              f"# === cached as {codegen.cache_dir() / (name + '.py')}")
+        print(text)
     return 0
 
 
@@ -483,8 +515,9 @@ def main(argv: list[str] | None = None) -> int:
             return _sweep(args)
         if args.command == "robustness":
             return _robustness(args)
-        if args.command in ("course", "grade", "warm"):
-            return {"course": _course, "grade": _grade, "warm": _warm}[args.command](args)
+        if args.command in ("course", "grade", "warm", "kernel"):
+            return {"course": _course, "grade": _grade, "warm": _warm,
+                    "kernel": _kernel}[args.command](args)
         return _report(args)
     except KeyboardInterrupt as exc:
         if args.debug:

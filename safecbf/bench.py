@@ -3,7 +3,7 @@
 Prints, row by row as each is measured:
 
 1. the paper run (fig3, QP2, 5 agents x 50 000 steps) and rings of N = 10^3, 10^4, 10^5
-   agents (:func:`safecbf.scenarios.ring`; 10^5 with ``record="summary"``): nanoseconds per
+   agents (:func:`safecbf.model.scenarios.ring`; 10^5 with ``record="summary"``): nanoseconds per
    agent-step, bytes recorded per agent-step, a cold run (a new process that imports safecbf
    and runs once, the compiled code loaded from the disk cache; for the paper run the median
    of :data:`COLD_REPEATS` such processes) and the warm run, and the process's peak memory;
@@ -15,8 +15,8 @@ Prints, row by row as each is measured:
    without metrics, records or infeasibility policy), so that a target can be read against
    what the mathematics costs on this machine;
 3. the per-QP peers: the exact solver's time per agent-step against cvxpy + Clarabel (the
-   reference of :class:`~safecbf.qp.ClarabelQP`) and against Clarabel called directly with one
-   solver reused for every QP (only its data updated);
+   reference of :class:`~safecbf.control.clarabel.ClarabelQP`) and against Clarabel called
+   directly with one solver reused for every QP (only its data updated);
 4. :func:`safecbf.sweep` of paper-size scenarios with one worker and with every core (new
    workers, and the same workers kept for later sweeps; medians of alternated sweeps);
 5. a machine reference, a fixed compiled loop's time per element, at the start and at the
@@ -42,12 +42,13 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from .disturbances import CONSTANT, plant
+from .control.rows import row_names
 from .errors import SafeCBFError, ScenarioError
-from .qp import row_names
-from .scenario import check_memory
-from .scenarios import BYTES_PER_AGENT
-from .simulate import recording_bytes, versions
+from .model.disturbances import CONSTANT, plant
+from .model.scenario import check_memory
+from .model.scenarios import BYTES_PER_AGENT
+from .run.result import recording_bytes
+from .run.result_file import versions
 
 #: Ring sizes, and the steps and record mode of each run.
 SIZES = (1000, 10_000, 100_000)
@@ -123,7 +124,7 @@ def check_sizes(sizes, controller: str = "qp2") -> list[int]:
     ScenarioError
         If a size is not a whole number >= 1, or its runs would not fit in memory.
     """
-    from .scenarios import _agent_count
+    from .model.scenarios import _agent_count
 
     out = []
     n_rows = len(row_names(controller))
@@ -234,8 +235,8 @@ def paper_warm(repeats: int = 5) -> tuple[float, float]:
     seconds, reference_ns : float
         As :func:`timed_runs`.
     """
-    from .scenarios import paper
-    from .simulate import simulate
+    from .model.scenarios import paper
+    from .run.driver import simulate
 
     sc = paper("fig3")
     simulate(sc, "qp2")
@@ -285,10 +286,10 @@ def qp_peers(n_qps: int = 300) -> dict:
     import clarabel
     import scipy.sparse as sp
 
-    from .control import CLARABEL_TOLERANCES, StepController
-    from .qp import ClarabelQP
-    from .scenarios import paper
-    from .simulate import simulate
+    from .control.clarabel import ClarabelQP
+    from .control.step import CLARABEL_TOLERANCES, StepController
+    from .model.scenarios import paper
+    from .run.driver import simulate
 
     sc = paper("fig3").replace(T=2.0)
     res = simulate(sc, "qp2")
@@ -334,7 +335,7 @@ def sweep_speedup(n_scenarios: int) -> dict:
 
     The local workers start once (each spawned process imports safecbf and loads the
     compiled code from the disk cache, a second or two) and are kept for later sweeps
-    (:func:`safecbf.sweep.close_workers`). So the start-up is timed on its own: a sweep of
+    (:func:`safecbf.run.sweeps.close_workers`). So the start-up is timed on its own: a sweep of
     two scenarios with new workers less the same sweep with the workers it started. A first
     sweep of ``n`` scenarios (``cold``) costs the start-up and the sweep with kept workers
     (``warm``: every later sweep in the process, as the robustness study's second and third),
@@ -357,8 +358,8 @@ def sweep_speedup(n_scenarios: int) -> dict:
         ``warm_1000_s`` with the speed-ups ``speedup_cold_1000``, ``speedup_warm_1000``
         (projected to 1000 scenarios).
     """
-    from .scenarios import paper, vary
-    from .sweep import close_workers, sweep
+    from .model.scenarios import paper, vary
+    from .run.sweeps import close_workers, sweep
 
     scenarios = vary(paper("fig3"), n=n_scenarios, seed=0, p=(2.5, 5.0))
     workers = os.cpu_count() or 1
@@ -396,7 +397,7 @@ def mathematics_floor(scenario, steps: int, repeats: int = FLOOR_REPEATS,
 
     The run is :func:`safecbf.simulate` with ``threads=1``, ``record="states"`` and
     ``"summary"``, timed by its time loop (``metadata["wall_time_s"]``); the floor is
-    ``mathematics_only`` of the controller's kernel module (:mod:`safecbf.kernels`): the
+    ``mathematics_only`` of the controller's kernel module (:mod:`safecbf.run.compiled`): the
     run's own loops of consensus errors, QPs and plant update, compiled as the one-thread
     run is, without metrics, records, statuses or the infeasibility policy. What the run
     takes beyond the floor is what those cost; a speed target below the floor needs the
@@ -425,18 +426,18 @@ def mathematics_floor(scenario, steps: int, repeats: int = FLOOR_REPEATS,
         If the scenario's drift is not constant (a disturbance; the floor applies the
         constant drift of the model, or none for a true mass, only).
     """
-    from . import kernels
-    from .simulate import _kernel_constants, leader_samples, simulate
+    from .run.compiled import CSR, kernel_constants, run_kernels
+    from .run.driver import leader_samples, simulate
 
     sc = scenario
     pl = plant(sc)
     if pl.kind != CONSTANT:
         raise ScenarioError(f"the floor runs without a disturbance; scenario {sc.name!r} has "
                             f"{sc.disturbance!r}", parameter="scenario")
-    mod = kernels.run_kernels(controller)
-    const = _kernel_constants(sc)
+    mod = run_kernels(controller)
+    const = kernel_constants(sc)
     _, lead_pos, _, used_vel = leader_samples(sc, steps)
-    csr = kernels.CSR(*const["csr"])
+    csr = CSR(*const["csr"])
     drift = np.array(pl.params[0], dtype=float)  # the constant drift, as the run's
     x0, v0 = np.array(sc.x1_0, dtype=float), np.array(sc.x2_0, dtype=float)
 
@@ -623,7 +624,7 @@ def _print_table(args) -> None:
 
 
 def _print_floor(out, sizes) -> None:
-    from .scenarios import paper, ring
+    from .model.scenarios import paper, ring
 
     out(f"\nthe floor, one thread: ns/agent-step of the time loop alone (the rows above time "
         f"the whole simulate call),\nmedians of {FLOOR_REPEATS} alternated rounds in this "

@@ -85,7 +85,7 @@ class InfeasibleStepError(SafeCBFError):
     time : float
         Simulation time of the step.
     partial_result : object, optional
-        The :class:`~safecbf.simulate.SimulationResult` truncated to the steps completed
+        The :class:`~safecbf.run.result.SimulationResult` truncated to the steps completed
         before the failing one (``None`` outside a simulation).
     """
 

@@ -4,7 +4,7 @@ import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-from safecbf.scenarios import paper  # noqa: E402
+from safecbf.model.scenarios import paper  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -19,7 +19,7 @@ def built_report(tmp_path_factory):
     The notebook tests check the notebooks of this build (each ran once, as Jupyter runs
     it, through the report's own runner) and the report tests check its pages.
     """
-    from safecbf.report import build_report
+    from safecbf.pages.report import build_report
 
     executed = {}
     out = tmp_path_factory.mktemp("report") / "build"

@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from safecbf import claims
-from safecbf.claims import CLAIMS, VERDICTS, ClaimError, judge, record
+from safecbf.study import claims
+from safecbf.study.claims import CLAIMS, VERDICTS, ClaimError, judge, record
 
 SAFE = {"position_excess": 0.0, "position_excess_between_samples": 0.0, "velocity_excess": 0.0,
         "input_excess": 0.0, "infeasible_steps": 0, "min_h_plus": 0.07, "min_h_minus": 0.09,

@@ -9,8 +9,8 @@ import nbformat
 import pytest
 from matplotlib.figure import Figure
 
-from safecbf import widgets
-from safecbf.report import _notebook_html
+from safecbf.pages import widgets
+from safecbf.pages.report import _notebook_html
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
@@ -21,7 +21,7 @@ NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
     (widgets.braking_explorer, [{"alpha": 1.0}, {"alpha": 1.4}]),
 ], ids=["eps", "p-rho", "alpha"])
 def test_every_slider_callback_builds_and_redraws(fig3, explorer, values, monkeypatch):
-    from safecbf.analysis import HEADLESS_ENV
+    from safecbf.study.records import HEADLESS_ENV
 
     monkeypatch.delenv(HEADLESS_ENV, raising=False)  # live sliders, whatever the shell says
     update = explorer(fig3)
@@ -40,7 +40,7 @@ def test_every_slider_callback_builds_and_redraws(fig3, explorer, values, monkey
 
 
 def test_sliders_drive_the_callback_and_stay_out_of_headless_kernels(monkeypatch):
-    from safecbf.analysis import HEADLESS_ENV
+    from safecbf.study.records import HEADLESS_ENV
 
     monkeypatch.delenv(HEADLESS_ENV, raising=False)
     calls = []
@@ -101,7 +101,7 @@ def test_each_notebook_opens_with_objectives_time_prerequisites_and_references(p
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_predictions_are_graded_before_the_run_and_answers_are_hidden(path):
     """A "Predict, then run" prompt is a graded question: the prediction is checked first."""
-    from safecbf import course
+    from safecbf.pages import course
 
     nb = nbformat.read(path, as_version=4)
     roles = course.roles(nb)
@@ -131,7 +131,7 @@ def test_offline_player_fetches_nothing_and_labels_its_buttons():
     import matplotlib.pyplot as plt
     from matplotlib.animation import FuncAnimation
 
-    from safecbf import plots
+    from safecbf.pages import plots
 
     fig, ax = plt.subplots()
     (line,) = ax.plot([0.0], [0.0])

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from safecbf import InfeasibleStepError, ScenarioError, SimulationResult, simulate
-from safecbf import constraints as C
-from safecbf.scenarios import PAPER_CONTROLLER, paper, ring
+from safecbf.model import constraints as C
+from safecbf.model.scenarios import PAPER_CONTROLLER, paper, ring
 
 TOL = 1e-12
 TRAJECTORY = ("x1", "x2", "w", "delta", "u", "rows_a", "rows_b", "lower", "upper")
@@ -73,7 +73,7 @@ def braking_rows_only(w, s):
 
 
 def test_a_user_controller_runs_compiled(monkeypatch):
-    from safecbf.qp import CONTROLLERS, Controller
+    from safecbf.control.rows import CONTROLLERS, Controller
 
     monkeypatch.setitem(CONTROLLERS, "braking", Controller(
         braking_rows_only, ("h+", "h-", "input upper", "input lower")))
@@ -114,12 +114,13 @@ def _owner(a):
 def test_compiled_run_arrays_are_distinct(monkeypatch, case):
     """The one-thread run is compiled with every array argument marked ``noalias``.
 
-    That is a promise to LLVM (kernels.DistinctArrays): no argument's data overlaps another's.
+    That is a promise to LLVM (safecbf.run.compiled.DistinctArrays): no argument's data
+    overlaps another's.
     A run that broke it could compute anything, so every call of every kind is checked.
     """
-    from safecbf import disturbances as D
-    from safecbf import kernels
-    from safecbf.qp import CONTROLLERS, Controller
+    from safecbf.control.rows import CONTROLLERS, Controller
+    from safecbf.model import disturbances as D
+    from safecbf.run import compiled as kernels
 
     sc, controller, options = paper("fig3").replace(T=0.2), "qp2", {}
     if case == "states":
@@ -205,7 +206,7 @@ def test_every_record_mode_gives_the_same_metrics(fig2_modes, tmp_path):
         margins = res.safety_margins()
         for k, v in full.safety_margins().items():
             assert margins[k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
-    from safecbf.analysis import safety_margins
+    from safecbf.study.analysis import safety_margins
 
     ours, theirs = full.safety_margins(), safety_margins(full)
     for k, v in theirs.items():
@@ -250,7 +251,7 @@ def test_large_teams_use_every_core_by_default(monkeypatch):
 
     import numba
 
-    module = importlib.import_module("safecbf.simulate")
+    module = importlib.import_module("safecbf.run.driver")
     cores = numba.config.NUMBA_NUM_THREADS
     for n, expected in ((module.THREAD_MIN_AGENTS - 1, 1), (module.THREAD_MIN_AGENTS, 2)):
         res = simulate(ring(n, T=0.003), "qp2")
@@ -287,10 +288,10 @@ import json, sys
 sys.path.insert(0, sys.argv[1])
 import my_controller
 from safecbf import simulate
-from safecbf.qp import CONTROLLERS, Controller
-from safecbf.scenarios import paper
+from safecbf.control.rows import CONTROLLERS, Controller
+from safecbf.model.scenarios import paper
 CONTROLLERS["mine"] = Controller(my_controller.my_rows, ("mine", "lower"))
-from safecbf import kernels
+from safecbf.run import compiled as kernels
 res = simulate(paper("fig3").replace(T=0.05), "mine", record="full")
 mod = kernels.run_kernels("mine")
 print(json.dumps({"b0": float(res.rows_b[0, 0, 0]), "module": mod.__name__,
@@ -335,13 +336,13 @@ def _load_user_module(path, name, text):
 
 
 def test_the_cache_key_sees_global_arrays_and_tuples(tmp_path):
-    from safecbf.kernels import source_key
+    from safecbf.control.codegen import source_key
 
     text = ("import numpy as np\nfrom safecbf import constraints as C\n"
             "WEIGHTS = np.array([1.0, 2.0])\nPAIR = (np.array([3.0]), 4.0)\n\n\n"
             "@C.jittable\ndef rows(w, s):\n"
             "    return (WEIGHTS[0] * PAIR[0][0] * (s.w_max - w),)\n")
-    keys = [source_key(_load_user_module(tmp_path / f"m{k}.py", "key_user", t).rows)
+    keys = [source_key((_load_user_module(tmp_path / f"m{k}.py", "key_user", t).rows,))
             for k, t in enumerate((
                 text,
                 text,  # the same code again, another module object: the same key
@@ -357,7 +358,7 @@ def test_an_unwritable_cache_is_not_an_error(tmp_path):
     blocked = tmp_path / "file"
     blocked.write_text("not a directory")
     code = ("import warnings, sys; from safecbf import simulate; "
-            "from safecbf.scenarios import paper\n"
+            "from safecbf.model.scenarios import paper\n"
             "with warnings.catch_warnings(record=True) as w:\n"
             "    warnings.simplefilter('always')\n"
             "    r = simulate(paper('fig3').replace(T=0.01), 'qp2')\n"
@@ -371,7 +372,7 @@ def test_an_unwritable_cache_is_not_an_error(tmp_path):
 def test_the_accumulator_functions_return_one_value_per_row_they_update():
     # the compiled run writes the k-th value back to the k-th row: a function returning
     # fewer values than its rows would leave rows unwritten without any error
-    from safecbf.simulate import (
+    from safecbf.run.metrics import (
         ACC_ROWS,
         INPUT_ROWS,
         STATE_ROWS,
@@ -410,7 +411,7 @@ def test_the_benchmark_floor_computes_the_runs_mathematics(mixed_team):
 
 def test_the_benchmark_floor_refuses_a_disturbance():
     from safecbf.bench import mathematics_floor
-    from safecbf.disturbances import outward
+    from safecbf.model.disturbances import outward
 
     sc = paper("fig3").replace(T=0.1, true_mass=None)
     sc = sc.replace(disturbance=outward(sc))

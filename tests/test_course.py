@@ -18,8 +18,8 @@ import nbformat
 import pandas as pd
 import pytest
 
-from safecbf import course
-from safecbf.course import CourseError
+from safecbf.pages import course
+from safecbf.pages.course import CourseError
 
 ROOT = Path(__file__).parent.parent
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
@@ -53,7 +53,7 @@ def small_notebook():
     """Two graded questions on the paper's braking distance, an answer and a report cell."""
     cells = [
         v4.new_markdown_cell("# 01 · Braking\n\n[the mathematics](../reports/mathematics.md#s2)"),
-        v4.new_code_cell("from safecbf.scenarios import paper\nsc = paper('fig3')\n"
+        v4.new_code_cell("from safecbf.model.scenarios import paper\nsc = paper('fig3')\n"
                          "a = float(sc.g[0] * sc.q[0] - sc.alpha[0])  # usable deceleration"),
         v4.new_code_cell("b = 7.0  # the lesson's, which no solution uses"),
         *_question("q1", 2, "Define `distance`, the braking distance from speed 2.",
@@ -405,7 +405,7 @@ def test_student_notebooks_hold_no_answer(real_course, path):
 
 def test_warm_compiles_every_controller_with_a_line_each(capsys):
     from safecbf.__main__ import main
-    from safecbf.qp import CONTROLLERS
+    from safecbf.control.rows import CONTROLLERS
 
     assert main(["warm"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
@@ -451,7 +451,7 @@ def test_grading_skips_the_lesson_cells_no_grade_needs(small_course):
 ])
 def test_grading_keeps_cells_whose_effect_no_name_shows(source):
     cells = [v4.new_code_cell("import numpy as np, sys\nimport matplotlib.pyplot as plt\n"
-                              "from safecbf.qp import CONTROLLERS\nparams = {}\nc = 1"),
+                              "from safecbf.control.rows import CONTROLLERS\nparams = {}\nc = 1"),
              v4.new_code_cell(source), v4.new_code_cell("print('a figure')"),
              v4.new_code_cell("answer = params  # SOLUTION",
                               metadata={"tags": ["otter_answer_cell"]})]

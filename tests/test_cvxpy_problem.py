@@ -6,17 +6,12 @@ import numpy as np
 import pytest
 
 from safecbf import ScenarioError, solve_step
-from safecbf import constraints as C
-from safecbf.control import CLARABEL_TOLERANCES
-from safecbf.qp import (
-    CONTROLLERS,
-    INFEASIBLE,
-    OPTIMAL,
-    ClarabelQP,
-    Controller,
-    constraint_names,
-    cvxpy_problem,
-)
+from safecbf.control.clarabel import ClarabelQP
+from safecbf.control.problem import INFEASIBLE, OPTIMAL
+from safecbf.control.reference import cvxpy_problem
+from safecbf.control.rows import CONTROLLERS, Controller, constraint_names
+from safecbf.control.step import CLARABEL_TOLERANCES
+from safecbf.model import constraints as C
 
 
 def random_states(scenario, n, seed):

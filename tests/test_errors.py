@@ -19,7 +19,7 @@ from safecbf import (
     simulate,
     solve_step,
 )
-from safecbf.scenarios import M_HAT, M_TRUE, paper, ring
+from safecbf.model.scenarios import M_HAT, M_TRUE, paper, ring
 
 FIG3 = paper("fig3")
 X1, X2 = FIG3.x1_0, FIG3.x2_0

@@ -16,18 +16,12 @@ import numpy as np
 import pytest
 
 from safecbf import InfeasibleStepError, Scenario, StepController, simulate, solve_step
-from safecbf import constraints as C
-from safecbf.qp import (
-    OPTIMAL,
-    QPData,
-    active_rows,
-    build_qp,
-    row_names,
-    solve_agent_qp,
-    solve_exact,
-)
-from safecbf.scenario import CosineLeader
-from safecbf.simulate import simulate_desired_dynamics
+from safecbf.control.exact import interval, solve_agent_qp, solve_exact
+from safecbf.control.problem import OPTIMAL, QPData, active_rows, build_qp
+from safecbf.control.rows import row_names
+from safecbf.model import constraints as C
+from safecbf.model.scenario import CosineLeader
+from safecbf.run.desired import simulate_desired_dynamics
 
 RTOL = 1e-12
 U = 2.0**-53  # unit roundoff of float64
@@ -439,7 +433,7 @@ def test_clarabel_reference_against_the_formulas(team):
 
 @pytest.mark.parametrize("controller", ["qp1", "qp2"])
 def test_feasible_region_is_the_interval_verdict(team, controller):
-    from safecbf.analysis import feasible_region
+    from safecbf.study.analysis import feasible_region
 
     rng = np.random.default_rng(14)
     for i in range(N):
@@ -555,7 +549,7 @@ def test_solve_exact_on_random_rows():
                 b=rng.normal(size=(r, n)) + 1.5, slack_weight=C_SLACK,
                 row_names=tuple("abcd"))
     w, delta, status, lo, hi = solve_exact(qp)
-    lo2, hi2, _ = qp.interval()
+    lo2, hi2, _ = interval(qp)
     n_seen = {"free": 0, "lower": 0, "upper": 0, "empty": 0}
     for i in range(n):
         rw, rd, rf, rl, rh = ref_solve(qp.clf_a[i], qp.clf_b[i], a[:, i], qp.b[:, i], C_SLACK)
@@ -695,7 +689,7 @@ def test_violations_measure_the_excess_over_each_bound(team):
 
 def test_paper_scenarios_follow_the_reconstructed_setup():
     """Section 6's numbers: masses, alpha = q |1/m - 1/m_hat|, q = 1.5 m_hat, the ring."""
-    from safecbf.scenarios import paper, ring_adjacency
+    from safecbf.model.scenarios import paper, ring_adjacency
 
     m_hat = np.array([4.0, 6.5, 6.0, 5.5, 9.0])
     alpha = np.array([1.0, 0.39, 0.72, 0.46, 0.49])
@@ -756,7 +750,7 @@ def test_tracking_errors_and_their_rms(team):
 
 
 def test_scaled_ring_tiles_the_paper_team():
-    from safecbf.scenarios import paper, ring
+    from safecbf.model.scenarios import paper, ring
 
     sc, base = ring(7), paper("fig3")
     idx = [0, 1, 2, 3, 4, 0, 1]

@@ -7,8 +7,8 @@ from pathlib import Path
 import nbformat
 import pytest
 
-from safecbf.claims import CLAIMS, judge
-from safecbf.execute import NotebookError, run_notebook
+from safecbf.pages.execute import NotebookError, run_notebook
+from safecbf.study.claims import CLAIMS, judge
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
@@ -23,7 +23,7 @@ def test_notebook_executes_cleanly_and_records_its_claims(path, built_report):
     """Figures rendered by the inline backend; no error output, no stderr, anywhere.
 
     The notebook ran in the session's report build (tests/conftest.py), through
-    :func:`safecbf.execute.run_notebook`, which fails on any error output or stderr.
+    :func:`safecbf.pages.execute.run_notebook`, which fails on any error output or stderr.
     """
     index, executed = built_report
     nb, records = executed[path.stem], index.parent / "records"

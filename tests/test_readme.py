@@ -7,7 +7,7 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 
 
 def test_readme_python_examples_run():
-    from safecbf.qp import CONTROLLERS
+    from safecbf.control.rows import CONTROLLERS
 
     saved = dict(CONTROLLERS)  # the examples register a controller; restore the registry
     blocks = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)

@@ -15,9 +15,9 @@ import nbformat
 import pytest
 from markupsafe import escape
 
-from safecbf.claims import CLAIMS
-from safecbf.execute import RunningKernels, kernel_target
-from safecbf.report import MARKER, ROOT, ReportError, build_report, render_index
+from safecbf.pages.execute import RunningKernels, kernel_target
+from safecbf.pages.report import MARKER, ROOT, ReportError, build_report, render_index
+from safecbf.study.claims import CLAIMS
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
@@ -229,7 +229,7 @@ def test_console_output_is_one_line_per_notebook(report, tmp_path, capfd):
 def _build_script(out: Path, notebook: Path, sigint_ignored: bool = False) -> list[str]:
     code = ("import signal\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\n"  # as inherited
             if sigint_ignored else "")
-    code += ("import sys\nfrom safecbf.report import build_report\n"
+    code += ("import sys\nfrom safecbf.pages.report import build_report\n"
             f"try:\n    build_report({str(out)!r}, notebooks=[{str(notebook)!r}])\n"
             "except KeyboardInterrupt:\n    sys.exit(130)\n")
     return [sys.executable, "-c", code]
@@ -291,7 +291,7 @@ def test_a_failing_notebook_stops_the_ones_running_beside_it(tmp_path):
 
 
 def _writer(path: Path, name: str) -> Path:
-    code = ("from safecbf.analysis import write_record\n"
+    code = ("from safecbf.study.records import write_record\n"
             f"write_record('measurement-shared', {{'by': {name!r}}})\nprint('wrote')")
     nbformat.write(nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(code)]), path)
     return path

@@ -1,6 +1,5 @@
 """Result files that cannot disagree, and partial work that survives every failure."""
 
-import importlib
 import json
 import os
 import signal
@@ -13,11 +12,13 @@ import zipfile
 import numpy as np
 import pytest
 
+import safecbf.run.driver as D
+import safecbf.run.progress as P
+import safecbf.run.result_file as RF
 from safecbf import ResultFileError, SafeCBFError, SimulationResult, simulate
-from safecbf.control import StepController
-from safecbf.scenarios import paper
-
-S = importlib.import_module("safecbf.simulate")  # the module: safecbf.simulate is the function
+from safecbf.control.step import StepController
+from safecbf.model.scenarios import paper
+from safecbf.run.result import recording_bytes
 
 
 @pytest.fixture(scope="module")
@@ -104,7 +105,7 @@ def test_a_save_that_fails_midway_leaves_the_old_file_intact(tmp_path, short, mo
         with zf.open(member, "w") as f:
             np.lib.format.write_array(f, arr)
 
-    monkeypatch.setattr(S, "_write_array", failing_writer)
+    monkeypatch.setattr(RF, "_write_array", failing_writer)
     with pytest.raises(ResultFileError, match="No space left on device; the previous file is "
                                               "unchanged"):
         longer.save(path)
@@ -120,7 +121,7 @@ def test_ctrl_c_during_a_save_leaves_the_old_file_and_no_temporary(tmp_path, sho
     def interrupted(zf, member, arr):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(S, "_write_array", interrupted)
+    monkeypatch.setattr(RF, "_write_array", interrupted)
     with pytest.raises(KeyboardInterrupt):
         short.save(path)
     assert path.read_bytes() == before and len(list(tmp_path.iterdir())) == 1
@@ -296,8 +297,8 @@ def test_ctrl_c_between_compiled_chunks_keeps_exactly_the_completed_steps(monkey
     between chunks) keeps every step of the chunks completed, and their metrics."""
     sc = paper("fig3").replace(T=0.5)
     whole = simulate(sc, "qp2", record="full")
-    monkeypatch.setattr(S, "FIRST_CHUNK_AGENT_STEPS", 5 * 37)  # chunks of 37 steps
-    monkeypatch.setattr(S, "CHUNK_SECONDS", 0.0)
+    monkeypatch.setattr(D, "FIRST_CHUNK_AGENT_STEPS", 5 * 37)  # chunks of 37 steps
+    monkeypatch.setattr(D, "CHUNK_SECONDS", 0.0)
     calls = []
 
     def update(bar, k):
@@ -305,7 +306,7 @@ def test_ctrl_c_between_compiled_chunks_keeps_exactly_the_completed_steps(monkey
         if len(calls) == 3:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(S._Progress, "update", update)
+    monkeypatch.setattr(P.Progress, "update", update)
     with pytest.raises(KeyboardInterrupt) as info:
         simulate(sc, "qp2", record=record)
     part = info.value.partial_result
@@ -347,7 +348,7 @@ def test_a_run_that_cannot_fit_in_memory_is_refused_before_allocating():
 
 
 def test_memory_estimate_uses_what_is_available(monkeypatch):
-    import safecbf.scenario as scenario_module
+    import safecbf.model.scenario as scenario_module
 
     monkeypatch.setattr(scenario_module, "available_memory", lambda: 10_000_000)
     with pytest.raises(ValueError, match=r"needs about 0\.04\d* GB, more than the 0\.01 GB.*"
@@ -368,16 +369,16 @@ def test_recording_estimate_covers_what_a_run_allocates():
         simulate(paper("fig3").replace(T=T), "qp2", record=record)
         peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
-        estimate = S.recording_bytes(5, round(T * 1000), 5, record)
+        estimate = recording_bytes(5, round(T * 1000), 5, record)
         assert 0.5 * estimate < peak < 1.5 * estimate, (record, peak, estimate)
-    assert S.recording_bytes(5, 2000, 5, "states") < 0.3 * S.recording_bytes(5, 2000, 5)
+    assert recording_bytes(5, 2000, 5, "states") < 0.3 * recording_bytes(5, 2000, 5)
 
 
 # ----------------------------------------------------------------------------- progress
 def test_progress_is_reported_by_time_not_by_share(monkeypatch, capsys):
     clock = iter(np.arange(0.0, 1000.0, 0.25))
-    monkeypatch.setattr(S.time, "perf_counter", lambda: float(next(clock)))
-    bar = S._Progress(10_000, "run", True)
+    monkeypatch.setattr(P.time, "perf_counter", lambda: float(next(clock)))
+    bar = P.Progress(10_000, "run", True)
     for k in range(1, 14):
         bar.update(k)
     bar.close()

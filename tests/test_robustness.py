@@ -8,10 +8,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from safecbf import claims, robustness, simulate
-from safecbf.robustness import RobustnessError
-from safecbf.scenario import MASS_RTOL, Scenario
-from safecbf.simulate import check_initial_state
+from safecbf import simulate
+from safecbf.model.scenario import MASS_RTOL, Scenario
+from safecbf.run.driver import check_initial_state
+from safecbf.study import claims, robustness
+from safecbf.study.robustness import RobustnessError
 
 T, AFTER = 3.0, 1.5  # short runs: the tests check the plumbing, not the conclusions
 

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from safecbf import ScenarioError, cvxpy_problem, simulate, solve_step
-from safecbf import constraints as C
-from safecbf import disturbances as D
-from safecbf.disturbances import DisturbanceError
-from safecbf.scenarios import paper
+from safecbf.model import constraints as C
+from safecbf.model import disturbances as D
+from safecbf.model.band import DisturbanceError
+from safecbf.model.scenarios import paper
 
 DTS = (1e-3, 1e-2, 5e-2)
 PAPER = ("fig1", "fig2", "fig3", "fig4", "fig5", "fig6")
@@ -253,7 +253,7 @@ def test_the_closed_form_bounds_are_the_roots_of_the_braking_rows(dt):
 
 
 def test_qp2_sd_rows_are_the_solution_sets_of_the_conditions():
-    from safecbf.qp import qp2_sd_conditions, qp2_sd_rows
+    from safecbf.control.rows import qp2_sd_conditions, qp2_sd_rows
 
     rng = np.random.default_rng(9)
     st = random_info(rng, 3000, 2e-2)
@@ -280,7 +280,8 @@ def test_qp2_sd_is_feasible_at_every_sampled_safe_state_up_to_the_bound(seed):
     """The feasibility half of §9's proof, at the bound itself, on states of the whole set."""
     rng = np.random.default_rng(seed)
     st = random_info(rng, 200_000, 1.0)
-    from safecbf.qp import build_qp, solve_exact
+    from safecbf.control.exact import solve_exact
+    from safecbf.control.problem import build_qp
 
     sc = random_team(seed)
     st["dt"] = 0.0
@@ -404,7 +405,8 @@ def test_simulate_with_clarabel_agrees_with_exact_on_qp2_sd():
 def test_qp2_sd_is_feasible_on_the_boundary_of_the_sampled_safe_set(fraction):
     """States exactly on h+ = 0 (moving towards +p), with the drift's bound at f_hat = beta:
     there full braking holds h+ exactly in place without the 0.999 margin."""
-    from safecbf.qp import build_qp, solve_exact
+    from safecbf.control.exact import solve_exact
+    from safecbf.control.problem import build_qp
 
     rng = np.random.default_rng(12)
     n = 50_000
@@ -427,7 +429,7 @@ def test_qp2_sd_is_feasible_on_the_boundary_of_the_sampled_safe_set(fraction):
 
 
 def test_a_hand_built_local_info_without_dt_is_refused_for_qp2_sd():
-    from safecbf.qp import build_qp
+    from safecbf.control.problem import build_qp
 
     st = random_info(np.random.default_rng(1), 3, 0.0)
     with pytest.raises(ScenarioError, match="controller 'qp2_sd' needs the sampling period"):

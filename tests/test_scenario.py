@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from safecbf import CosineLeader, Scenario, ScenarioError
-from safecbf.scenarios import FIG4_PROVENANCE, FIGURES, PROVENANCE, paper, ring
+from safecbf.model.scenarios import FIG4_PROVENANCE, FIGURES, PROVENANCE, paper, ring
 
 RING5 = ring(5).adjacency.toarray()
 
@@ -94,7 +94,7 @@ def test_graph_components_agree_with_scipy_on_either_side_of_the_search_limit():
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
 
-    from safecbf.scenario import SEARCH_MAX_AGENTS, graph_components
+    from safecbf.model.scenario import SEARCH_MAX_AGENTS, graph_components
 
     rng = np.random.default_rng(7)
     sizes = (1, 2, 7, 60, SEARCH_MAX_AGENTS, SEARCH_MAX_AGENTS + 1)
@@ -116,7 +116,8 @@ def test_a_small_run_does_not_import_scipy_csgraph():
     import subprocess
     import sys
 
-    code = ("import sys\nfrom safecbf import simulate\nfrom safecbf.scenarios import paper, ring\n"
+    code = ("import sys\nfrom safecbf import simulate\n"
+            "from safecbf.model.scenarios import paper, ring\n"
             "ring(100)\nsimulate(paper('fig3'), 'qp2', steps=10).summary()\n"
             "print(sorted({'scipy.sparse.csgraph', 'scipy.sparse.linalg'} & set(sys.modules)))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

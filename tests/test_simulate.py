@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from safecbf import InfeasibleStepError, SimulationResult, SolverFailureError, simulate
-from safecbf.scenarios import PAPER_CONTROLLER, paper
+from safecbf.model.scenarios import PAPER_CONTROLLER, paper
 
 
 @pytest.fixture(scope="module")
@@ -136,7 +136,7 @@ def test_input_reversals_count_direction_changes(fig3):
 def test_gc_pauses_are_recorded():
     import gc
 
-    from safecbf.analysis import gc_pauses
+    from safecbf.study.analysis import gc_pauses
 
     with gc_pauses() as pauses:
         gc.collect()
@@ -149,7 +149,7 @@ def test_gc_pauses_are_recorded():
 def test_garbage_collector_paused_restores_the_collector():
     import gc
 
-    from safecbf.analysis import garbage_collector_paused
+    from safecbf.study.analysis import garbage_collector_paused
 
     assert gc.isenabled()
     with garbage_collector_paused():
@@ -161,7 +161,7 @@ def test_garbage_collector_paused_restores_the_collector():
 
 
 def test_time_qps_times_each_step_of_both_solvers():
-    from safecbf.control import time_qps
+    from safecbf.control.step import time_qps
 
     sc = paper("fig3").replace(T=0.02)
     exact = time_qps(sc, "qp2")

@@ -12,8 +12,8 @@ from urllib.parse import unquote, urlsplit
 import nbformat
 import pytest
 
-from safecbf import site
-from safecbf.report import ROOT, ReportError, build_report, render_pages
+from safecbf.pages import site
+from safecbf.pages.report import ROOT, ReportError, build_report, render_pages
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
@@ -237,7 +237,7 @@ def _replay(path: Path, records: Path, markdown: str, measurement: dict | None =
     src = textwrap.dedent(f"""
         import os, shutil
         from pathlib import Path
-        from safecbf.analysis import record_measurement
+        from safecbf.study.analysis import record_measurement
         src, dst = Path({str(records)!r}), Path(os.environ["SAFECBF_RECORD_DIR"])
         for f in src.iterdir():
             if not f.name.startswith("measurement-caveat-"):

@@ -6,20 +6,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from safecbf import StepController, simulate, solve_step
-from safecbf import constraints as C
-from safecbf.analysis import feasible_region
-from safecbf.control import CLARABEL_TOLERANCES
-from safecbf.qp import (
-    INFEASIBLE,
-    OPTIMAL,
-    SOLVER_FAILURE,
-    ClarabelQP,
-    QPData,
-    build_qp,
-    row_names,
-    solve_agent_qp,
-    solve_exact,
-)
+from safecbf.control.clarabel import ClarabelQP
+from safecbf.control.exact import solve_agent_qp, solve_exact
+from safecbf.control.problem import INFEASIBLE, OPTIMAL, SOLVER_FAILURE, QPData, build_qp
+from safecbf.control.rows import row_names
+from safecbf.control.step import CLARABEL_TOLERANCES
+from safecbf.model import constraints as C
+from safecbf.study.analysis import feasible_region
 
 
 def random_qps(scenario, controller, n_states, seed):
@@ -246,7 +239,7 @@ def test_solve_exact_keeps_the_shape_of_a_grid(fig3):
 
 def test_step_kernel_is_compiled_before_the_first_step(fig3):
     """Compilation happens when the controller is built, so no timed step includes it."""
-    from safecbf import kernels
+    from safecbf.control import compiled as kernels
 
     ctrl = StepController(fig3, "qp1")
     assert kernels.step_kernel("qp1") is ctrl._kernel
@@ -271,7 +264,7 @@ def braking_rows_only(w, s):
 
 
 def test_a_controller_added_by_a_user_runs_on_both_solvers(fig3, monkeypatch):
-    from safecbf.qp import CONTROLLERS, Controller
+    from safecbf.control.rows import CONTROLLERS, Controller
 
     monkeypatch.setitem(CONTROLLERS, "braking", Controller(
         braking_rows_only, ("h+", "h-", "input upper", "input lower")))
@@ -283,7 +276,7 @@ def test_a_controller_added_by_a_user_runs_on_both_solvers(fig3, monkeypatch):
 
 
 def test_a_rows_function_numba_cannot_compile_is_named(fig3, monkeypatch):
-    from safecbf.qp import CONTROLLERS, Controller
+    from safecbf.control.rows import CONTROLLERS, Controller
 
     def plain_rows(w, s):  # not marked jittable
         return C.input_bound(w, s)

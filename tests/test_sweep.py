@@ -13,8 +13,8 @@ import pandas as pd
 import pytest
 
 from safecbf import CosineLeader, ScenarioError, simulate, sweep
-from safecbf.scenarios import paper, vary
-from safecbf.sweep import CHUNKS_PER_WORKER, COLUMNS, SHRINK, task_sizes
+from safecbf.model.scenarios import paper, vary
+from safecbf.run.sweeps import CHUNKS_PER_WORKER, COLUMNS, SHRINK, task_sizes
 
 
 @pytest.fixture(scope="module")
@@ -130,7 +130,7 @@ def test_a_dask_cluster_counts_its_threads():
         def nthreads(self):
             return self.threads
 
-    from safecbf.sweep import _dask_slots
+    from safecbf.run.sweeps import _dask_slots
 
     assert _dask_slots(Client({"tcp://a": 4, "tcp://b": 2})) == 6
     assert _dask_slots(Client({})) == 1
@@ -166,7 +166,7 @@ def test_sweep_on_two_local_processes(scenarios):
 
 
 def _worker_pids():
-    from safecbf.sweep import _POOL
+    from safecbf.run.sweeps import _POOL
     return sorted(_POOL[0][2]._processes) if _POOL else []
 
 
@@ -174,7 +174,7 @@ def _worker_pids():
 def sweep_module():
     import importlib
 
-    module = importlib.import_module("safecbf.sweep")  # safecbf.sweep is the function
+    module = importlib.import_module("safecbf.run.sweeps")
     yield module
     module.close_workers()  # whatever the test left, even when it failed
 
@@ -237,7 +237,7 @@ def test_a_scenario_that_kills_its_worker_becomes_a_row(scenarios, sweep_module)
 def test_ctrl_c_stops_the_workers_at_once(scenarios, monkeypatch, sweep_module):
     import importlib
 
-    progress = importlib.import_module("safecbf.simulate")._Progress
+    progress = importlib.import_module("safecbf.run.progress").Progress
     sweep(scenarios[:2], workers=2)
     processes = list(sweep_module._POOL[0][2]._processes.values())
 
@@ -261,7 +261,7 @@ def test_ctrl_c_stops_the_workers_at_once(scenarios, monkeypatch, sweep_module):
 
 def _sweep_in_a_child(queue):
     from safecbf import sweep
-    from safecbf.scenarios import paper
+    from safecbf.model.scenarios import paper
 
     table = sweep([paper("fig3").replace(T=0.05, name=f"s{k}") for k in range(2)],
                   workers=2)
@@ -288,7 +288,7 @@ def test_a_child_process_that_sweeps_exits():
 def test_a_script_without_a_main_guard_gets_one_clear_error(tmp_path):
     # spawned workers import the main script: an unguarded sweep there cannot start them
     script = tmp_path / "unguarded.py"
-    script.write_text("from safecbf import sweep\nfrom safecbf.scenarios import paper\n"
+    script.write_text("from safecbf import sweep\nfrom safecbf.model.scenarios import paper\n"
                       "sweep([paper('fig3').replace(T=0.05, name=f's{k}') for k in range(2)],"
                       " workers=2)\n")
     run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
@@ -362,7 +362,7 @@ def test_cli_sweep_interrupted_keeps_the_finished_rows(tmp_path, monkeypatch, ca
     spec.write_text('base = "fig3"\nn = 3\nseed = 2\nworkers = 1\n[overrides]\nT = 0.5\n'
                     '[ranges]\np = [2.5, 4.0]\n')
     out = tmp_path / "table.csv"
-    progress = importlib.import_module("safecbf.simulate")._Progress
+    progress = importlib.import_module("safecbf.run.progress").Progress
     calls = []
 
     def interrupt_on_second(self, done):

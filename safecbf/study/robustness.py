@@ -1,11 +1,11 @@
 """Does each conclusion survive the reconstruction? Random scenarios, judged by the ledger.
 
 The page of the paper with the simulation setup is missing, so many parameters are our
-reconstruction (``provenance`` in :func:`safecbf.scenarios.paper`). This module draws
+reconstruction (``provenance`` in :func:`safecbf.model.scenarios.paper`). This module draws
 scenarios in which every reconstructed parameter varies over a range a reader could defend
 (:data:`RANGES`, each with its reason in :data:`REASONS`), runs on each the controllers the
 claims need (:data:`RUNS`) through :func:`safecbf.sweep`, and judges every claim in every
-scenario with the ledger's own criterion (``safecbf.claims.CLAIMS[key].judge``, never a
+scenario with the ledger's own criterion (``safecbf.study.claims.CLAIMS[key].judge``, never a
 restatement). Per claim it reports the fraction of scenarios in which the claim holds, a
 verdict (:data:`VERDICT_RULE`) and which parameters matter most (:data:`INFLUENCE_RULE`).
 
@@ -25,9 +25,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import SafeCBFError
+from ..model.scenario import CosineLeader
 from . import claims
-from .errors import SafeCBFError
-from .scenario import CosineLeader
 
 __all__ = [
     "CLAIM_KEYS", "FEATURES", "FEATURE_TEXT", "GRAPHS", "INFLUENCE_BINS", "INFLUENCE_RULE",
@@ -163,7 +163,7 @@ def _count(name: str, n, minimum: int = 1) -> int:
 
 
 def _graph(kind: str, n: int, rng: np.random.Generator):
-    from .scenarios import (
+    from ..model.scenarios import (
         path_adjacency,
         random_connected_adjacency,
         ring_adjacency,
@@ -181,7 +181,7 @@ def _graph(kind: str, n: int, rng: np.random.Generator):
 
 def _initial_states(rng, p_min, gamma, max_tries: int = 10_000):
     """Per agent, a state drawn in the ranges whose braking barriers are positive."""
-    from .constraints import braking_barriers
+    from ..model.constraints import braking_barriers
 
     lo1, hi1 = RANGES["x1_0"]
     lo2, hi2 = RANGES["x2_0"]
@@ -227,8 +227,8 @@ def draw_scenarios(n: int, seed: int = 0, T: float = T) -> list[Draw]:
     ScenarioError
         If ``T`` is not a valid horizon.
     """
-    from .scenarios import ALPHA, M_HAT, paper
-    from .simulate import check_initial_state
+    from ..model.scenarios import ALPHA, M_HAT, paper
+    from ..run.driver import check_initial_state
 
     n = _count("n", n)
     seed = _count("seed", seed, minimum=0)
@@ -290,13 +290,13 @@ def run_draws(draws: Sequence[Draw], workers: int | None = None,
     progress : bool, optional
         As for :func:`safecbf.sweep`.
     after : float, optional
-        Start of the tracking window (default: :data:`safecbf.claims.AFTER_S`).
+        Start of the tracking window (default: :data:`safecbf.study.claims.AFTER_S`).
 
     Returns
     -------
     pandas.DataFrame
         ``draw``, the parameters of each draw, then each run's sweep columns
-        (:data:`safecbf.sweep.COLUMNS`) as ``<run>_<column>``. ``attrs["wall_s"]``: the
+        (:data:`safecbf.run.sweeps.COLUMNS`) as ``<run>_<column>``. ``attrs["wall_s"]``: the
         time the sweeps took.
 
     Raises
@@ -310,12 +310,12 @@ def run_draws(draws: Sequence[Draw], workers: int | None = None,
 
     import pandas as pd
 
-    from .sweep import COLUMNS, sweep
+    from ..run.sweeps import COLUMNS, sweep
 
     draws = list(draws)
     if not draws or not all(isinstance(d, Draw) for d in draws):
         raise RobustnessError("draws: expected a non-empty sequence of Draw "
-                              "(safecbf.robustness.draw_scenarios)")
+                              "(safecbf.study.robustness.draw_scenarios)")
     after = claims.AFTER_S if after is None else after
     start = time.perf_counter()
     table = pd.DataFrame([{"draw": d.index, **d.parameters} for d in draws])
@@ -366,7 +366,7 @@ def _safety(row: Mapping, run: str) -> dict:
 def claim_values(key: str, row: Mapping) -> dict:
     """Build the measurement claim ``key``'s criterion reads from one draw's runs.
 
-    The same keys the claim's notebook records (see :mod:`safecbf.claims`); the few that
+    The same keys the claim's notebook records (see :mod:`safecbf.study.claims`); the few that
     only the sentence uses and a summary run does not keep (QP1's gap width, C5's RMS split
     by where the leader is) are NaN.
 
@@ -434,7 +434,7 @@ def judge_table(table):
     Returns
     -------
     pandas.DataFrame
-        One column per claim: the verdict of ``safecbf.claims.CLAIMS[key].judge`` on
+        One column per claim: the verdict of ``safecbf.study.claims.CLAIMS[key].judge`` on
         :func:`claim_values`, or ``"error"`` where a run the claim reads failed.
 
     Raises
@@ -586,7 +586,7 @@ def study(n: int, seed: int = 0, workers: int | None = None, progress: bool | No
     T : float
         Horizon (default 50 s, the paper's).
     after : float, optional
-        Start of the tracking window (default :data:`safecbf.claims.AFTER_S`); must be
+        Start of the tracking window (default :data:`safecbf.study.claims.AFTER_S`); must be
         below ``T``.
 
     Returns
@@ -635,7 +635,7 @@ def verdicts_of(table):
     missing = [k for k in CLAIM_KEYS if f"verdict_{k}" not in table.columns]
     if missing:
         raise RobustnessError(f"the table has no verdict column for {missing}; expected a "
-                              "table from safecbf.robustness.study")
+                              "table from safecbf.study.robustness.study")
     return table[[f"verdict_{k}" for k in CLAIM_KEYS]].set_axis(list(CLAIM_KEYS), axis=1)
 
 

@@ -19,8 +19,8 @@ import tempfile
 import threading
 from pathlib import Path
 
-from .analysis import HEADLESS_ENV, RECORD_DIR_ENV
-from .errors import SafeCBFError
+from ..errors import SafeCBFError
+from ..study.records import HEADLESS_ENV, RECORD_DIR_ENV
 
 __all__ = ["INLINE_BACKEND", "NotebookError", "RunningKernels", "first_problem", "kernel_target",
            "run_notebook"]
@@ -174,7 +174,7 @@ def run_notebook(path, record_dir=None, timeout: int = 600,
     path : str or Path
         The notebook.
     record_dir : str or Path, optional
-        Where the notebook's checks write their records (see :mod:`safecbf.analysis`);
+        Where the notebook's checks write their records (see :mod:`safecbf.study.analysis`);
         None: they write nothing.
     timeout : int
         Seconds allowed per cell.

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import gc
-import json
 import os
 import time
 from contextlib import contextmanager
@@ -11,9 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import constraints as C
-from .qp import OPTIMAL, build_qp, check_controller, solve_exact
-from .scenario import Scenario
+from ..control.exact import solve_exact
+from ..control.problem import OPTIMAL, build_qp
+from ..control.rows import check_controller
+from ..model import constraints as C
+from ..model.scenario import Scenario
+from .records import HEADLESS_ENV, RECORD_DIR_ENV, record_dir, write_record
 
 __all__ = [
     "HEADLESS_ENV", "RECORD_DIR_ENV", "feasible_region", "garbage_collector_paused", "gc_pauses",
@@ -21,13 +23,6 @@ __all__ = [
     "record_safety", "record_sampled_data_study", "safety_margins", "solver_agreement",
     "write_record",
 ]
-
-#: Environment variable naming the directory where notebooks write their measurements.
-RECORD_DIR_ENV = "SAFECBF_RECORD_DIR"
-#: Environment variable set for the kernels of :func:`safecbf.execute.run_notebook` (the report,
-#: the tests): no one is there to move a slider, so :func:`safecbf.widgets.sliders` shows none.
-HEADLESS_ENV = "SAFECBF_HEADLESS"
-
 
 def feasible_region(scenario: Scenario, controller: str, agent: int, x1, x2) -> np.ndarray:
     """Where the controller's CBF and input rows leave some ``w`` (any grid of states).
@@ -53,7 +48,7 @@ def feasible_region(scenario: Scenario, controller: str, agent: int, x1, x2) -> 
     """
     check_controller(controller)
     if not (0 <= agent < scenario.n_agents):
-        from .errors import ScenarioError
+        from ..errors import ScenarioError
 
         raise ScenarioError(f"agent = {agent}, expected 0 <= agent < {scenario.n_agents}",
                             parameter="agent", agent=agent)
@@ -102,8 +97,10 @@ def solver_agreement(scenario: Scenario, controller: str, n_states: int, seed: i
         failures excluded), ``clarabel_failures`` (neither a solution nor a certificate),
         ``max_abs_dw`` and ``max_abs_ddelta`` (over the QPs both solved).
     """
-    from .control import CLARABEL_TOLERANCES, StepController
-    from .qp import OPTIMAL, SOLVER_FAILURE, ClarabelQP, solve_exact
+    from ..control.clarabel import ClarabelQP
+    from ..control.exact import solve_exact
+    from ..control.problem import OPTIMAL, SOLVER_FAILURE
+    from ..control.step import CLARABEL_TOLERANCES, StepController
 
     check_controller(controller)
     rng = np.random.default_rng(seed)
@@ -180,42 +177,6 @@ def garbage_collector_paused():
             gc.enable()
 
 
-def _record_dir() -> Path | None:
-    d = os.environ.get(RECORD_DIR_ENV)
-    if not d:
-        return None
-    path = Path(d)
-    path.mkdir(parents=True, exist_ok=True)
-    return path
-
-
-def write_record(stem: str, record: dict) -> Path | None:
-    """Write ``record`` as ``<stem>.json`` into the report's record directory, atomically.
-
-    Nothing is written outside a report build (when :data:`RECORD_DIR_ENV` is unset).
-
-    Parameters
-    ----------
-    stem : str
-        File stem, for example ``"claim-C3"``.
-    record : dict
-        JSON-serialisable content.
-
-    Returns
-    -------
-    Path or None
-        The file written, or None outside a report build.
-    """
-    d = _record_dir()
-    if d is None:
-        return None
-    path = d / f"{stem}.json"
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(record, indent=1, default=float))
-    os.replace(tmp, path)
-    return path
-
-
 def safety_margins(result) -> dict:
     """How close a run came to each bound: barrier minima, excess, infeasible steps.
 
@@ -224,7 +185,7 @@ def safety_margins(result) -> dict:
     whose only interior extremum lies where the velocity crosses zero, at
     :math:`x_1(t_k) - x_2(t_k)^2 / (2a_k)`. Velocity and input extremes lie at the samples.
     The run keeps these maxima and minima as it goes, in every record mode (see
-    :meth:`~safecbf.simulate.SimulationResult.safety_margins`); this reads them.
+    :meth:`~safecbf.run.result.SimulationResult.safety_margins`); this reads them.
 
     Parameters
     ----------
@@ -303,7 +264,7 @@ def record_figure(name: str, fig, caption: str) -> Path | None:
     Path or None
         The PNG written, or None outside a report build.
     """
-    d = _record_dir()
+    d = record_dir()
     if d is None:
         return None
     path = d / f"figure-{name}.png"
@@ -394,7 +355,7 @@ def record_sampled_data_study(grids: dict, dts, t_grid: float, bounds: dict, tra
     t_grid : float
         The grid runs' horizon (s).
     bounds : dict
-        Scenario name -> :func:`safecbf.constraints.sampling_bound` per agent; ``"fig3"``
+        Scenario name -> :func:`safecbf.model.constraints.sampling_bound` per agent; ``"fig3"``
         is the grid's team.
     tracking : list of dict
         One row per case: ``case``, ``dt``, ``bound``, ``qp2_leader``, ``qp2_sd_leader``,
@@ -428,7 +389,7 @@ def record_sampled_data_study(grids: dict, dts, t_grid: float, bounds: dict, tra
         If ``qp2_sd`` left a bound or lacked a solution on a run below its bound, the solvers
         disagree, or no grid period lies below the bound.
     """
-    from .scenarios import paper
+    from ..model.scenarios import paper
 
     dts = [float(dt) for dt in dts]
     grid_qp2, grid_sd = grids["QP2"], grids["qp2_sd"]
@@ -583,17 +544,17 @@ def record_robustness_study(table, verdicts, summary, fig2_first: float, seed: i
     """Check notebook 08's robustness study, then record it for the report.
 
     Every sentence and table cell is composed here from the study's table, its verdicts and
-    their summary (:mod:`safecbf.robustness`); nothing is measured here.
+    their summary (:mod:`safecbf.study.robustness`); nothing is measured here.
 
     Parameters
     ----------
     table : pandas.DataFrame
-        :func:`safecbf.robustness.study`'s table (its ``attrs`` hold ``simulations`` and
+        :func:`safecbf.study.robustness.study`'s table (its ``attrs`` hold ``simulations`` and
         ``wall_s``).
     verdicts : pandas.DataFrame
-        :func:`safecbf.robustness.verdicts_of` of the table.
+        :func:`safecbf.study.robustness.verdicts_of` of the table.
     summary : pandas.DataFrame
-        :func:`safecbf.robustness.summarize` of both.
+        :func:`safecbf.study.robustness.summarize` of both.
     fig2_first : float
         QP1's first infeasible time in the reconstructed Fig. 2 (s).
     seed, workers, n_draws : int

@@ -1,7 +1,7 @@
 """The reproduction report: execute every notebook, convert it, compose the index from records.
 
 ``make report`` (``python -m safecbf report``) runs each notebook in a fresh kernel through
-:func:`safecbf.execute.run_notebook` (so a cell that raises, an error output or any stderr
+:func:`safecbf.pages.execute.run_notebook` (so a cell that raises, an error output or any stderr
 text stops the build, naming the notebook and the cell; one notebook per core at a time),
 converts it to HTML, and composes the index from the records the notebooks wrote during this
 build: claims and their verdicts, safety margins, the solvers' agreement, figures and
@@ -38,25 +38,19 @@ import threading
 import time
 from pathlib import Path
 
+from ..errors import SafeCBFError
+from ..files import swap_directory
+from ..model.scenarios import CAPTIONS, FIG4_REASONS, FIGURES, PAPER_CONTROLLER, REASONS, paper
+from ..run.result_file import versions
+from ..study.claims import CLAIMS, VERDICTS
 from . import site
-from .claims import CLAIMS, VERDICTS
 from .course import for_edition
-from .errors import SafeCBFError
 from .execute import NotebookError, RunningKernels, run_notebook
-from .scenarios import (
-    CAPTIONS,
-    FIG4_REASONS,
-    FIGURES,
-    PAPER_CONTROLLER,
-    REASONS,
-    paper,
-)
-from .simulate import versions
 
 __all__ = ["EDITIONS", "MARKER", "ReportError", "build_report", "render_index",
            "render_pages"]
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]  # the repository: safecbf/pages/ is two below
 NOTEBOOKS = ROOT / "notebooks"
 REPORTS = ROOT / "reports"
 TEMPLATES = REPORTS / "templates"
@@ -158,26 +152,6 @@ def _locked(out: Path):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(path)
         os.close(fd)
-
-
-def _swap(tmp: Path, out: Path) -> None:
-    """Put the finished build ``tmp`` in place of ``out``, with Ctrl-C held off meanwhile."""
-    old = None
-    masked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f"{out.name}.old-", dir=out.parent))
-            os.rename(out, old / out.name)
-        try:
-            os.rename(tmp, out)
-        except OSError:
-            if old is not None:
-                os.rename(old / out.name, out)
-            raise
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, masked)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
 
 
 # --------------------------------------------------------------------------- pages
@@ -541,7 +515,7 @@ def _run_notebooks(notebooks: list[Path], parts: Path, timeout: int, jobs: int, 
     ``done(k, nb, seconds)`` is called in this thread as notebook ``k`` (its place in
     ``notebooks``) finishes. On the first
     failure (or Ctrl-C, or SIGTERM) the notebooks not started are dropped, the kernels of
-    those running are killed (:class:`~safecbf.execute.RunningKernels`), and the error is
+    those running are killed (:class:`~safecbf.pages.execute.RunningKernels`), and the error is
     raised once every thread has ended (a second Ctrl-C does not cut that short).
     """
     from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
@@ -773,7 +747,7 @@ def build_report(out="reports/build", notebooks: list[Path] | None = None,
         os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; a report is for reading
         try:
             _build_into(tmp, notebooks, timeout, edition, start, executed, jobs)
-            _swap(tmp, out)
+            swap_directory(tmp, out)
         except KeyboardInterrupt:
             print(f"interrupted: the report in {out} was not changed", file=sys.stderr,
                   flush=True)

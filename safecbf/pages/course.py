@@ -47,7 +47,8 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import SafeCBFError
+from ..errors import SafeCBFError
+from ..files import swap_directory
 
 __all__ = [
     "ANSWER_TAG", "COURSE_MARKER", "REPORT_TAG", "CourseError", "build_course",
@@ -55,7 +56,7 @@ __all__ = [
     "with_mistakes",
 ]
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]  # the repository: safecbf/pages/ is two below
 NOTEBOOKS = ROOT / "notebooks"
 ANSWER_TAG = "answer"
 REPORT_TAG = "report"
@@ -526,12 +527,12 @@ def _sdist(into: Path) -> Path:
     """Pack this package's source (an sdist pip can install) for the autograder zips."""
     import tarfile
 
-    from . import __version__
+    from ..version import __version__
 
     name = f"safecbf-{__version__}"
     path = into / f"{name}.tar.gz"
     members = [ROOT / "pyproject.toml", ROOT / "README.md",
-               *sorted((ROOT / "safecbf").glob("*.py"))]
+               *sorted((ROOT / "safecbf").rglob("*.py"))]  # every layer
     with tarfile.open(path, "w:gz") as tar:
         for f in members:
             tar.add(f, arcname=f"{name}/{f.relative_to(ROOT)}")
@@ -609,8 +610,6 @@ def build_course(out="course", notebooks: list[Path] | None = None, jobs: int | 
     CourseError
         If ``out`` is refused, a notebook's questions are malformed, or otter fails.
     """
-    from .report import _swap
-
     out = Path(out).resolve()
     notebooks = sorted(NOTEBOOKS.glob("*.ipynb")) if notebooks is None else \
         [Path(p) for p in notebooks]
@@ -670,7 +669,7 @@ def build_course(out="course", notebooks: list[Path] | None = None, jobs: int | 
             shutil.copy(ROOT / "reports" / "mathematics.md", tmp / edition / "mathematics.md")
         _write_marker(tmp)
         _check_course_target(out)  # again: a student may have saved a notebook meanwhile
-        _swap(tmp, out)
+        swap_directory(tmp, out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     progress(f"course: {out} (student/, autograder/, solutions/)")
@@ -1146,7 +1145,7 @@ def warm(controllers=None, progress=print) -> dict:
     Parameters
     ----------
     controllers : list of str, optional
-        Default: every registered controller (``safecbf.qp.CONTROLLERS``).
+        Default: every registered controller (``safecbf.control.rows.CONTROLLERS``).
     progress : callable, optional
         Receives one line per controller.
 
@@ -1155,11 +1154,11 @@ def warm(controllers=None, progress=print) -> dict:
     dict
         Controller -> seconds it took.
     """
-    from .disturbances import outward
-    from .kernels import cache_dir
-    from .qp import CONTROLLERS
-    from .scenarios import paper
-    from .simulate import simulate
+    from ..control.codegen import cache_dir
+    from ..control.rows import CONTROLLERS
+    from ..model.disturbances import outward
+    from ..model.scenarios import paper
+    from ..run.driver import simulate
 
     names = list(CONTROLLERS) if controllers is None else list(controllers)
     base = paper("fig3")

@@ -11,8 +11,8 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
-from . import constraints as C
-from .analysis import feasible_region
+from ..model import constraints as C
+from ..study.analysis import feasible_region
 from .plots import COLORS, WIDTH, legend_outside
 
 __all__ = ["braking_explorer", "bounds_explorer", "sliders", "start_at", "theorem1_explorer"]
@@ -34,7 +34,7 @@ def theorem1_explorer(scenario, T: float = 30.0, dt: float = 5e-3):
         ``update(eps) -> Figure``: :math:`\|\tilde x(t)\|_2` under the desired dynamics with
         that :math:`\varepsilon`, and Theorem 1's ultimate bound.
     """
-    from .simulate import simulate_desired_dynamics
+    from ..run.desired import simulate_desired_dynamics
 
     sc = scenario.replace(T=T)
 
@@ -148,8 +148,8 @@ def braking_explorer(scenario, agent: int = 0, n: int = 201):
 def sliders(update, **ranges):
     """Put ``update`` behind ipywidgets sliders (live in Jupyter; nothing in the static report).
 
-    In a kernel that :func:`safecbf.execute.run_notebook` started (the report, the tests; the
-    environment variable :data:`~safecbf.analysis.HEADLESS_ENV` set) there is no one to move
+    In a kernel that :func:`safecbf.pages.execute.run_notebook` started (the report, the tests; the
+    environment variable :data:`~safecbf.study.records.HEADLESS_ENV` set) there is no one to move
     them, and nothing is built: executing ipywidgets' ``interactive`` headless makes nbclient
     miss the cell's reply, now and then, until the cell's whole timeout has passed
     (jupyter/nbclient#312; measured here in 4 of 8 runs of a notebook of one such cell, ten
@@ -170,7 +170,7 @@ def sliders(update, **ranges):
     """
     import os
 
-    from .analysis import HEADLESS_ENV
+    from ..study.records import HEADLESS_ENV
 
     if os.environ.get(HEADLESS_ENV):
         return None

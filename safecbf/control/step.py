@@ -1,4 +1,9 @@
-"""One control step: local information -> QP -> input, with the infeasibility policy."""
+"""One control step for the team: local information -> every agent's QP -> inputs, with a policy.
+
+:class:`StepController` computes each agent's local information from the graph, builds its QP
+(:func:`~safecbf.control.problem.build_qp`) and solves it with the solver chosen
+(:data:`SOLVERS`); :func:`solve_step` does one step from a scenario and a state.
+"""
 
 from __future__ import annotations
 
@@ -9,33 +14,28 @@ from functools import lru_cache
 
 import numpy as np
 
-from . import constraints as C
-from . import kernels
-from .errors import InfeasibleStepError, ScenarioError, SolverFailureError
-from .qp import (
-    INFEASIBLE,
+from ..errors import InfeasibleStepError, ScenarioError, SolverFailureError
+from ..model import constraints as C
+from ..model.scenario import Scenario, _real_array, _real_scalar
+from . import compiled
+from .clarabel import ClarabelQP
+from .exact import interval
+from .policies import POLICIES, fallback_input, implied_slack, infeasible_message
+from .problem import (
     OPTIMAL,
     SOLVER_FAILURE,
-    STATUS_NAMES,
-    ClarabelQP,
     QPData,
     QPSolution,
     build_qp,
-    check_controller,
-    row_names,
 )
-from .scenario import Scenario, _real_array, _real_scalar
+from .rows import check_controller, row_names
 
 __all__ = [
-    "CLARABEL_TOLERANCES", "INFEASIBLE", "OPTIMAL", "POLICIES", "SOLVERS", "SOLVER_FAILURE",
-    "STATUS_NAMES", "StepController", "check_arguments", "check_clarabel_tolerances",
-    "clarabel_setting_names", "fallback_input", "implied_slack", "infeasible_message",
-    "solve_step", "time_qps",
+    "CLARABEL_TOLERANCES", "SOLVERS", "StepController", "canonical_laplacian", "check_arguments",
+    "check_clarabel_tolerances", "clarabel_setting_names", "solve_step", "time_qps",
 ]
 
 SOLVERS = ("exact", "clarabel")
-#: What to apply when an agent's QP has no solution (the paper's runs use ``"midpoint"``).
-POLICIES = ("midpoint", "brake", "raise")
 
 #: Clarabel tolerances used by default: tighter than its defaults, so that the reference
 #: agrees with the exact solver to 1e-6 and better.
@@ -45,7 +45,7 @@ CLARABEL_TOLERANCES = {
 }
 
 
-def _canonical_laplacian(sc):
+def canonical_laplacian(sc):
     """Return the scenario's Laplacian with sorted indices, no duplicates, no stored zeros."""
     import scipy.sparse as sp
 
@@ -54,76 +54,6 @@ def _canonical_laplacian(sc):
     L.eliminate_zeros()
     L.sort_indices()
     return L
-
-
-@C.jittable
-def fallback_input(policy, lower, upper, x2, w_max):
-    r"""Input applied where the QP has no solution (policy 0 ``"midpoint"``, 1 ``"brake"``).
-
-    .. math::
-
-        w^{\rm mid} = \operatorname{clip}\big(\tfrac{l + u}{2}, -q g, q g\big), \qquad
-        w^{\rm brake} = -q g\,\operatorname{sgn}(x_2)
-
-    Parameters
-    ----------
-    policy : int
-        Index in :data:`POLICIES` (0 midpoint, 1 brake).
-    lower, upper : float or ndarray
-        The (empty) interval of ``w``.
-    x2 : float or ndarray
-        Velocity.
-    w_max : float or ndarray
-        The input bound :math:`q g`.
-
-    Returns
-    -------
-    float or ndarray
-    """
-    if policy == 0:
-        return np.minimum(np.maximum(0.5 * (lower + upper), -w_max), w_max)
-    return -w_max * np.sign(x2)
-
-
-@C.jittable
-def implied_slack(clf_a, clf_b, w):
-    r"""Return the CLF slack an input implies, :math:`\max(0, a^{\rm clf} w + b^{\rm clf})`.
-
-    Parameters
-    ----------
-    clf_a, clf_b : float or ndarray
-        CLF row.
-    w : float or ndarray
-        Input.
-
-    Returns
-    -------
-    float or ndarray
-    """
-    return np.maximum(0.0, clf_a * w + clf_b)
-
-
-def infeasible_message(controller: str, t: float, agents: list, lower, upper) -> str:
-    """Return the message of :class:`~safecbf.errors.InfeasibleStepError` (both paths).
-
-    Parameters
-    ----------
-    controller : str
-        Controller name.
-    t : float
-        Time of the step.
-    agents : list of int
-        Zero-based indices of the infeasible agents.
-    lower, upper : ndarray, shape (N,)
-        The intervals.
-
-    Returns
-    -------
-    str
-    """
-    return (f"t = {t:g} s: {controller} is infeasible for agent(s) "
-            f"{[i + 1 for i in agents]} (indices {agents}): the rows allow "
-            f"w in [{lower[agents[0]]:.6g}, {upper[agents[0]]:.6g}] for the first")
 
 
 def _choice(name: str, value, choices) -> None:
@@ -153,9 +83,10 @@ def check_arguments(scenario, controller, solver: str, on_infeasible: str) -> No
     """
     if not isinstance(scenario, Scenario):
         raise ScenarioError(f"scenario is {type(scenario).__name__} ({_short(scenario)}), "
-                            "expected a Scenario (for example safecbf.scenarios.paper('fig3'))",
+                            "expected a Scenario (for example "
+                            "safecbf.model.scenarios.paper('fig3'))",
                             parameter="scenario")
-    from .qp import CONTROLLERS
+    from .rows import CONTROLLERS
 
     _choice("controller", controller, sorted(CONTROLLERS))
     _choice("solver", solver, SOLVERS)
@@ -270,7 +201,7 @@ class StepController:
         sc = scenario
         # The sparse Laplacian for every team: scipy sums each row in stored order, as the
         # compiled run does, so both paths compute the same consensus errors, bit for bit.
-        self._L = _canonical_laplacian(sc)
+        self._L = canonical_laplacian(sc)
         self._a0 = sc.leader_weights
         rho1, rho2, rho3, rho4 = sc.rho
         self._const = dict(
@@ -279,13 +210,13 @@ class StepController:
         )
         self._per_agent = np.ascontiguousarray(
             np.broadcast_arrays(*(np.asarray(self._const[k], dtype=float)
-                                  for k in kernels.PER_AGENT), np.empty(sc.n_agents))[:-1])
+                                  for k in compiled.PER_AGENT), np.empty(sc.n_agents))[:-1])
         scalars = dict(self._const, k1=sc.k1, k2=sc.k2, eps=sc.eps, slack_weight=sc.slack_weight)
-        self._scalars = np.array([scalars[k] for k in kernels.SCALARS], dtype=float)
+        self._scalars = np.array([scalars[k] for k in compiled.SCALARS], dtype=float)
         self._row_names = row_names(self.controller)
         self._step = None
         if solver == "exact" and compile_step:
-            self._step = kernels.step_kernel(self.controller)
+            self._step = compiled.step_kernel(self.controller)
         self._clarabel = None
         if solver == "clarabel":
             tol = dict(CLARABEL_TOLERANCES)
@@ -296,7 +227,7 @@ class StepController:
     def _kernel(self):
         """The compiled step (compiled on first use when the controller was built without)."""
         if self._step is None and self.solver == "exact":
-            self._step = kernels.step_kernel(self.controller)
+            self._step = compiled.step_kernel(self.controller)
         return self._step
 
     def local_info(self, x1, x2, x01, x02) -> C.LocalInfo:
@@ -348,7 +279,7 @@ class StepController:
         else:
             qp = self._build(x1, x2, x01, x02)
             w, delta, status, texts, qp_time = self._clarabel.solve(qp)
-            lower, upper, _ = qp.interval()
+            lower, upper, _ = interval(qp)
         if status.any():
             w, delta = self._fallback(t, qp, w, delta, status, lower, upper, x2,
                                       texts if self._clarabel is not None else None)
@@ -388,7 +319,7 @@ class StepController:
             qp, _, _, _, lower, upper = self._exact(x1, x2, x01, x02)
             return qp, lower, upper
         qp = self._build(x1, x2, x01, x02)
-        lower, upper, _ = qp.interval()
+        lower, upper, _ = interval(qp)
         return qp, lower, upper
 
     def _fallback(self, t, qp, w, delta, status, lower, upper, x2, texts):
@@ -532,12 +463,10 @@ def time_qps(scenario: Scenario, controller: str, solver: str = "exact",
     if not 0 <= n_steps <= sc.n_steps:
         raise ScenarioError(f"steps = {steps!r}, expected an integer in [0, {sc.n_steps}]",
                             parameter="steps")
-    from .simulate import plant_step
-
     t = np.arange(n_steps + 1) * sc.dt
     lead_pos, lead_vel = sc.leader_state(t)
     used = lead_vel if sc.leader_velocity_known else np.zeros_like(t)
-    from .disturbances import plant
+    from ..model.disturbances import plant
 
     the_plant = plant(sc)
     qp_time = np.empty((n_steps, sc.n_agents))
@@ -561,7 +490,7 @@ def time_qps(scenario: Scenario, controller: str, solver: str = "exact",
             step_time[k] = time.perf_counter() - t0
             qp_time[k] = sol.qp_time
             accel = the_plant.gain * sol.w + the_plant.drift(t[k], x1, x2)
-            x1, x2 = plant_step(x1, x2, accel, sc.dt, half_dt2)
+            x1, x2 = C.held_motion(x1, x2, accel, sc.dt, half_dt2)
     finally:
         gc.callbacks.remove(on_gc)
     return {"qp_time": qp_time, "step_time": step_time, "gc_pauses": pauses,

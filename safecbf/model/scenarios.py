@@ -13,7 +13,7 @@ import numbers
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import ScenarioError
+from ..errors import ScenarioError
 from .scenario import CosineLeader, Scenario, check_memory, graph_components
 
 __all__ = [

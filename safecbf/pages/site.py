@@ -25,12 +25,12 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import SafeCBFError
+from ..errors import SafeCBFError
 
 __all__ = ["Unit", "contents_markdown", "fill_measurements", "measurements",
            "rewrite_links", "unit", "units"]
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]  # the repository: safecbf/pages/ is two below
 NOTEBOOKS = ROOT / "notebooks"
 
 _TIME = re.compile(r"\*\*Time\.\*\*\s*about\s+(\d+)\s*min", re.I)

@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ScenarioError
-from .scenario import Scenario
+from ..errors import ScenarioError
+from ..model.scenario import Scenario
 
 __all__ = ["COLUMNS", "close_workers", "run_one", "sweep", "task_sizes",
            "varying_parameters"]
@@ -84,7 +84,7 @@ def run_one(scenario: Scenario, controller: str = "qp2", solver: str = "exact",
         The :data:`COLUMNS` (``error`` is None, or the error's one-line message with every
         metric NaN).
     """
-    from .simulate import simulate
+    from .driver import simulate
 
     start = time.perf_counter()
     try:
@@ -278,9 +278,9 @@ def _code_stamp() -> tuple:
     safecbf's modules on disk (size and modification time), the Numba and safecbf settings
     of the environment, and ``sys.path``.
     """
-    here = Path(__file__).parent
-    files = tuple((f.name, f.stat().st_mtime_ns, f.stat().st_size)
-                  for f in sorted(here.glob("*.py")))
+    package = Path(__file__).resolve().parents[1]  # safecbf/, every layer of it
+    files = tuple((str(f.relative_to(package)), f.stat().st_mtime_ns, f.stat().st_size)
+                  for f in sorted(package.rglob("*.py")))
     settings = tuple(sorted((k, v) for k, v in os.environ.items()
                             if k.startswith(("NUMBA_", "SAFECBF_"))))
     return files, settings, tuple(sys.path)
@@ -379,7 +379,7 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
     Parameters
     ----------
     scenarios : iterable of Scenario
-        What to run (for example :func:`safecbf.scenarios.vary`).
+        What to run (for example :func:`safecbf.model.scenarios.vary`).
     controller, solver : str
         As for :func:`safecbf.simulate`.
     record : {"summary", "states", "full"}
@@ -431,8 +431,8 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
     """
     import pandas as pd
 
-    from .control import check_arguments
-    from .simulate import _Progress
+    from ..control.step import check_arguments
+    from .progress import Progress as _Progress
 
     items = list(scenarios)
     for i, sc in enumerate(items):
@@ -591,7 +591,7 @@ def _run_on_workers(items, size: int | None, workers: int, args, take) -> None:
     from concurrent.futures import as_completed
     from concurrent.futures.process import BrokenProcessPool
 
-    from .errors import SafeCBFError
+    from ..errors import SafeCBFError
 
     finished: set = set()
     idle_breaks = 0  # consecutive breaks that settled no scenario

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import ScenarioError
+from ..errors import ScenarioError
 
 __all__ = ["EPS_MIN", "MAX_STEPS", "SEARCH_MAX_AGENTS", "SEARCH_MAX_EDGES", "CosineLeader",
            "Scenario", "available_memory", "check_memory", "graph_components"]
@@ -503,7 +503,7 @@ class Scenario:
         evaluated at each sample and held over the period: :math:`\dot x_{i2} = d_i + g_i u_i`
         (mathematics §9). It must stay in the band :math:`|d_i - \hat f_i| \le \alpha_i`;
         checked here at the initial state and at every step of a simulation. Ready-made
-        adversaries are in :mod:`safecbf.disturbances` (they also run compiled). ``None``
+        adversaries are in :mod:`safecbf.model.disturbances` (they also run compiled). ``None``
         (default): the plant of ``true_mass``. The two describe the same unknown drift, so
         at most one may be given.
 
@@ -646,7 +646,7 @@ class Scenario:
             if isinstance(adjacency, str):
                 raise ScenarioError(
                     f"adjacency = {_show(adjacency)}, expected an (N, N) array of weights or a "
-                    "scipy sparse matrix (for a ring: safecbf.scenarios.ring_adjacency(n))",
+                    "scipy sparse matrix (for a ring: safecbf.model.scenarios.ring_adjacency(n))",
                     parameter="adjacency")
             dense = _real_array("adjacency", adjacency, per_agent=False, allow_bool=True)
             if dense.ndim != 2:
@@ -733,7 +733,7 @@ class Scenario:
                 "true_mass and disturbance both describe the plant's unknown drift; give one "
                 "(true_mass=None with a disturbance: its value is the whole drift f_i)",
                 parameter="disturbance")
-        from .disturbances import DisturbanceError, check_band
+        from .band import DisturbanceError, check_band
 
         try:
             value = d(0.0, np.array(self.x1_0, dtype=float), np.array(self.x2_0, dtype=float))

@@ -21,10 +21,10 @@ Each family is affine in ``w``. The same function therefore serves every solver:
   expression of the condition (used for teaching and inspection);
 * with ``w = [[0], [1]]`` (shape (2, 1)) and ``s`` holding arrays of shape (N,) it returns
   the values at ``w = 0`` and ``w = 1`` for all agents at once, i.e. the affine coefficients
-  ``b = value(0)`` and ``a = value(1) - value(0)`` that :func:`safecbf.qp.build_qp` hands to
-  both solvers;
+  ``b = value(0)`` and ``a = value(1) - value(0)`` that
+  :func:`safecbf.control.problem.build_qp` hands to both solvers;
 * with ``w = 0.0`` or ``1.0`` and ``s`` one agent's floats, inside the compiled step of
-  :mod:`safecbf.kernels`, it gives the same two values for one agent. The families are marked
+  :mod:`safecbf.run.compiled`, it gives the same two values for one agent. The families are marked
   :func:`jittable` for that: Numba compiles the very same source when a compiled function
   calls it, while calls from Python (numpy arrays, cvxpy expressions) run it unchanged.
 """
@@ -39,7 +39,7 @@ from numba.extending import overload, register_jitable
 
 #: Marks a function that compiled code may call. It returns the function itself, so Python
 #: callers (numpy arrays, cvxpy expressions) are unaffected; Numba compiles the same source
-#: for scalars when :mod:`safecbf.kernels` calls it.
+#: for scalars when :mod:`safecbf.run.compiled` calls it.
 jittable = register_jitable
 
 
@@ -328,7 +328,7 @@ def consensus_errors_csr(indptr, indices, data, leader_weights, x1, x2, x01, x02
     Laplacian :math:`L = D - A` in compressed-row form (the term :math:`j = 0` is the leader's).
     Each row of :math:`L x` is summed in stored order from 0, as scipy's ``csr_array @ x``
     does. This is the one definition: :func:`consensus_errors` calls it compiled, and the
-    compiled run (:mod:`safecbf.kernels`) calls it on preallocated arrays, so nothing is
+    compiled run (:mod:`safecbf.run.compiled`) calls it on preallocated arrays, so nothing is
     allocated per step.
 
     Parameters

@@ -5,11 +5,11 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
-from . import constraints as C
-from .analysis import feasible_region
-from .qp import solve_agent_qp
-from .scenario import Scenario
-from .simulate import SimulationResult
+from ..control.exact import solve_agent_qp
+from ..model import constraints as C
+from ..model.scenario import Scenario
+from ..run.result import SimulationResult
+from ..study.analysis import feasible_region
 
 __all__ = ["animate_team", "barrier_panel", "barrier_panels", "compare_qp1_qp2", "draw_bounds",
            "draw_graph", "feasibility_map", "figure_panels", "infeasible_timeline",

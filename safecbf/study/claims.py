@@ -26,7 +26,7 @@ import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
-from .errors import SafeCBFError
+from ..errors import SafeCBFError
 
 __all__ = ["CLAIMS", "VERDICTS", "Claim", "ClaimError", "format_record", "judge", "record"]
 
@@ -397,7 +397,7 @@ def record(key: str, values: Mapping) -> dict:
     ClaimError
         As :func:`judge`.
     """
-    from .analysis import write_record
+    from .records import write_record
 
     values = _jsonable(values)
     verdict = judge(key, values)

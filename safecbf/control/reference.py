@@ -1,0 +1,232 @@
+r"""The readable reference: one agent's QP stated as a cvxpy problem, row for row from the families.
+
+:func:`cvxpy_problem` calls the very functions of :mod:`safecbf.model.constraints` and the
+controller's rows on a cvxpy variable ``w``, so the printed problem is the paper's program
+line for line (each constraint named by its equation,
+:func:`~safecbf.control.rows.constraint_names`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import ScenarioError
+from ..model import constraints as C
+from .rows import CONTROLLERS, constraint_names
+from .step import StepController, _state, check_arguments
+
+__all__ = ["affine_text", "cvxpy_problem"]
+
+def _num(x: float) -> str:
+    return f"{x:.4g}"
+
+
+def affine_text(a: float, b: float, var: str = "w") -> str:
+    """Write ``a w + b`` with 4 significant digits, as one would by hand.
+
+    Parameters
+    ----------
+    a, b : float
+        Coefficient of ``var`` and constant.
+    var : str
+        The variable's name.
+
+    Returns
+    -------
+    str
+        For example ``"-1.6 w - 0.94"``.
+    """
+    scale = max(abs(a), abs(b))
+    a = 0.0 if abs(a) <= 1e-12 * scale else a
+    b = 0.0 if abs(b) <= 1e-12 * scale else b
+    if a == 0.0:
+        return _num(b)
+    head = (f"-{var}" if a == -1 else var) if abs(a) == 1 else f"{_num(a)} {var}"
+    if b == 0.0:
+        return head
+    return f"{head} {'-' if b < 0 else '+'} {_num(abs(b))}"
+
+
+def _affine_coefficients(expr, w) -> tuple[float, float]:
+    """Return ``(a, b)`` of an expression affine in the scalar ``w``: its values at 1 and 0."""
+    saved = w.value
+    try:
+        w.value = 0.0
+        b = float(expr.value)
+        w.value = 1.0
+        a = float(expr.value) - b
+    finally:
+        w.value = saved
+    return a, b
+
+
+_AGENT_PROBLEM: list = []  # the class, made once cvxpy is imported (import it lazily)
+
+
+def _agent_problem_class():
+    if _AGENT_PROBLEM:
+        return _AGENT_PROBLEM[0]
+    import cvxpy as cp
+
+    class AgentProblem(cp.Problem):
+        r"""One agent's QP as a :class:`cvxpy.Problem`, with its constraints named and printable.
+
+        ``print(problem)`` shows each constraint under its paper equation, with the
+        coefficients rounded to four digits and the inequality written out. Attributes
+        beyond :class:`cvxpy.Problem`'s: ``w`` and ``delta`` (the variables), ``named``
+        (constraint name -> cvxpy constraint, in order), ``coefficients`` (name -> ``(a, b)``
+        of the row ``a w + b``), ``info`` (the agent's
+        :class:`~safecbf.model.constraints.LocalInfo`) and ``header`` (which QP, agent, time
+        and state).
+        """
+
+        def __init__(self, objective, constraints=None, *, w=None, delta=None, named=None,
+                     coefficients=None, info=None, header="", slack_weight=1.0):
+            super().__init__(objective, constraints)
+            self.w, self.delta, self.info, self.header = w, delta, info, header
+            self.named = dict(named or {})
+            self.coefficients = dict(coefficients or {})
+            self.slack_weight = slack_weight
+
+        def __str__(self):
+            lines = [self.header] if self.header else []
+            lines.append(f"minimise    w^2 + {_num(self.slack_weight)} delta^2   over w, delta")
+            lines.append("subject to")
+            width = max((len(k) for k in self.named), default=0)
+            for name, (a, b) in self.coefficients.items():
+                rhs = "delta" if name.endswith("<= delta") else "0"
+                sign = "<=" if rhs == "delta" else ">="
+                lines.append(f"  {name:{width}s}   {affine_text(a, b)} {sign} {rhs}")
+            return "\n".join(lines)
+
+    _AGENT_PROBLEM.append(AgentProblem)
+    return AgentProblem
+
+
+def _affine_row(expr, name: str, controller: str, w):
+    """Check that a family's value is affine in ``w`` (cvxpy's curvature analysis)."""
+    import cvxpy as cp
+
+    if not isinstance(expr, cp.Expression):
+        return cp.Constant(float(expr))  # a row without w
+    if not expr.is_affine():
+        raise ScenarioError(
+            f"controller {controller!r}: constraint {name!r} is {expr.curvature.lower()} in w, "
+            f"not affine ({expr}); every row of the QP must be affine in w (cvxpy's curvature "
+            "check), which the closed form and the compiled step rely on",
+            parameter="controller")
+    if w not in expr.variables() and expr.variables():
+        raise ScenarioError(f"controller {controller!r}: constraint {name!r} uses a variable "
+                            "other than w", parameter="controller")
+    return expr
+
+
+def _concave_row(expr, name: str, controller: str, w):
+    """Check that a condition ``expr >= 0`` is convex to impose: ``expr`` concave in ``w``."""
+    import cvxpy as cp
+
+    if not isinstance(expr, cp.Expression):
+        return cp.Constant(float(expr))
+    if not expr.is_concave():
+        raise ScenarioError(
+            f"controller {controller!r}: condition {name!r} is not concave in w ({expr}), so "
+            "'>= 0' is not a convex constraint cvxpy can state", parameter="controller")
+    return expr
+
+
+def cvxpy_problem(scenario, controller: str, agent: int, x1, x2, t: float = 0.0):
+    r"""One agent's QP built from the constraint families themselves, as a cvxpy problem.
+
+    .. math::
+
+        \min_{w_i,\delta_i}\; w_i^2 + c\,\delta_i^2 \quad\text{s.t.}\quad
+        \text{(7)} \le \delta_i, \qquad \text{each CBF and input row} \ge 0
+
+    Every constraint is the family function of :mod:`safecbf.model.constraints` (through the
+    controller's row function) called with ``w`` a :class:`cvxpy.Variable` and the agent's
+    local information at ``(t, x1, x2)``, one constraint per paper equation
+    (:func:`constraint_names`). cvxpy's curvature analysis checks that each is affine in
+    ``w``. A controller with ``conditions`` (``"qp2_sd"``) states those instead, each
+    concave in ``w`` (a second-order cone constraint for Clarabel), while ``coefficients``
+    and ``print`` show the affine rows the closed form solves. Solve it with
+    ``problem.solve(solver="CLARABEL")``; only status ``"optimal"`` is a solution.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Graph, bounds, gains and leader.
+    controller : str
+        ``"clf"``, ``"qp1"``, ``"qp2"`` or a controller added to :data:`CONTROLLERS`.
+    agent : int
+        Zero-based agent index.
+    x1, x2 : array_like, shape (N,)
+        The team's positions and velocities (the agent's QP depends on its neighbours').
+    t : float
+        Time: the leader's position (and velocity, when the followers know it).
+
+    Returns
+    -------
+    cvxpy.Problem
+        An ``AgentProblem`` (a :class:`cvxpy.Problem`) with ``w``, ``delta``, ``named``,
+        ``coefficients`` and a readable ``print``.
+
+    Raises
+    ------
+    ScenarioError
+        If an argument is invalid, or a row of the controller is not affine in ``w``
+        (a family that squares ``w``, say), or calls a NumPy function on ``w``.
+    """
+    import cvxpy as cp
+
+    from ..model.scenario import _real_scalar
+
+    check_arguments(scenario, controller, "exact", "midpoint")
+    n = scenario.n_agents
+    if isinstance(agent, bool) or not isinstance(agent, int | np.integer) or \
+            not 0 <= agent < n:
+        raise ScenarioError(f"agent = {agent!r}, expected an integer with 0 <= agent < {n}",
+                            parameter="agent")
+    x1, x2 = _state("x1", x1, n), _state("x2", x2, n)
+    t = _real_scalar("t", t)
+    if not np.isfinite(t):
+        raise ScenarioError(f"t = {t}, expected a finite time", parameter="t")
+    x01, v01 = scenario.leader_state(t)
+    x02 = v01 if scenario.leader_velocity_known else 0.0
+    ctrl = StepController(scenario, controller, compile_step=False)  # nothing compiled
+    info = ctrl.local_info(x1, x2, float(x01), float(x02)).agent(int(agent))
+    w, delta = cp.Variable(name="w"), cp.Variable(name="delta")
+    names = constraint_names(controller)
+    try:
+        values = (C.clf_condition(w, info),) + tuple(CONTROLLERS[controller].rows(w, info))
+    except RuntimeError as exc:
+        if "NumPy function on a CVXPY expression" not in str(exc):
+            raise
+        raise ScenarioError(f"controller {controller!r}: a row calls a NumPy function on w "
+                            "(np.abs, np.maximum, ...), so it is not affine in w; every row "
+                            "must be affine in w", parameter="controller") from None
+    if len(values) != len(names):
+        raise ScenarioError(f"controller {controller!r}: its rows function returned "
+                            f"{len(values) - 1} rows for {len(names) - 1} row names",
+                            parameter="controller")
+    exprs = [_affine_row(v, name, controller, w) for v, name in zip(values, names, strict=True)]
+    coefficients = {name: _affine_coefficients(e, w) for name, e in zip(names, exprs,
+                                                                         strict=True)}
+    conditions = CONTROLLERS[controller].conditions
+    if conditions is not None:  # the same rows stated as the conditions (concave in w)
+        stated = tuple(conditions(w, info))
+        if len(stated) != len(names) - 1:
+            raise ScenarioError(f"controller {controller!r}: its conditions function returned "
+                                f"{len(stated)} rows for {len(names) - 1} row names",
+                                parameter="controller")
+        exprs = exprs[:1] + [_concave_row(v, name, controller, w)
+                             for v, name in zip(stated, names[1:], strict=True)]
+    cons = [exprs[0] <= delta] + [e >= 0 for e in exprs[1:]]
+    c = scenario.slack_weight
+    header = (f"{controller.upper()} of agent {agent + 1} at t = {t:g} s, "
+              f"x1 = {_num(x1[agent])}, x2 = {_num(x2[agent])}")
+    return _agent_problem_class()(
+        cp.Minimize(cp.square(w) + c * cp.square(delta)), cons, w=w, delta=delta,
+        named=dict(zip(names, cons, strict=True)), coefficients=coefficients, info=info,
+        header=header, slack_weight=c)
+
+
