@@ -1,0 +1,151 @@
+"""Each safety metric tested where it is nonzero, against a computation written here.
+
+The between-sample position check against dense sub-sampling of the exact held motion, on
+runs where it is positive; the sweep's columns on a run where each is nonzero and differs
+from the others; the infeasibility policies on states where they give different inputs.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+import safecbf
+from safecbf import constraints as C
+from safecbf import disturbances as D
+from safecbf.qp import CONTROLLERS, Controller
+from safecbf.scenarios import paper
+# the one internal name: the per-agent accumulator of the between-sample check
+from safecbf.simulate import ACC_ROWS
+
+BETWEEN = ACC_ROWS.index("position_excess_between_samples")
+
+
+# --------------------------------------------------------------------------- test controllers
+@C.jittable
+def frozen_rows(w, s):
+    """Two rows that leave only w = 0: a controller that never commands anything."""
+    return (w + 0.0 * s.x1, 0.0 * s.x1 - w)
+
+
+@C.jittable
+def unconstrained_rows(w, s):
+    """One row that always holds: the CLF condition alone, without even the input bound."""
+    return (1.0 + 0.0 * w + 0.0 * s.x1,)
+
+
+@pytest.fixture(scope="module")
+def test_controllers():
+    CONTROLLERS["frozen_test"] = Controller(frozen_rows, ("w <= 0", "w >= 0"))
+    CONTROLLERS["unconstrained_test"] = Controller(unconstrained_rows, ("always",))
+    yield
+    del CONTROLLERS["frozen_test"], CONTROLLERS["unconstrained_test"]
+
+
+def per_agent_between(res):
+    """The run's own between-sample excess of each agent (-inf where no period reverses)."""
+    return res.accumulators["acc"][BETWEEN]
+
+
+def dense_excess(x1, x2, acc, dt, p, n_sub):
+    """Largest |x1(t)| - p over every period, sub-sampled at n_sub + 1 points per period.
+
+    ``x1``, ``x2``: (K, N) states at the start of each period, ``acc``: (K, N) the
+    acceleration held over it. Returns the per-agent maximum over the closed periods
+    (samples included) and over the open ones (the samples left out).
+    """
+    closed = np.full(x1.shape[1], -np.inf)
+    inner = np.full(x1.shape[1], -np.inf)
+    for j in range(n_sub + 1):
+        tau = dt * j / n_sub
+        pos = np.abs(x1 + x2 * tau + 0.5 * acc * tau * tau).max(axis=0) - p
+        closed = np.maximum(closed, pos)
+        if 0 < j < n_sub:
+            inner = np.maximum(inner, pos)
+    return closed, inner
+
+
+# --------------------------------------------------------------------------- between samples
+def test_between_sample_excess_is_dense_sampling_of_the_held_motion_qp2_outward():
+    """QP2 under the outward adversary at 10 ms leaves the box between the samples.
+
+    The acceleration of each period is read off the recorded velocities, so the motion
+    sub-sampled here does not go through the simulator's accumulator. 2000 sub-steps per
+    period put a sub-sample within 5e-6 s of the vertex: the parabola's peak is then missed
+    by at most a dt'^2/8 < 1e-11, far below the between-sample terms (about 1e-5 beyond the
+    samples for agents 2 to 5).
+    """
+    base = paper("fig3").replace(true_mass=None, dt=1e-2)
+    sc = base.replace(disturbance=D.outward(base))
+    res = safecbf.simulate(sc, "qp2")
+    acc = np.diff(res.x2, axis=0) / sc.dt
+    closed, inner = dense_excess(res.x1[:-1], res.x2[:-1], acc, sc.dt, sc.p, 2000)
+    at_samples = res.violations()["position"]
+    lib = per_agent_between(res)
+    # the run's position check (samples and between them) is the dense maximum
+    np.testing.assert_allclose(np.maximum(at_samples, lib), closed, rtol=0, atol=1e-10)
+    # ... and the between-sample term is what makes it so for agents 2 to 5
+    beyond = closed - at_samples
+    assert np.all(beyond[1:] > 5e-8) and beyond[0] < 1e-12, beyond
+    np.testing.assert_allclose(lib[1:], closed[1:], rtol=0, atol=1e-10)
+    # the team's number: agent 1's interior excess, 0.13188 (below its sample excess 0.13198)
+    assert lib[0] <= inner[0] + 1e-10
+    m = res.safety_margins()
+    assert m["position_excess_between_samples"] == pytest.approx(0.13188, abs=5e-6)
+    assert m["position_excess_between_samples"] == pytest.approx(lib.max(), abs=0)
+    assert m["position_excess"] == at_samples.max() > m["position_excess_between_samples"]
+
+
+def reversal_team(**changes):
+    """Five agents whose constant drift f_hat is the whole acceleration (w = 0, gain 1).
+
+    Agent 1 reverses inside period 1 and overshoots -p by more than at the sample after;
+    agent 2 reverses inside period 2 and leaves its box (p = 2.05) only between samples;
+    agent 3 reverses inside period 1 on the +p side; agent 4 moves without reversing;
+    agent 5 rests.
+    """
+    m = np.array([4.0, 6.5, 6.0, 5.5, 9.0])
+    sc = paper("fig3").replace(
+        true_mass=None, q=100.0 * m, alpha=[0.1] * 5, beta=[1.0] * 5,
+        f_hat=[1.0, 1.0, -1.0, 0.5, 0.0], p=[3.0, 2.05, 3.0, 3.0, 3.0],
+        x1_0=[-2.9, -1.0, 2.9, 0.0, 0.5], x2_0=[-0.8, -1.5, 0.7, 0.5, 0.0],
+        dt=1.0, T=2.0, name="reversals")
+    return sc.replace(**changes) if changes else sc
+
+
+# the exact held motion, by hand: vertex x1 - x2^2 / (2 a) where x2 changes sign
+HAND_BETWEEN = np.array([-(-2.9 - 0.8**2 / 2) - 3.0,  # agent 1, period 1: 0.22
+                         -(-2.0 - 0.5**2 / 2) - 2.05,  # agent 2, period 2: 0.075
+                         2.9 + 0.7**2 / 2 - 3.0])     # agent 3, period 1: 0.145
+
+
+def test_between_sample_excess_in_a_hand_made_two_step_case(test_controllers):
+    sc = reversal_team()
+    res = safecbf.simulate(sc, "frozen_test")
+    assert np.all(res.w == 0.0)
+    a = np.asarray(sc.f_hat)
+    # the plant is the exact held motion (a transcription, not the simulator's plant)
+    x1, x2 = np.asarray(sc.x1_0), np.asarray(sc.x2_0)
+    for k in range(2):
+        x1, x2 = x1 + x2 * sc.dt + a * sc.dt**2 / 2, x2 + a * sc.dt
+        np.testing.assert_allclose(res.x1[k + 1], x1, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(res.x2[k + 1], x2, rtol=0, atol=1e-15)
+    closed, inner = dense_excess(res.x1[:-1], res.x2[:-1], np.tile(a, (2, 1)), sc.dt,
+                                 np.asarray(sc.p), 200_000)
+    np.testing.assert_allclose(closed[:3], HAND_BETWEEN, rtol=0, atol=1e-10)
+    lib = per_agent_between(res)
+    np.testing.assert_allclose(lib[:3], HAND_BETWEEN, rtol=0, atol=1e-12)
+    assert lib[3] == lib[4] == -np.inf  # no reversal, no interior extremum
+    at_samples = res.violations()["position"]
+    np.testing.assert_allclose(at_samples[:3], [0.2, 0.0, 0.1], rtol=0, atol=1e-12)
+    m = res.safety_margins()
+    assert m["position_excess_between_samples"] == pytest.approx(0.22, abs=1e-12)
+    assert m["position_excess"] == pytest.approx(0.2, abs=1e-12)
+
+
+# --------------------------------------------------------------------------- sweep columns
+def unconstrained_team():
+    """CLF-only without any bound, on a team with a small box, speed and input bound."""
+    return paper("fig1").replace(T=6.0, dt=1e-2, v=[0.6] * 5, q=np.array(
+        [4.0, 6.5, 6.0, 5.5, 9.0]) * 0.3, alpha=[0.1] * 5, true_mass=None,
+        x1_0=[-0.9, -0.7, -0.5, -0.3, -0.1], p=[1.0] * 5, name="unconstrained")
