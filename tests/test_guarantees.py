@@ -149,3 +149,58 @@ def unconstrained_team():
     return paper("fig1").replace(T=6.0, dt=1e-2, v=[0.6] * 5, q=np.array(
         [4.0, 6.5, 6.0, 5.5, 9.0]) * 0.3, alpha=[0.1] * 5, true_mass=None,
         x1_0=[-0.9, -0.7, -0.5, -0.3, -0.1], p=[1.0] * 5, name="unconstrained")
+
+
+def leader_position(t):
+    """Fig. 1's leader, 4 cos(0.2 t), written out."""
+    return 4.0 * np.cos(0.2 * t)
+
+
+def test_every_sweep_column_on_a_run_where_each_is_nonzero_and_they_differ(test_controllers):
+    """Each column against a transcription from the recorded states (not the accumulators)."""
+    sc, after = unconstrained_team(), 2.0
+    row = safecbf.sweep([sc], controller="unconstrained_test", workers=1, after=after).iloc[0]
+    res = safecbf.simulate(sc, "unconstrained_test")
+    p, v, q, g = (np.asarray(x) for x in (sc.p, sc.v, sc.q, sc.g))
+    gamma = q * g - np.asarray(sc.alpha) - np.asarray(sc.beta)
+    t = np.arange(res.x1.shape[0]) * sc.dt
+    x01 = leader_position(t)
+    x1, x2, u = res.x1, res.x2, res.w / g
+    late = t >= after
+    closed, inner = dense_excess(x1[:-1], x2[:-1], np.diff(x2, axis=0) / sc.dt, sc.dt, p, 2000)
+    moving_up, moving_down = np.maximum(x2, 0.0), np.minimum(x2, 0.0)
+    want = {
+        "max_position_excess": (np.abs(x1) - p).max(),
+        "max_velocity_excess": (np.abs(x2) - v).max(),
+        "max_input_excess": (np.abs(u) - q).max(),
+        "position_excess_between_samples": inner.max(),
+        "tracking_rms": np.sqrt(np.mean((x1[late] - x01[late, None]) ** 2)),
+        "reachable_tracking_rms": np.sqrt(np.mean(
+            (x1[late] - np.clip(x01[late, None], -p, p)) ** 2)),
+        "standing_still_rms": np.sqrt(np.mean(x01[late] ** 2)),
+        "leader_peak": np.abs(x01).max(),
+        "min_h_plus": (p - x1 - moving_up**2 / (2 * gamma)).min(),
+        "min_h_minus": (p + x1 - moving_down**2 / (2 * gamma)).min(),
+        "min_h_s": (v**2 - x2**2).min(),
+    }
+    for key, value in want.items():
+        assert value != 0.0 and math.isfinite(value), key
+        assert row[key] == pytest.approx(value, rel=1e-12, abs=1e-9), key
+    np.testing.assert_allclose(row["max_abs_x1"], np.abs(x1).max(axis=0), rtol=1e-15)
+    # pairwise distinct, by more than the tolerance above: a column reading another fails
+    values = sorted(want.values())
+    assert min(b - a for a, b in zip(values, values[1:], strict=False)) > 1e-7
+    assert inner.max() > (np.abs(x1) - p).max()  # between the samples it goes further
+
+
+def test_the_sweep_infeasibility_columns_where_qp1_is_infeasible():
+    sc = paper("fig2").replace(T=12.0)
+    row = safecbf.sweep([sc], controller="qp1", workers=1).iloc[0]
+    res = safecbf.simulate(sc, "qp1")
+    bad = res.status != 0
+    first = int(np.flatnonzero(bad.any(axis=1))[0])
+    assert row["infeasible_steps"] == bad.sum() > 0
+    assert row["first_infeasible_time"] == pytest.approx(first * sc.dt, rel=1e-12)
+    assert row["first_infeasible_time"] > 11.0
+    assert row["first_infeasible_agent"] == np.flatnonzero(bad[first])[0]
+    assert row["solver_failures"] == 0
