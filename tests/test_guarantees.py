@@ -204,3 +204,85 @@ def test_the_sweep_infeasibility_columns_where_qp1_is_infeasible():
     assert row["first_infeasible_time"] > 11.0
     assert row["first_infeasible_agent"] == np.flatnonzero(bad[first])[0]
     assert row["solver_failures"] == 0
+
+
+# --------------------------------------------------------------------------- policies
+def conflict_team(**changes):
+    """Fig. 2's QP1 team, every agent moving inwards from x1 < 0 near its speed limit.
+
+    There the exponential position CBF (10) asks for w >= l > 0 (to keep ddot h_r + ... >= 0
+    the agent must speed up) and the velocity CBF (8) for w <= u < 0: QP1's interval is
+    empty well inside the input box |w| <= q g = 1.5, so the three candidate inputs differ.
+    """
+    sc = paper("fig2").replace(true_mass=None, alpha=[0.1] * 5, x1_0=[-0.3, -0.31, -0.29, -0.3, -0.32],
+                               x2_0=[2.49, 2.48, 2.47, 2.46, 2.49], T=0.4,
+                               name="qp1-conflict")
+    return sc.replace(**changes) if changes else sc
+
+
+def qp1_interval(sc, x1, x2):
+    """QP1's interval [l, u] at states with x1 < 0 < x2, from (8), (10) and (9) written out."""
+    p, v, alpha = (np.asarray(x) for x in (sc.p, sc.v, sc.alpha))
+    w_max = np.asarray(sc.q) * np.asarray(sc.g)
+    rho1, rho2, rho3, _ = sc.rho
+    assert np.all(x1 < 0) and np.all(x2 > 0) and np.all(np.asarray(sc.f_hat) == 0)
+    # (10): -2 x1 w - 2 alpha |x1| - 2 x2^2 - 2 x1 x2 (rho2 + rho3) + rho2 rho3 (p^2 - x1^2) >= 0
+    lower = (2 * alpha * np.abs(x1) + 2 * x2**2 + 2 * x1 * x2 * (rho2 + rho3)
+             - rho2 * rho3 * (p**2 - x1**2)) / (-2 * x1)
+    # (8): -2 x2 w - 2 alpha |x2| + rho1 (v^2 - x2^2) >= 0
+    upper = (rho1 * (v**2 - x2**2) - 2 * alpha * x2) / (2 * x2)
+    return np.maximum(lower, -w_max), np.minimum(upper, w_max), w_max
+
+
+def compiled_and_step(sc, controller, policy):
+    a = safecbf.simulate(sc, controller, on_infeasible=policy, record="full")
+    b = safecbf.simulate(sc, controller, on_infeasible=policy, record="full", compiled=False)
+    assert a.metadata["engine"] == "compiled" and b.metadata["engine"] == "step"
+    np.testing.assert_array_equal(a.status, b.status)
+    for name in ("x1", "x2", "w", "delta", "lower", "upper"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert np.all(np.abs(x - y) <= 1e-12 * (1 + np.abs(y))), name
+    return a
+
+
+def test_the_conflict_team_separates_the_three_inputs():
+    sc = conflict_team()
+    lo, up, w_max = qp1_interval(sc, np.asarray(sc.x1_0), np.asarray(sc.x2_0))
+    mid, brake = np.clip((lo + up) / 2, -w_max, w_max), -w_max * np.sign(sc.x2_0)
+    assert np.all(lo - up > 0.3)                                  # empty, by far
+    assert np.all(np.abs(lo) < 0.9 * w_max) and np.all(np.abs(up) < 0.9 * w_max)
+    for x, y in ((mid, brake), (mid, up), (brake, up)):
+        assert np.all(np.abs(x - y) > 0.1)
+
+
+@pytest.mark.parametrize("policy", ["midpoint", "brake"])
+def test_each_policy_applies_its_input_compiled_and_step_by_step(policy):
+    sc = conflict_team()
+    res = compiled_and_step(sc, "qp1", policy)
+    lo, up, w_max = qp1_interval(sc, np.asarray(sc.x1_0), np.asarray(sc.x2_0))
+    assert np.all(res.status[0] == 1)
+    np.testing.assert_allclose(res.lower[0], lo, rtol=1e-12)
+    np.testing.assert_allclose(res.upper[0], up, rtol=1e-12)
+    want = (np.clip((lo + up) / 2, -w_max, w_max) if policy == "midpoint"
+            else -w_max * np.sign(sc.x2_0))
+    np.testing.assert_allclose(res.w[0], want, rtol=1e-12)
+    assert res.infeasible_steps()["count"] > 5
+
+
+def test_the_two_policies_give_different_runs_here():
+    sc = conflict_team()
+    mid = safecbf.simulate(sc, "qp1", on_infeasible="midpoint")
+    brake = safecbf.simulate(sc, "qp1", on_infeasible="brake")
+    assert np.max(np.abs(mid.x2[-1] - brake.x2[-1])) > 0.05
+
+
+def test_raise_stops_at_the_first_step_compiled_and_step_by_step():
+    sc = conflict_team()
+    errors = []
+    for compiled in (None, False):
+        with pytest.raises(safecbf.InfeasibleStepError) as info:
+            safecbf.simulate(sc, "qp1", on_infeasible="raise", compiled=compiled)
+        errors.append(info.value)
+    for e in errors:
+        assert e.agents == [0, 1, 2, 3, 4] and e.time == 0.0
+        assert e.partial_result.steps_completed == 0
