@@ -13,7 +13,9 @@ SAFE = {"position_excess": 0.0, "position_excess_between_samples": 0.0, "velocit
         "input_excess": 0.0, "infeasible_steps": 0, "min_h_plus": 0.07, "min_h_minus": 0.09,
         "min_h_s": 5.1}
 
-#: A measurement per claim that meets its criterion (today's numbers, rounded).
+#: A measurement per claim that meets its criterion (today's numbers, rounded; C6's are
+#: today's with Fig. 3 and Fig. 4 swapped, since today Fig. 4 reverses more often, 1023
+#: against 26 per agent, and C6 is not reproduced: see test_c6_not_reproduced_...).
 PASSING = {
     "C1": {"eps": [1, 0.3, 0.1], "error": [3.4, 1.8, 0.8], "bound": [108, 52, 29]},
     "C2": {"max_abs_x1": 6.01, "p": 3.0, "max_agent": 4, "rms": 0.389,

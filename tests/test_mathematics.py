@@ -612,7 +612,7 @@ def test_infeasibility_policies(team, qp1_infeasible_states, policy):
         if policy == "midpoint":
             mid = 0.5 * (ref["lower"] + ref["upper"])
             want = np.minimum(np.maximum(mid, -Q_G), Q_G)
-            n_clipped += (bad & (mid > Q_G)).sum() * (bad & (mid < -Q_G)).any()
+            n_clipped += (bad & (mid > Q_G)).sum()
             n_clipped += (bad & (mid < -Q_G)).sum()
             n_inside += (bad & (np.abs(mid) < Q_G)).sum()
         else:
