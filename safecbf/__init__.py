@@ -16,6 +16,7 @@ from .errors import (
     InfeasibleStepError,
     ResultFileError,
     SafeCBFError,
+    SamplingBoundWarning,
     ScenarioError,
     SolverFailureError,
 )
@@ -35,6 +36,7 @@ __all__ = [
     "QPSolution",
     "ResultFileError",
     "SafeCBFError",
+    "SamplingBoundWarning",
     "Scenario",
     "ScenarioError",
     "SimulationResult",

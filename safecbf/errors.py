@@ -12,13 +12,16 @@ The tree is small on purpose::
 Any exception that stops :func:`safecbf.simulate` in the middle of a run (these, a user's own
 controller failing, ``KeyboardInterrupt``, ``MemoryError``) leaves the part of the run already
 computed in its ``partial_result`` attribute, so nothing is lost.
+
+One warning: :class:`SamplingBoundWarning`, when a ``qp2_sd`` run was asked, explicitly, to
+go beyond the sampling period its guarantee holds for.
 """
 
 from __future__ import annotations
 
 __all__ = [
-    "InfeasibleStepError", "ResultFileError", "SafeCBFError", "ScenarioError",
-    "SolverFailureError",
+    "InfeasibleStepError", "ResultFileError", "SafeCBFError", "SamplingBoundWarning",
+    "ScenarioError", "SolverFailureError",
 ]
 
 
@@ -122,3 +125,11 @@ class SolverFailureError(SafeCBFError):
         self.statuses = statuses
         self.time = time
         self.partial_result = partial_result
+
+
+class SamplingBoundWarning(UserWarning):
+    """``qp2_sd`` runs at a sampling period above its guaranteed bound (mathematics §9).
+
+    Issued once per run of :func:`safecbf.simulate` with ``beyond_sampling_bound=True``;
+    the same sentence is kept in the result's ``metadata["warnings"]``.
+    """

@@ -11,12 +11,13 @@ import numpy as np
 import pytest
 
 import safecbf
-from safecbf import constraints as C
-from safecbf import disturbances as D
-from safecbf.qp import CONTROLLERS, Controller
-from safecbf.scenarios import paper
+from safecbf.control.rows import CONTROLLERS, Controller
+from safecbf.model import constraints as C
+from safecbf.model import disturbances as D
+from safecbf.model.scenarios import paper
+
 # the one internal name: the per-agent accumulator of the between-sample check
-from safecbf.simulate import ACC_ROWS
+from safecbf.run.metrics import ACC_ROWS
 
 BETWEEN = ACC_ROWS.index("position_excess_between_samples")
 
@@ -214,7 +215,8 @@ def conflict_team(**changes):
     the agent must speed up) and the velocity CBF (8) for w <= u < 0: QP1's interval is
     empty well inside the input box |w| <= q g = 1.5, so the three candidate inputs differ.
     """
-    sc = paper("fig2").replace(true_mass=None, alpha=[0.1] * 5, x1_0=[-0.3, -0.31, -0.29, -0.3, -0.32],
+    sc = paper("fig2").replace(true_mass=None, alpha=[0.1] * 5,
+                               x1_0=[-0.3, -0.31, -0.29, -0.3, -0.32],
                                x2_0=[2.49, 2.48, 2.47, 2.46, 2.49], T=0.4,
                                name="qp1-conflict")
     return sc.replace(**changes) if changes else sc
@@ -286,3 +288,87 @@ def test_raise_stops_at_the_first_step_compiled_and_step_by_step():
     for e in errors:
         assert e.agents == [0, 1, 2, 3, 4] and e.time == 0.0
         assert e.partial_result.steps_completed == 0
+
+
+# --------------------------------------------------------------------------- qp2_sd's bound
+def fig3_along_motion(factor):
+    """Fig. 3's team, the drift along the motion, dt = factor x the team's bound of §9."""
+    base = paper("fig3").replace(true_mass=None)
+    sc = base.replace(dt=factor * float(C.sampling_bound(base).min()))
+    return sc.replace(disturbance=D.along_motion(sc))
+
+
+def test_qp2_sd_above_its_sampling_bound_is_refused_in_one_line():
+    sc = fig3_along_motion(3.0)
+    with pytest.raises(safecbf.ScenarioError) as info:
+        safecbf.simulate(sc, "qp2_sd")
+    e = info.value
+    text = str(e)
+    assert isinstance(e, ValueError) and isinstance(e, safecbf.SafeCBFError)
+    assert "\n" not in text and e.parameter == "dt" and e.agent == 0
+    assert f"dt = {sc.dt:g} s" in text and "agent 1 (index 0)" in text
+    assert "Delta t_max = 0.352945 s" in text and "beyond_sampling_bound=True" in text
+    # QP2 is not refused: its guarantee is the paper's, in continuous time
+    assert safecbf.simulate(sc, "qp2", steps=3).steps_completed == 3
+
+
+def test_qp2_sd_above_its_bound_runs_when_asked_warned_once_and_recorded():
+    sc = fig3_along_motion(3.0)
+    with pytest.warns(safecbf.SamplingBoundWarning) as caught:
+        res = safecbf.simulate(sc, "qp2_sd", beyond_sampling_bound=True)
+    assert len(caught) == 1
+    assert res.metadata["warnings"] == [str(caught[0].message)]
+    assert "without the guarantee" in res.metadata["warnings"][0]
+    m = res.safety_margins()  # and there the guarantee is indeed gone
+    assert m["infeasible_steps"] > 0 and m["position_excess"] > 1.0
+
+
+def test_qp2_sd_just_inside_its_bound_runs_without_a_word_and_safely():
+    import warnings
+
+    sc = fig3_along_motion(0.999)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = safecbf.simulate(sc, "qp2_sd")
+    assert "warnings" not in res.metadata
+    m = res.safety_margins()
+    assert m["infeasible_steps"] == 0
+    assert m["position_excess"] == m["position_excess_between_samples"] == 0.0
+    assert m["velocity_excess"] == m["input_excess"] == 0.0
+
+
+def test_beyond_sampling_bound_must_be_a_bool():
+    with pytest.raises(safecbf.ScenarioError, match="beyond_sampling_bound = 'yes', expected"):
+        safecbf.simulate(paper("fig3"), "qp2_sd", beyond_sampling_bound="yes")
+
+
+def mixed_team(**changes):
+    """Every per-agent parameter different, nonzero f_hat and beta (as test_sampled_data)."""
+    sc = paper("fig3").replace(
+        p=[3.0, 3.5, 4.0, 2.8, 5.0], v=[2.5, 2.0, 3.0, 1.8, 2.2],
+        alpha=[1.0, 0.3, 0.6, 0.2, 0.45], beta=[0.1, 0.2, 0.05, 0.3, 0.02],
+        f_hat=[0.05, -0.2, 0.0, 0.3, -0.01], rho=(0.7, 1.3, 2.1, 0.9), lam=1.7,
+        slack_weight=3.0, true_mass=None, T=20.0,
+    )
+    return sc.replace(**changes) if changes else sc
+
+
+@pytest.mark.parametrize("case", ["fig4", "mixed-5ms-outward", "mixed-50ms-along"])
+def test_no_recorded_velocity_or_input_of_qp2_sd_exceeds_its_bound_at_all(case):
+    """Not even by a rounding error: (S3) and the input row have their margins (§9).
+
+    Without them these runs recorded |u| = q + 1.8e-15 (Fig. 4, where g is the true mass)
+    and |x2| = v + 2.2e-16 and v + 4.4e-16 (the mixed team at its speed limit).
+    """
+    if case == "fig4":
+        sc = paper("fig4")
+    else:
+        base = mixed_team(dt=5e-3 if "5ms" in case else 5e-2)
+        sc = base.replace(disturbance=(D.outward if "outward" in case else D.along_motion)(
+            base))
+    res = safecbf.simulate(sc, "qp2_sd")
+    assert res.infeasible_steps()["count"] == 0
+    speed, effort = np.abs(res.x2) - np.asarray(sc.v), np.abs(res.u) - np.asarray(sc.q)
+    assert speed.max() <= 0.0 and effort.max() <= 0.0, (speed.max(), effort.max())
+    # and the bounds are reached, to within 1e-9: the margins are rounding-sized
+    assert (speed.max() > -1e-9) if case != "fig4" else (effort.max() > -1e-9)

@@ -212,7 +212,8 @@ def transcription(st, w):
     x1_lo, x2_lo = st["x1"] + st["x2"] * h + a_lo * h**2 / 2, st["x2"] + a_lo * h
     s1 = p_bar - x1_hi - np.where(x2_hi > 0, x2_hi, 0.0) ** 2 / (2 * gamma_s)
     s2 = p_bar + x1_lo - np.where(x2_lo < 0, x2_lo, 0.0) ** 2 / (2 * gamma_s)
-    return s1, s2, st["v"] - x2_hi, st["v"] + x2_lo
+    v_s = (1 - 1e-12) * st["v"]  # (S3)'s rounding margin
+    return s1, s2, v_s - x2_hi, v_s + x2_lo
 
 
 @pytest.mark.parametrize("dt", [1e-4, 1e-2, 0.2])
@@ -269,7 +270,7 @@ def test_sampling_bound_is_its_formula():
     sc = random_team(3)
     a_max = sc.q * sc.g + sc.alpha + sc.beta
     gamma_s = 0.999 * (sc.q * sc.g - sc.alpha - sc.beta)
-    ref = np.minimum(sc.v / (a_max + 2 * sc.alpha),
+    ref = np.minimum((1 - 1e-12) * sc.v / (a_max + 2 * sc.alpha),
                      np.sqrt(sc.p / (a_max / 8 + a_max + sc.alpha
                                      + (a_max + 2 * sc.alpha) ** 2 / (2 * gamma_s))))
     np.testing.assert_allclose(C.sampling_bound(sc), ref, rtol=1e-14)

@@ -104,7 +104,7 @@ def qp2_sd_rows(w, s: C.LocalInfo):
     tuple
         Six rows, each ``>= 0``.
     """
-    upper, lower = C.input_bound(w, s)
+    upper, lower = C.sampled_input_bound(w, s)
     v_upper, v_lower = C.sampled_velocity_cbf(w, s)
     return (C.sampled_braking_plus_bound(s) - w, w - C.sampled_braking_minus_bound(s),
             v_upper, v_lower, upper, lower)
@@ -125,7 +125,7 @@ def qp2_sd_conditions(w, s: C.LocalInfo):
     tuple
         Six expressions, each ``>= 0``: (S1) and (S2) concave in ``w``, the others affine.
     """
-    upper, lower = C.input_bound(w, s)
+    upper, lower = C.sampled_input_bound(w, s)
     v_upper, v_lower = C.sampled_velocity_cbf(w, s)
     return (C.sampled_braking_plus(w, s), C.sampled_braking_minus(w, s), v_upper, v_lower,
             upper, lower)

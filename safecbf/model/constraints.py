@@ -198,6 +198,7 @@ __all__ = [
     "sampled_braking_plus",
     "sampled_braking_plus_bound",
     "sampled_deceleration",
+    "sampled_input_bound",
     "sampled_position_bound",
     "sampled_velocity_cbf",
     "sampling_bound",
@@ -671,6 +672,19 @@ def braking_cbf_minus(w, s: LocalInfo):
 #: about :math:`10^{-3}\gamma_i` of acceleration over the worst case, so the QP's interval is
 #: never empty by a rounding error where the braking bound meets the input bound.
 SAMPLED_DECELERATION_FRACTION = 0.999
+#: (S3) bounds the worst-case end velocity by :math:`(1 - 10^{-12})\,v_i` [our choice]: the
+#: plant's computed velocity and the row's computed bound each carry a few units in the last
+#: place of :math:`v_i`, and without a margin a recorded :math:`|x_{i2}|` exceeded
+#: :math:`v_i` by such a rounding error (2.7e-15). :math:`10^{-12}` is the relative size
+#: below which mathematics §9 already says rounding decides (:math:`\gamma_i\Delta t` well
+#: above :math:`10^{-12} v_i`).
+SAMPLED_VELOCITY_MARGIN = 1e-12
+#: The input row of ``qp2_sd`` is :math:`|w_i| \le (1 - 4u)\,q_i g_i` (:math:`u = 2^{-53}`)
+#: [our choice]: then the recorded :math:`u_i = w_i/g_i` is never above :math:`q_i` by a
+#: rounding error (without it, 1.8e-15 over on Fig. 4). Four units of rounding cost full
+#: braking :math:`4u\,q_i g_i` of deceleration, far inside the :math:`10^{-3}\gamma_i` of
+#: :data:`SAMPLED_DECELERATION_FRACTION` unless :math:`\gamma_i < 2\cdot10^{-12} q_i g_i`.
+SAMPLED_INPUT_MARGIN = 4 * 2.0**-53
 
 
 @jittable
@@ -781,8 +795,10 @@ def sampled_velocity_cbf(w, s: LocalInfo):
 
     .. math::
 
-        v_i - \big(x_{i2} + (w_i + \hat f_i + \alpha_i)\Delta t\big), \qquad
-        v_i + \big(x_{i2} + (w_i + \hat f_i - \alpha_i)\Delta t\big)
+        v^s_i - \big(x_{i2} + (w_i + \hat f_i + \alpha_i)\Delta t\big), \qquad
+        v^s_i + \big(x_{i2} + (w_i + \hat f_i - \alpha_i)\Delta t\big)
+
+    with :math:`v^s_i = (1 - 10^{-12})\,v_i` (:data:`SAMPLED_VELOCITY_MARGIN`).
 
     The velocity is monotone over a period of constant acceleration and lies between its
     two extreme courses, so bounding the ends bounds every instant.
@@ -798,7 +814,28 @@ def sampled_velocity_cbf(w, s: LocalInfo):
     """
     _, x2_hi = worst_case_end(w, s, 1.0)
     _, x2_lo = worst_case_end(w, s, -1.0)
-    return s.v - x2_hi, s.v + x2_lo
+    v_s = (1.0 - SAMPLED_VELOCITY_MARGIN) * s.v
+    return v_s - x2_hi, v_s + x2_lo
+
+
+@jittable
+def sampled_input_bound(w, s: LocalInfo):
+    r"""Input bound of ``qp2_sd`` (§9): :math:`|w_i| \le (1 - 4u)\,q_i g_i`, two rows ``>= 0``.
+
+    The bound (9) less :data:`SAMPLED_INPUT_MARGIN`, so that :math:`|w_i/g_i| \le q_i` holds
+    for the computed quotient too.
+
+    Parameters
+    ----------
+    w : float, ndarray or cvxpy.Expression
+    s : LocalInfo
+
+    Returns
+    -------
+    upper, lower
+    """
+    w_s = (1.0 - SAMPLED_INPUT_MARGIN) * s.w_max
+    return w_s - w, w_s + w
 
 
 @jittable
@@ -931,12 +968,13 @@ def sampling_bound(scenario) -> np.ndarray:
 
     .. math::
 
-        \Delta t_i^{\max} = \min\left(\frac{v_i}{a^{\max}_i + 2\alpha_i},\;
+        \Delta t_i^{\max} = \min\left(\frac{v^s_i}{a^{\max}_i + 2\alpha_i},\;
         \sqrt{\frac{p_i}{a^{\max}_i/8 + a^{\max}_i + \alpha_i
         + (a^{\max}_i + 2\alpha_i)^2/(2\gamma^s_i)}}\right)
 
     with :math:`a^{\max}_i = q_i g_i + \alpha_i + \beta_i` and
-    :math:`\gamma^s_i = 0.999\,(q_i g_i - \alpha_i - \beta_i)`. For
+    :math:`\gamma^s_i = 0.999\,(q_i g_i - \alpha_i - \beta_i)`,
+    :math:`v^s_i = (1 - 10^{-12})\,v_i`. For
     :math:`\Delta t \le \Delta t_i^{\max}` some ``w`` satisfies every row of ``qp2_sd`` at
     every state of the sampled safe set (the proof is in mathematics §9).
 
@@ -958,7 +996,7 @@ def sampling_bound(scenario) -> np.ndarray:
     sc = scenario
     a_max = sc.w_max + sc.alpha + sc.beta
     gamma_s = SAMPLED_DECELERATION_FRACTION * sc.gamma
-    velocity = sc.v / (a_max + 2 * sc.alpha)
+    velocity = (1.0 - SAMPLED_VELOCITY_MARGIN) * sc.v / (a_max + 2 * sc.alpha)
     position = np.sqrt(sc.p / (a_max / 8 + a_max + sc.alpha
                                + (a_max + 2 * sc.alpha) ** 2 / (2 * gamma_s)))
     return np.minimum(velocity, position)

@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import contextlib
 import time
+import warnings
 
 import numpy as np
 
 from ..control.policies import POLICIES, infeasible_message
 from ..control.rows import row_names
 from ..control.step import StepController, check_arguments
-from ..errors import InfeasibleStepError, ScenarioError
+from ..errors import InfeasibleStepError, SamplingBoundWarning, ScenarioError
 from ..model import constraints as C
 from ..model.band import DisturbanceError
 from ..model.disturbances import plant
@@ -36,7 +37,7 @@ from .progress import Progress
 from .result import RECORDS, SimulationResult, recording_bytes
 from .result_file import versions
 
-__all__ = ["check_initial_state", "simulate"]
+__all__ = ["check_initial_state", "check_sampling_period", "simulate"]
 
 CHUNK_SECONDS = 0.25
 #: Agent-steps of the first chunk (before the speed of this run is known).
@@ -82,6 +83,7 @@ def simulate(
     steps: int | None = None, progress: bool | None = None,
     clarabel_tolerances: dict | None = None, record: str = "states", record_every: int = 1,
     threads: int | None = None, compiled: bool | None = None,
+    beyond_sampling_bound: bool = False,
 ) -> SimulationResult:
     """Simulate the sampled-data closed loop on ``[0, T]``.
 
@@ -122,6 +124,11 @@ def simulate(
         ``None`` (default): the compiled run for ``solver="exact"``; ``False``: one
         compiled step per Python loop iteration (the step-by-step path, which the tests
         compare with the compiled run); ``True``: require the compiled run.
+    beyond_sampling_bound : bool
+        ``qp2_sd`` only: run even where ``dt`` is above the sampling period its guarantee
+        holds for (:func:`~safecbf.model.constraints.sampling_bound`, mathematics §9), with a
+        :class:`~safecbf.errors.SamplingBoundWarning` issued once and kept in
+        ``metadata["warnings"]``. Default: such a run is refused.
 
     Returns
     -------
@@ -130,9 +137,10 @@ def simulate(
     Raises
     ------
     ScenarioError
-        If an argument is invalid, or the run would record more than fits in memory (the
-        message gives the estimate, the memory available, the cheaper record mode and the
-        number of steps that fit).
+        If an argument is invalid, ``qp2_sd``'s ``dt`` is above its guaranteed bound for
+        some agent (unless ``beyond_sampling_bound``), or the run would record more than
+        fits in memory (the message gives the estimate, the memory available, the cheaper
+        record mode and the number of steps that fit).
     InfeasibleStepError, SolverFailureError
         With ``on_infeasible="raise"``.
     BaseException
@@ -169,6 +177,7 @@ def simulate(
                                 f"(T / dt = {n_total} sampling periods)", parameter="steps")
         n_total = int(steps)
     check_initial_state(scenario, controller)
+    sampling_warning = check_sampling_period(scenario, controller, beyond_sampling_bound)
     n = sc.n_agents
     n_rows = len(row_names(controller))
     _check_recording_memory(sc, n_total, n_rows, record, every, solver)
@@ -211,6 +220,8 @@ def simulate(
     bar = Progress(n_total, f"{sc.name} {controller}", progress)
     info = {"engine": "compiled" if use_compiled else "step", "threads": n_threads,
             "chunks": 0}
+    if sampling_warning is not None:
+        info["warnings"] = [sampling_warning]
     sampled = [-1]  # the last sample folded into the accumulators
 
     def result(k_done: int, wall: float, stopped_by: BaseException | None = None):
@@ -473,6 +484,50 @@ def check_initial_state(scenario: Scenario, controller: str) -> None:
         _check_qp1_initial(scenario)
     elif controller == "qp2_sd":
         _check_sampled_initial(scenario)
+
+
+def check_sampling_period(scenario: Scenario, controller: str,
+                          beyond_sampling_bound: bool = False) -> str | None:
+    r"""Refuse a ``qp2_sd`` run whose ``dt`` is above its guaranteed bound (mathematics §9).
+
+    Parameters
+    ----------
+    scenario : Scenario
+    controller : str
+    beyond_sampling_bound : bool
+        Run anyway: warn once (:class:`~safecbf.errors.SamplingBoundWarning`) instead.
+
+    Returns
+    -------
+    str or None
+        The warning's sentence where the run goes beyond the bound, else None.
+
+    Raises
+    ------
+    ScenarioError
+        One line naming ``dt``, the first agent above its bound, the value and the bound.
+    """
+    if not isinstance(beyond_sampling_bound, bool | np.bool_):
+        raise ScenarioError(f"beyond_sampling_bound = {beyond_sampling_bound!r}, expected "
+                            "True or False", parameter="beyond_sampling_bound")
+    if controller != "qp2_sd":
+        return None
+    bound = C.sampling_bound(scenario)
+    over = np.flatnonzero(scenario.dt > bound)
+    if not over.size:
+        return None
+    i = int(over[0])
+    more = f" (and {over.size - 1} more agents)" if over.size > 1 else ""
+    text = (f"dt = {scenario.dt:g} s is above qp2_sd's guaranteed sampling period for agent "
+            f"{i + 1} (index {i}){more}: Delta t_max = {bound[i]:.6g} s (mathematics §9, "
+            "safecbf.model.constraints.sampling_bound)")
+    if not beyond_sampling_bound:
+        raise ScenarioError(text + "; expected dt <= Delta t_max, or "
+                            "beyond_sampling_bound=True to run without the guarantee",
+                            parameter="dt", agent=i)
+    text += "; running without the guarantee (beyond_sampling_bound=True)"
+    warnings.warn(text, SamplingBoundWarning, stacklevel=3)
+    return text
 
 
 def _check_sampled_initial(sc: Scenario) -> None:
