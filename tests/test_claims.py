@@ -25,13 +25,13 @@ PASSING = {
     "C4": {"grid_states": 2514995, "qp2_infeasible_grid": 0, "random_states": 130530,
            "qp2_infeasible_random": 0, "qp1_infeasible_in_safe_set": 240697,
            "qp1_infeasible_in_box": 861071},
-    "C5": {"safety": SAFE, "rms_reachable": 0.702, "rms_clf": 0.389, "rms_inside": 0.93,
-           "rms_outside": 0.43},
+    "C5": {"safety": SAFE, "rms_reachable": 0.702, "rms_clf": 0.389, "rms_inside": 0.929,
+           "rms_clf_inside": 0.563, "rms_outside": 0.43},
     "C6": {"T": 50.0, "reversals_fig3": 1023, "reversals_fig4": 26, "tv_u_fig3": 137.3,
            "tv_u_fig4": 83.5, "tv_w_fig3": 13.0, "tv_w_fig4": 12.0},
     "C7": {"safety": SAFE, "rms": 0.426, "rms_clf": 0.389, "clf_max_abs_x1": 6.01},
     "C8": {"safety": SAFE, "reach": [1.97, 1.97, 1.97, 1.97, 1.97], "p": [2, 3, 2, 4, 2],
-           "leader_peak": 4.0},
+           "leader_peak": 4.0, "limits": [2.0, 2.0, 2.0, 2.0, 2.0]},
     "C9": {"machine": "test", "exact_median_s": 2.5e-6, "exact_p99_s": 4e-6,
            "exact_max_s": 1.6e-3, "exact_count": 250000, "clarabel_median_s": 1e-3,
            "clarabel_p99_s": 2.1e-3, "clarabel_max_s": 0.3, "clarabel_count": 2500,
@@ -63,7 +63,8 @@ CASES = [
     ("C4", (("qp1_infeasible_in_safe_set",), 0), "partly"),
     ("C4", (("qp2_infeasible_grid",), 1), "not reproduced"),
     ("C4", (("qp2_infeasible_random",), 3), "not reproduced"),
-    ("C5", (("rms_reachable",), 0.79), "partly"),               # 0.79 > 2 x 0.389
+    ("C5", (("rms_inside",), 1.13), "partly"),                  # 1.13 > 2 x 0.563
+    ("C5", (("rms_reachable",), 5.0), "reproduced"),            # shown, not judged
     ("C5", (("safety", "position_excess"), 1e-3), "not reproduced"),
     ("C5", (("safety", "position_excess_between_samples"), 1e-9), "not reproduced"),
     ("C5", (("safety", "velocity_excess"), 1e-3), "not reproduced"),
@@ -77,6 +78,7 @@ CASES = [
     ("C8", (("reach",), [1.97, 2.9, 1.97, 3.9, 1.97]), "partly"),  # each as far as its box
     ("C8", (("reach",), [1.97, 2.9, 1.97, 3.4, 1.97]), "reproduced"),  # agent 4 held back
     ("C8", (("safety", "infeasible_steps"), 4), "not reproduced"),
+    ("C8", (("reach",), [1.8, 1.4, 1.0, 0.6, 0.2]), "partly"),     # standing still
     ("C9", (("clarabel_p99_s",), 0.06), "partly"),
     ("C9", (("exact_p99_s",), 0.06), "partly"),
     ("C9", (("clarabel_median_s",), 0.051, ("clarabel_p99_s",), 0.07), "not reproduced"),
@@ -108,7 +110,7 @@ def test_c6_not_reproduced_when_fig4_is_no_smoother():
 
 
 def test_boundaries_of_the_stated_tolerances():
-    assert judge("C5", changed("C5", ("rms_reachable",), 2 * 0.389)) == "reproduced"
+    assert judge("C5", changed("C5", ("rms_inside",), 2 * 0.563)) == "reproduced"
     assert judge("C7", changed("C7", ("rms",), 1.25 * 0.389)) == "reproduced"
     assert judge("C9", changed("C9", ("clarabel_p99_s",), 0.05)) == "partly"  # "below"
     assert judge("C2", changed("C2", ("max_abs_x1",), 3.0)) == "partly"       # "> p"
@@ -137,7 +139,8 @@ def test_record_writes_only_during_a_build(tmp_path, monkeypatch):
 
 def test_record_converts_numpy_values():
     np = pytest.importorskip("numpy")
-    v = changed("C8", ("reach",), np.array([1.97, 1.97, 1.97, 1.97, 1.97]))
+    v = changed("C8", ("reach",), np.array([1.97, 1.97, 1.97, 1.97, 1.97]),
+                ("limits",), np.full(5, 2.0))
     v["leader_peak"] = np.float64(4.0)
     rec = record("C8", v)
     assert rec["values"]["reach"] == [1.97] * 5 and json.dumps(rec)

@@ -11,10 +11,11 @@ from __future__ import annotations
 import numpy as np
 from numba.extending import register_jitable
 
+from ..errors import ScenarioError
 from ..model import constraints as C
 
 __all__ = ["ACC_ROWS", "INPUT_ROWS", "REVERSAL_ATOL", "STATE_ROWS", "accumulate_input",
-           "accumulate_state", "new_accumulators", "note_first_infeasible",
+           "accumulate_state", "consensus_limits", "new_accumulators", "note_first_infeasible",
            "reachable_position"]
 
 @C.jittable
@@ -193,3 +194,53 @@ def note_first_infeasible(k, status, acc, first):
         for i in range(status.shape[0]):
             acc[16, i] = 1.0 if status[i] != 0 else 0.0
 
+
+def consensus_limits(adjacency, leader_weights, p, leader_peak) -> list:
+    r"""Return where each agent can get with the leader held at its peak (clipped consensus).
+
+    The fixed point of :math:`x_i = \mathrm{clip}\big((\sum_j a_{ij}x_j + a_{i0}x_{01})
+    / (\sum_j a_{ij} + a_{i0}),\, -p_i,\, p_i\big)` with :math:`x_{01}` the leader's peak:
+    an agent inside its box sits where its consensus error :math:`\xi_i` vanishes (the
+    weighted mean of its neighbours and the leader), an agent that would pass its bound sits
+    on it. It is the minimiser of Theorem 1's :math:`V = \tfrac12 \tilde x^\top H \tilde x`
+    over the box, found by projected Gauss-Seidel sweeps (to 1e-13).
+
+    Parameters
+    ----------
+    adjacency : array_like or sparse, shape (N, N)
+        :math:`a_{ij}`.
+    leader_weights : array_like, shape (N,)
+        :math:`a_{i0}`.
+    p : float or array_like
+        Position bounds.
+    leader_peak : float
+        The leader's largest :math:`|x_{01}|`.
+
+    Returns
+    -------
+    list of float
+
+    Raises
+    ------
+    ScenarioError
+        If an agent has neither a neighbour nor the leader.
+    """
+    a = np.asarray(adjacency.toarray() if hasattr(adjacency, "toarray") else adjacency,
+                   dtype=float)
+    a0 = np.asarray(leader_weights, dtype=float)
+    n = a0.shape[0]
+    p = np.broadcast_to(np.asarray(p, dtype=float), (n,))
+    peak = float(leader_peak)
+    degree = a.sum(axis=1) + a0
+    if np.any(degree <= 0):
+        i = int(np.flatnonzero(degree <= 0)[0])
+        raise ScenarioError(f"consensus_limits: agent {i + 1} (index {i}) has neither a "
+                            "neighbour nor the leader", parameter="adjacency", agent=i)
+    x = np.minimum(p, abs(peak))
+    for _ in range(100_000):
+        old = x.copy()
+        for i in range(n):
+            x[i] = min(max((a[i] @ x + a0[i] * peak) / degree[i], -p[i]), p[i])
+        if np.max(np.abs(x - old)) <= 1e-13:
+            break
+    return x.tolist()

@@ -49,14 +49,20 @@ __all__ = ["COLUMNS", "close_workers", "run_one", "sweep", "task_sizes",
 #:   from the leader and from the leader clipped to each box;
 #: * ``standing_still_rms``: the RMS error of an agent that stays at the origin, the RMS of
 #:   the leader's position over the same window (``res.leader[res.t >= after]``);
+#: * ``inside_tracking_rms``: the RMS error from the leader over the window's samples where
+#:   the leader is inside every agent's box, ``|x_01| <= min(p)`` (C5's "where the leader is
+#:   inside", :func:`safecbf.study.claims.rms_inside_box` when ``after`` is ``claims.AFTER_S``);
 #: * ``leader_peak``: the largest ``|x_01|`` at the samples (``abs(res.leader).max()``);
+#: * ``consensus_limits``: where each agent's own and its neighbours' bounds let it go with
+#:   the leader at that peak (a tuple, :func:`safecbf.study.claims.consensus_limits`);
 #: * ``max_abs_x1``: each agent's largest ``|x_i1|`` (a tuple, ``abs(res.x1).max(axis=0)``);
 #: * ``position_excess_between_samples``, ``min_h_plus``, ``min_h_minus``, ``min_h_s``:
 #:   from :meth:`~safecbf.SimulationResult.safety_margins`;
 #: * ``wall_s``: the run's wall time; ``error``: None, or why the scenario failed.
 COLUMNS = ("max_position_excess", "max_velocity_excess", "max_input_excess",
            "infeasible_steps", "first_infeasible_time", "tracking_rms",
-           "reachable_tracking_rms", "standing_still_rms", "leader_peak", "max_abs_x1",
+           "reachable_tracking_rms", "standing_still_rms", "inside_tracking_rms",
+           "leader_peak", "consensus_limits", "max_abs_x1",
            "position_excess_between_samples", "min_h_plus", "min_h_minus", "min_h_s",
            "solver_failures", "first_infeasible_agent", "wall_s", "error")
 _SKIP = {"name", "n_agents", "edges", "leader", "provenance"}
@@ -85,6 +91,7 @@ def run_one(scenario: Scenario, controller: str = "qp2", solver: str = "exact",
         metric NaN).
     """
     from .driver import simulate
+    from .metrics import consensus_limits
 
     start = time.perf_counter()
     try:
@@ -98,6 +105,9 @@ def run_one(scenario: Scenario, controller: str = "qp2", solver: str = "exact",
         leader = scenario.leader_state(t)[0]             # the positions the run saw
         window_start = t[-1] / 2 if after is None else after
         window = leader[t >= window_start]
+        inside = (t >= window_start) & (np.abs(leader) <= float(np.min(scenario.p)))
+        squares = res.accumulators["series"][0][: t.size]  # sum over agents, per sample
+        peak = float(np.abs(leader).max())
         row = {"max_position_excess": float(viol["position"].max()),
                "max_velocity_excess": float(viol["velocity"].max()),
                "max_input_excess": float(viol["input"].max()),
@@ -107,7 +117,12 @@ def run_one(scenario: Scenario, controller: str = "qp2", solver: str = "exact",
                "reachable_tracking_rms": res.tracking_rms(after, relative_to="reachable"),
                "standing_still_rms": (float(np.sqrt(np.mean(window**2))) if window.size
                                       else math.nan),
-               "leader_peak": float(np.abs(leader).max()),
+               "inside_tracking_rms": (
+                   float(np.sqrt(squares[inside].sum() / (inside.sum() * scenario.n_agents)))
+                   if inside.any() else math.nan),
+               "leader_peak": peak,
+               "consensus_limits": tuple(consensus_limits(
+                   scenario.adjacency, scenario.leader_weights, scenario.p, peak)),
                "max_abs_x1": tuple(float(x) for x in res.summary()["max_abs_x1"]),
                "position_excess_between_samples":
                    margins["position_excess_between_samples"],

@@ -27,15 +27,18 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 from ..errors import SafeCBFError
+from ..run.metrics import consensus_limits
 
-__all__ = ["CLAIMS", "VERDICTS", "Claim", "ClaimError", "format_record", "judge", "record"]
+__all__ = ["CLAIMS", "VERDICTS", "Claim", "ClaimError", "consensus_limits", "format_record",
+           "judge", "record", "rms_inside_box"]
 
 REPRODUCED, PARTLY, NOT_REPRODUCED = "reproduced", "partly", "not reproduced"
 #: The three verdicts, best first.
 VERDICTS = (REPRODUCED, PARTLY, NOT_REPRODUCED)
 
-#: C5: QP2's RMS distance to the leader clipped to the box may be at most this many times
-#: the CLF-only run's RMS error from the leader (the team's unconstrained tracking quality).
+#: C5: "tracks where the leader is inside the box" means QP2's RMS error from the leader over
+#: the samples after :data:`AFTER_S` where the leader is inside the box is at most this many
+#: times the unconstrained CLF-only run's over the same samples.
 C5_TRACKING_FACTOR = 2.0
 #: C7: with p = 5 the leader never leaves the box, so QP2 should track about as well as the
 #: unconstrained CLF-only run: at most this many times its RMS error.
@@ -46,6 +49,10 @@ C2_TRACKING_FRACTION = 0.25
 #: C8: an agent is held back when it stays this far short of the nearer of its own bound and
 #: the leader's peak |x_01|.
 C8_SHORTFALL = 0.5
+#: C8: "held back by its neighbours" means every agent gets within this distance of its
+#: consensus limit (:func:`consensus_limits`): where its own and its neighbours' bounds let
+#: it go with the leader held at its peak.
+C8_REACH_TOLERANCE = 0.1
 #: C9: the paper's bound on a local QP solve, in seconds.
 C9_LIMIT_S = 0.05
 #: Times after which tracking errors are measured (the second half of the 50 s run).
@@ -176,17 +183,46 @@ def _describe_c4(v):
 
 
 # --------------------------------------------------------------------------- C5
+def rms_inside_box(t, leader, tracking_error, p) -> float:
+    r"""Return the RMS tracking error over C5's window: the leader inside the box, late.
+
+    The samples with :math:`t \ge` :data:`AFTER_S` and :math:`|x_{01}| \le \min_i p_i`.
+
+    Parameters
+    ----------
+    t, leader : array_like, shape (K,)
+        Sample times and the leader's positions.
+    tracking_error : array_like, shape (K, N)
+        :math:`x_{i1} - x_{01}` at the samples.
+    p : float or array_like
+        The position bounds.
+
+    Returns
+    -------
+    float
+        NaN when no sample is in the window.
+    """
+    import numpy as np
+
+    t, leader = np.asarray(t, dtype=float), np.asarray(leader, dtype=float)
+    window = (t >= AFTER_S) & (np.abs(leader) <= float(np.min(p)))
+    err = np.asarray(tracking_error, dtype=float)[window]
+    return float(np.sqrt(np.mean(err**2))) if err.size else math.nan
+
+
 def _judge_c5(v):
-    tracks = v["rms_reachable"] <= C5_TRACKING_FACTOR * v["rms_clf"]
+    tracks = v["rms_inside"] <= C5_TRACKING_FACTOR * v["rms_clf_inside"]
     return _three(_safe(v) and tracks, _safe(v))
 
 
 def _describe_c5(v):
-    return (f"{_safety_text(v['safety'])}; RMS distance to the leader clipped to the box "
-            f"after t = {AFTER_S:g} s {v['rms_reachable']:.3f} (0 is the best a safe "
-            f"controller can do), against {v['rms_clf']:.3f} for the unconstrained CLF-only "
-            f"run; RMS error from the leader {v['rms_inside']:.3f} while it is inside the box "
-            f"and distance to the clipped leader {v['rms_outside']:.3f} while it is outside")
+    return (f"{_safety_text(v['safety'])}; after t = {AFTER_S:g} s, while the leader is "
+            f"inside the box, RMS error from the leader {v['rms_inside']:.3f} against "
+            f"{v['rms_clf_inside']:.3f} for the unconstrained CLF-only run "
+            f"({v['rms_inside'] / v['rms_clf_inside']:.2f} times); while it is outside, "
+            f"distance to the clipped leader {v['rms_outside']:.3f}; over the whole window, "
+            f"distance to the clipped leader {v['rms_reachable']:.3f} against "
+            f"{v['rms_clf']:.3f} for CLF-only's error from the leader")
 
 
 # --------------------------------------------------------------------------- C6
@@ -221,18 +257,29 @@ def _shortfalls(v):
     return [min(p, v["leader_peak"]) - r for p, r in zip(v["p"], v["reach"], strict=True)]
 
 
+def _limit_gaps(v):
+    """How far each agent stays short of its consensus limit (negative: beyond it)."""
+    return [lim - r for lim, r in zip(v["limits"], v["reach"], strict=True)]
+
+
 def _judge_c8(v):
     held_back = max(_shortfalls(v)) > C8_SHORTFALL
-    return _three(_safe(v) and held_back, _safe(v))
+    by_neighbours = max(_limit_gaps(v)) <= C8_REACH_TOLERANCE
+    return _three(_safe(v) and held_back and by_neighbours, _safe(v))
 
 
 def _describe_c8(v):
     reach = ", ".join(f"{r:.2f}" for r in v["reach"])
     bounds = ", ".join(f"{p:g}" for p in v["p"])
     worst = max(range(len(v["reach"])), key=lambda i: _shortfalls(v)[i])
+    limits = ", ".join(f"{x:.2f}" for x in v["limits"])
+    gaps = _limit_gaps(v)
+    far = max(range(len(gaps)), key=lambda i: gaps[i])
     return (f"{_safety_text(v['safety'])}; max |x_i1| per agent: {reach} (bounds {bounds}; "
             f"the leader reaches {v['leader_peak']:.2f}); agent {worst + 1} stays "
-            f"{_shortfalls(v)[worst]:.2f} short of where its own bound would let it go")
+            f"{_shortfalls(v)[worst]:.2f} short of where its own bound would let it go; "
+            f"where its own and its neighbours' bounds let each go: {limits}, agent "
+            f"{far + 1} the furthest from it ({gaps[far]:.3f} short)")
 
 
 # --------------------------------------------------------------------------- C9
@@ -290,11 +337,13 @@ CLAIMS = {c.key: c for c in [
           _judge_c4, _describe_c4, "03_constraint_families", "c4"),
     Claim("C5", "Fig. 3: QP2 keeps all constraints; agents track only where the leader is "
           "inside [-3, 3]",
-          "bound excess, barrier minima and infeasible steps of Fig. 3's run; its RMS distance "
-          "to the leader clipped to the box after t = 25 s, against the CLF-only run",
-          f"reproduced when there is {_SAFE_SENTENCE}, and the RMS distance to the clipped "
-          f"leader is at most {C5_TRACKING_FACTOR:g} times the unconstrained CLF-only run's "
-          "RMS error; partly when safe but tracking worse; not reproduced when a bound is "
+          "bound excess, barrier minima and infeasible steps of Fig. 3's run; its RMS error "
+          f"from the leader after t = {AFTER_S:g} s while the leader is inside the box, against "
+          "the CLF-only run's over the same samples",
+          f"reproduced when there is {_SAFE_SENTENCE}, and while the leader is inside the box "
+          f"(t >= {AFTER_S:g} s) QP2 tracks it: its RMS error from the leader is at most "
+          f"{C5_TRACKING_FACTOR:g} times the unconstrained CLF-only run's over the same "
+          "samples; partly when safe but tracking worse; not reproduced when a bound is "
           "exceeded or a QP is infeasible",
           _judge_c5, _describe_c5, "05_qp2_safe_tracking", "c5"),
     Claim("C6", "Fig. 4: with the leader's information and the dynamics known the inputs are "
@@ -315,11 +364,14 @@ CLAIMS = {c.key: c for c in [
           _judge_c7, _describe_c7, "06_position_bounds", "c7"),
     Claim("C8", "Fig. 6: with p = [2, 3, 2, 4, 2] not every agent can follow the leader, yet "
           "all stay safe",
-          "bound excess and infeasible steps of Fig. 6's run, and how far each agent gets",
-          f"reproduced when there is {_SAFE_SENTENCE}, and some agent stays more than "
-          f"{C8_SHORTFALL:g} short of the nearer of its own bound and the leader's peak (held "
-          "back by its neighbours, not only by its box); partly when safe but every agent "
-          "gets as far as its box allows; not reproduced when unsafe",
+          "bound excess and infeasible steps of Fig. 6's run, how far each agent gets, and "
+          "where its own and its neighbours' bounds let it go (the box-constrained consensus "
+          "with the leader at its peak)",
+          f"reproduced when there is {_SAFE_SENTENCE}, some agent stays more than "
+          f"{C8_SHORTFALL:g} short of the nearer of its own bound and the leader's peak, and "
+          f"every agent gets within {C8_REACH_TOLERANCE:g} of where its own and its "
+          "neighbours' bounds let it go (held back by its neighbours, not by standing still); "
+          "partly when safe but not so; not reproduced when unsafe",
           _judge_c8, _describe_c8, "06_position_bounds", "c8"),
     Claim("C9", "The local QP solve time is below 0.05 s",
           "the distribution of wall times per agent-QP of both solvers, with Python's garbage "

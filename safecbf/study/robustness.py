@@ -367,8 +367,8 @@ def claim_values(key: str, row: Mapping) -> dict:
     """Build the measurement claim ``key``'s criterion reads from one draw's runs.
 
     The same keys the claim's notebook records (see :mod:`safecbf.study.claims`); the few that
-    only the sentence uses and a summary run does not keep (QP1's gap width, C5's RMS split
-    by where the leader is) are NaN.
+    only the sentence uses and a summary run does not keep (QP1's gap width, C5's RMS while
+    the leader is outside the box) are NaN.
 
     Parameters
     ----------
@@ -412,7 +412,9 @@ def _claim_values(key: str, row: Mapping) -> dict:
     if key == "C5":
         return {"safety": _safety(row, "qp2_p3"),
                 "rms_reachable": float(row["qp2_p3_reachable_tracking_rms"]),
-                "rms_clf": float(row["clf_tracking_rms"]), "rms_inside": math.nan,
+                "rms_clf": float(row["clf_tracking_rms"]),
+                "rms_inside": float(row["qp2_p3_inside_tracking_rms"]),
+                "rms_clf_inside": float(row["clf_inside_tracking_rms"]),
                 "rms_outside": math.nan}
     if key == "C7":
         return {"safety": _safety(row, "qp2_p5"), "rms": float(row["qp2_p5_tracking_rms"]),
@@ -420,7 +422,8 @@ def _claim_values(key: str, row: Mapping) -> dict:
                 "clf_max_abs_x1": float(_per_agent(row["clf_max_abs_x1"]).max())}
     return {"safety": _safety(row, "qp2_fig6"),
             "reach": _per_agent(row["qp2_fig6_max_abs_x1"]).tolist(), "p": list(P_FIG6),
-            "leader_peak": float(row["qp2_fig6_leader_peak"])}
+            "leader_peak": float(row["qp2_fig6_leader_peak"]),
+            "limits": _per_agent(row["qp2_fig6_consensus_limits"]).tolist()}
 
 
 def judge_table(table):

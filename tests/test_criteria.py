@@ -1,0 +1,177 @@
+"""The ledger's criteria discriminate: each threshold pinned by a case just inside and just
+outside it, and deliberately wrong controllers (frozen, unconstrained) rejected on the runs
+themselves."""
+
+import math
+
+import numpy as np
+import pytest
+
+import safecbf
+from safecbf import ScenarioError
+from safecbf.control.rows import CONTROLLERS, Controller
+from safecbf.model import constraints as C
+from safecbf.model import disturbances as D
+from safecbf.model.scenarios import paper
+from safecbf.study import claims
+
+SAFE = {"position_excess": 0.0, "position_excess_between_samples": 0.0, "velocity_excess": 0.0,
+        "input_excess": 0.0, "infeasible_steps": 0, "min_h_plus": 0.07, "min_h_minus": 0.09,
+        "min_h_s": 5.1}
+
+
+def c5(rms_inside, rms_clf_inside=0.5):
+    return {"safety": SAFE, "rms_reachable": 0.7, "rms_clf": 0.39, "rms_inside": rms_inside,
+            "rms_clf_inside": rms_clf_inside, "rms_outside": 0.43}
+
+
+def c8(reach, limits=(2.0,) * 5, p=(2, 3, 2, 4, 2)):
+    return {"safety": SAFE, "reach": list(reach), "p": list(p), "leader_peak": 4.0,
+            "limits": list(limits)}
+
+
+# --------------------------------------------------------------------------- thresholds
+@pytest.mark.parametrize(("ratio", "verdict"), [(1.99, "reproduced"), (2.0, "reproduced"),
+                                                (2.01, "partly")])
+def test_c5_tracking_factor_just_inside_and_outside(ratio, verdict):
+    assert claims.judge("C5", c5(ratio * 0.5)) == verdict
+
+
+@pytest.mark.parametrize(("shortfall", "verdict"), [(0.45, "partly"), (0.55, "reproduced")])
+def test_c8_shortfall_just_inside_and_outside(shortfall, verdict):
+    """Agent 4 (p = 4, leader peak 4) stays `shortfall` short; its limit allows that."""
+    reach = [1.97, 2.95, 1.97, 4.0 - shortfall, 1.97]  # the others 0.03 and 0.05 short
+    assert claims.judge("C8", c8(reach, limits=[2.0, 3.0, 2.0, 3.5, 2.0])) == verdict
+
+
+@pytest.mark.parametrize(("gap", "verdict"), [(0.09, "reproduced"), (0.11, "partly")])
+def test_c8_reach_tolerance_just_inside_and_outside(gap, verdict):
+    """Every agent held back (agent 4 by 2.0); agent 1 ends `gap` short of its limit 2."""
+    reach = [2.0 - gap, 1.98, 1.97, 1.99, 1.97]
+    assert claims.judge("C8", c8(reach)) == verdict
+
+
+def test_c8_an_agent_beyond_its_limit_is_not_short_of_it():
+    # Fig. 5's team overshoots its consensus limit 4 (4.27 reached, the leader's dynamics)
+    assert claims.judge("C8", c8([2.2, 2.3, 2.1, 2.4, 2.2])) == "reproduced"
+
+
+def test_rms_inside_box_is_over_the_late_samples_with_the_leader_inside():
+    """Written out: the window t >= 25 s and |x01| <= min p, with an error that changes at
+    t = 40 s and a leader that leaves the box for part of the window."""
+    t = np.arange(0.0, 50.0 + 1e-9, 0.5)
+    leader = np.where((t >= 30.0) & (t < 35.0), 3.5, 1.0)
+    err = np.where(t < 40.0, 1.0, 3.0)[:, None] * np.array([1.0, 2.0])
+    window = (t >= 25.0) & (np.abs(leader) <= 3.0)
+    want = math.sqrt(np.mean(err[window] ** 2))
+    assert claims.rms_inside_box(t, leader, err, [3.0, 4.0]) == pytest.approx(want, rel=1e-14)
+    assert want != pytest.approx(math.sqrt(np.mean(err[t >= 40.0] ** 2)))
+    assert math.isnan(claims.rms_inside_box(t, leader + 10.0, err, 3.0))
+
+
+def test_consensus_limits_are_the_clipped_consensus():
+    """A path 1 - 2 - 3 with only agent 1 seeing the leader at 4: by hand."""
+    a = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], dtype=float)
+    lead = [1.0, 0.0, 0.0]
+    # no bound binds: everyone reaches the leader
+    assert claims.consensus_limits(a, lead, [5, 5, 5], 4.0) == pytest.approx([4, 4, 4])
+    # agent 2 held at 1: agent 3 (p = 5) sits at its only neighbour, agent 1 at (4 + 1) / 2
+    assert claims.consensus_limits(a, lead, [5, 1, 5], 4.0) == pytest.approx([2.5, 1, 1])
+    # agent 1 held at 2: the others follow it
+    assert claims.consensus_limits(a, lead, [2, 3, 3], 4.0) == pytest.approx([2, 2, 2])
+    with pytest.raises(ScenarioError, match=r"agent 3 \(index 2\) has neither"):
+        claims.consensus_limits(np.zeros((3, 3)), [1.0, 1.0, 0.0], 3.0, 4.0)
+
+
+# --------------------------------------------------------------------------- real runs
+@C.jittable
+def frozen_rows(w, s):
+    """Two rows that leave only w = 0: a controller that never commands anything."""
+    return (w + 0.0 * s.x1, 0.0 * s.x1 - w)
+
+
+@C.jittable
+def unconstrained_rows(w, s):
+    """One row that always holds: the CLF condition alone, without even the input bound."""
+    return (1.0 + 0.0 * w + 0.0 * s.x1,)
+
+
+@pytest.fixture(scope="module")
+def runs():
+    CONTROLLERS["frozen_test"] = Controller(frozen_rows, ("w <= 0", "w >= 0"))
+    CONTROLLERS["unconstrained_test"] = Controller(unconstrained_rows, ("always",))
+    out = {"clf": safecbf.simulate(paper("fig1"), "clf")}
+    for ctrl in ("qp2", "frozen_test", "unconstrained_test"):
+        for fig in ("fig3", "fig5", "fig6"):
+            out[ctrl, fig] = safecbf.simulate(paper(fig), ctrl)
+    yield out
+    del CONTROLLERS["frozen_test"], CONTROLLERS["unconstrained_test"]
+
+
+def measurement(key, res, clf):
+    """The measurement the notebooks record (05, 06), built from the runs."""
+    safety = res.safety_margins()
+    if key == "C5":
+        p = float(res.p.min())
+        late = res.t >= claims.AFTER_S
+        outside = late & (np.abs(res.leader) > p)
+        return {"safety": safety,
+                "rms_reachable": res.tracking_rms(claims.AFTER_S, relative_to="reachable"),
+                "rms_clf": clf.tracking_rms(claims.AFTER_S),
+                "rms_inside": claims.rms_inside_box(res.t, res.leader, res.tracking_error, p),
+                "rms_clf_inside": claims.rms_inside_box(clf.t, clf.leader, clf.tracking_error,
+                                                        p),
+                "rms_outside": float(np.sqrt(np.mean(
+                    res.reachable_tracking_error[outside] ** 2)))}
+    if key == "C7":
+        return {"safety": safety, "rms": res.tracking_rms(claims.AFTER_S),
+                "rms_clf": clf.tracking_rms(claims.AFTER_S),
+                "clf_max_abs_x1": float(np.abs(clf.x1).max())}
+    sc = paper("fig6")
+    peak = float(np.abs(res.leader).max())
+    return {"safety": safety, "reach": np.abs(res.x1).max(axis=0).tolist(), "p": sc.p.tolist(),
+            "leader_peak": peak,
+            "limits": claims.consensus_limits(sc.adjacency, sc.leader_weights, sc.p, peak)}
+
+
+FIGURE = {"C5": "fig3", "C7": "fig5", "C8": "fig6"}
+
+
+@pytest.mark.parametrize("key", ["C5", "C7", "C8"])
+def test_qp2_reproduces_and_the_wrong_controllers_do_not(runs, key):
+    fig = FIGURE[key]
+    assert claims.judge(key, measurement(key, runs["qp2", fig], runs["clf"])) == "reproduced"
+    frozen = measurement(key, runs["frozen_test", fig], runs["clf"])
+    assert frozen["safety"]["infeasible_steps"] == 0  # safe, by never moving: "partly"
+    assert claims.judge(key, frozen) == "partly"
+    unconstrained = measurement(key, runs["unconstrained_test", fig], runs["clf"])
+    assert claims.judge(key, unconstrained) == "not reproduced"
+
+
+def test_todays_numbers_of_c5_and_c8(runs):
+    """What the ledger says, and how far from each threshold it is."""
+    v5 = measurement("C5", runs["qp2", "fig3"], runs["clf"])
+    assert v5["rms_inside"] == pytest.approx(0.929, abs=1e-3)
+    assert v5["rms_clf_inside"] == pytest.approx(0.563, abs=1e-3)
+    v8 = measurement("C8", runs["qp2", "fig6"], runs["clf"])
+    assert v8["limits"] == pytest.approx([2.0] * 5)
+    gaps = np.subtract(v8["limits"], v8["reach"])
+    assert np.all((gaps > 0.02) & (gaps < 0.04))  # 0.03 short: inside the tolerance 0.1
+    frozen = measurement("C8", runs["frozen_test", "fig6"], runs["clf"])
+    assert np.subtract(frozen["limits"], frozen["reach"]).max() == pytest.approx(1.8)
+
+
+# --------------------------------------------------------------------------- the band
+@pytest.mark.parametrize(("over", "refused"), [(1e-9, True), (1e-14, False)])
+def test_a_drift_just_outside_its_band_is_refused_and_rounding_is_not(over, refused):
+    """BAND_RTOL (1e-12 relative) tolerates rounding only: 1e-9 outside is outside."""
+    base = paper("fig3").replace(true_mass=None, T=0.01)
+    edge = base.f_hat + base.alpha * (1 + over)
+    def run():
+        return safecbf.simulate(base.replace(disturbance=lambda t, x1, x2: edge), "qp2")
+
+    if refused:
+        with pytest.raises(D.DisturbanceError, match=r"agent 1 \(index 0\) at t = 0 s"):
+            run()
+    else:
+        assert run().steps_completed == 10
