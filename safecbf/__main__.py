@@ -9,7 +9,7 @@ import sys
 import traceback
 from pathlib import Path
 
-from .errors import SafeCBFError
+from .errors import SafeCBFError, Terminated
 
 DESCRIPTION = """\
 Safe consensus tracking with CLF/CBF quadratic programs: a reproduction of
@@ -45,8 +45,7 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-class _Terminated(KeyboardInterrupt):
-    """SIGTERM, handled like Ctrl-C so that a run in progress is saved."""
+_Terminated = Terminated  # SIGTERM, handled like Ctrl-C so that a run in progress is saved
 
 
 def _on_sigterm(signum, frame):
@@ -426,10 +425,11 @@ def _report(args) -> int:
     try:
         build_report(args.out, edition="teacher" if args.teacher else "student",
                      jobs=args.jobs)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         if args.debug:
             raise
-        return 130  # build_report said "interrupted" and that the previous report is kept
+        # build_report said "interrupted" (or "terminated") and that the previous report is kept
+        return 143 if isinstance(exc, Terminated) else 130
     return 0
 
 

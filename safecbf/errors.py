@@ -21,7 +21,7 @@ from __future__ import annotations
 
 __all__ = [
     "InfeasibleStepError", "ResultFileError", "SafeCBFError", "SamplingBoundWarning",
-    "ScenarioError", "SolverFailureError",
+    "ScenarioError", "SolverFailureError", "Terminated",
 ]
 
 
@@ -132,4 +132,12 @@ class SamplingBoundWarning(UserWarning):
 
     Issued once per run of :func:`safecbf.simulate` with ``beyond_sampling_bound=True``;
     the same sentence is kept in the result's ``metadata["warnings"]``.
+    """
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (or a closed terminal's SIGHUP), handled as Ctrl-C is, so that work is kept.
+
+    The command line raises it from its signal handler; every writer treats it as an
+    interruption and says "terminated"; the exit status is 143.
     """

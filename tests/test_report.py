@@ -442,6 +442,61 @@ def test_ctrl_c_keeps_the_previous_report(report, tmp_path, sigint_ignored):
     assert not any(alive(pid) for pid in pids), pids  # the kernel and what it started
 
 
+def test_sigterm_answers_143_and_keeps_the_previous_report(report, tmp_path):
+    """``python -m safecbf report`` stopped by SIGTERM says "terminated" and exits 143, as
+    ``simulate`` and ``sweep`` do; the previous report stays."""
+    started = tmp_path / "started"
+    notebooks = tmp_path / "notebooks"
+    notebooks.mkdir()
+    sleeping_notebook(notebooks / "slow.ipynb", started)
+    out = tmp_path / "build"
+    shutil.copytree(report.parent, out)
+    before = (out / "index.html").read_text()
+    code = ("import sys\nfrom pathlib import Path\nimport safecbf.pages.report as R\n"
+            f"R.NOTEBOOKS = Path({str(notebooks)!r})\n"
+            "from safecbf.__main__ import main\n"
+            f"sys.exit(main(['report', '--out', {str(out)!r}]))\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not started.exists() and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+        assert started.exists(), proc.communicate()
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143, (stdout, stderr)
+    assert stderr.strip().splitlines()[-1] == f"terminated: the report in {out} was not changed"
+    assert (out / "index.html").read_text() == before
+
+
+def test_a_report_directory_holding_a_users_file_is_refused(tmp_path, capsys):
+    """The marker lists what the build wrote; anything else in the directory refuses the
+    build, named, and nothing is touched (the user's file used to be deleted)."""
+    from safecbf.__main__ import main
+    from safecbf.pages.report import _check_target, _write_marker
+
+    out = tmp_path / "build"
+    (out / "mathjax" / "fonts").mkdir(parents=True)
+    (out / "index.html").write_text("report")
+    (out / "mathjax" / "fonts" / "a.woff").write_text("")
+    _write_marker(out)
+    _check_target(out)  # only what the build wrote: it may be replaced
+    for foreign in ("my-notes.txt", "mathjax/fonts/mine.css", "drafts"):
+        path = out / foreign
+        path.mkdir() if foreign == "drafts" else path.write_text("mine")
+        with pytest.raises(ReportError, match=rf"holds files that safecbf did not write "
+                                              rf"\({re.escape(foreign)}\); nothing was touched"):
+            _check_target(out)
+        assert main(["report", "--out", str(out)]) == 2  # refused before any notebook runs
+        assert foreign in capsys.readouterr().err
+        assert path.exists() and (out / "index.html").read_text() == "report"
+        path.rmdir() if foreign == "drafts" else path.unlink()
+    _check_target(out)
+
+
 @pytest.mark.browser
 @pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed")
 def test_report_renders_in_headless_chromium(report):

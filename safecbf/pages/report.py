@@ -38,7 +38,7 @@ import threading
 import time
 from pathlib import Path
 
-from ..errors import SafeCBFError
+from ..errors import SafeCBFError, Terminated
 from ..files import swap_directory
 from ..model.scenarios import CAPTIONS, FIG4_REASONS, FIGURES, PAPER_CONTROLLER, REASONS, paper
 from ..run.result_file import versions
@@ -111,13 +111,39 @@ def _check_target(out: Path, marker: str = MARKER, what: str = "report",
     if out.exists() and not out.is_dir():
         raise error(f"--out {out} is a file, not a directory; the {what} is a directory: "
                     f"choose a new directory, an empty one or an earlier {what}")
-    if out.is_dir() and not (out / marker).exists():
+    if not out.is_dir():
+        return
+    if not (out / marker).exists():
         foreign = sorted(p.name for p in out.iterdir())
-        if foreign:
-            shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
-            raise error(
-                f"--out {out} holds files that safecbf did not write ({shown}); nothing was "
-                f"touched. Choose a new or empty directory, or one holding an earlier {what}")
+    else:
+        listed = _listed(out / marker)
+        foreign = [] if listed is None else sorted(
+            str(p.relative_to(out)) for p in out.rglob("*")
+            if str(p.relative_to(out)) not in listed and p.name != marker)
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+        raise error(
+            f"--out {out} holds files that safecbf did not write ({shown}); nothing was "
+            f"touched. Move them out, or choose a new or empty directory, or one holding only "
+            f"an earlier {what}")
+
+
+def _listed(marker: Path) -> set | None:
+    """Return the entries a report's marker lists (None: a marker from before it listed any)."""
+    try:
+        data = json.loads(marker.read_text())
+    except (OSError, ValueError):
+        return None
+    files = data.get("files") if isinstance(data, dict) else None
+    return set(files) if isinstance(files, list) else None
+
+
+def _write_marker(directory: Path) -> None:
+    """Write the report's marker, listing every entry of ``directory`` (it is the build's)."""
+    entries = sorted(str(p.relative_to(directory)) for p in directory.rglob("*"))
+    (directory / MARKER).write_text(json.dumps(
+        {"written_by": "safecbf: `python -m safecbf report` may replace this directory while "
+                       "it holds only what is listed here", "files": entries}, indent=1) + "\n")
 
 
 @contextlib.contextmanager
@@ -674,8 +700,7 @@ def _build_into(tmp: Path, notebooks: list[Path], timeout: int, edition: str,
     shutil.copy(REPORTS / "style.css", tmp / "style.css")
     index = render_index(records, timings, pages, time.perf_counter() - start, edition)
     (tmp / "index.html").write_text(index, encoding="utf-8")
-    (tmp / MARKER).write_text("This directory is a report written by safecbf; "
-                              "`python -m safecbf report` may replace it.\n")
+    _write_marker(tmp)
 
 
 def build_report(out="reports/build", notebooks: list[Path] | None = None,
@@ -748,9 +773,9 @@ def build_report(out="reports/build", notebooks: list[Path] | None = None,
         try:
             _build_into(tmp, notebooks, timeout, edition, start, executed, jobs)
             swap_directory(tmp, out)
-        except KeyboardInterrupt:
-            print(f"interrupted: the report in {out} was not changed", file=sys.stderr,
-                  flush=True)
+        except KeyboardInterrupt as exc:
+            word = "terminated" if isinstance(exc, Terminated) else "interrupted"
+            print(f"{word}: the report in {out} was not changed", file=sys.stderr, flush=True)
             raise
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
