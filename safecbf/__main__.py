@@ -10,6 +10,7 @@ import traceback
 from pathlib import Path
 
 from .errors import SafeCBFError, Terminated
+from .files import check_destination, rescue_path
 
 DESCRIPTION = """\
 Safe consensus tracking with CLF/CBF quadratic programs: a reproduction of
@@ -127,6 +128,8 @@ def _build_parser() -> argparse.ArgumentParser:
     swp.add_argument("file", help="the sweep description (.toml or .json)")
     swp.add_argument("--out", required=True, metavar="TABLE",
                      help="table to write: .csv, or .parquet (needs pyarrow)")
+    swp.add_argument("--force", action="store_true",
+                     help="replace --out even if it is not a table safecbf wrote")
     swp.add_argument("--workers", type=int, help="local processes (default: the file's, "
                                                  "else every core)")
     swp.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
@@ -145,6 +148,8 @@ def _build_parser() -> argparse.ArgumentParser:
     rob.add_argument("--seed", type=int, default=0, help="seed of the draws (default 0)")
     rob.add_argument("--out", required=True, metavar="TABLE",
                      help="table to write: .parquet (needs pyarrow) or .csv")
+    rob.add_argument("--force", action="store_true",
+                     help="replace --out even if it is not a table safecbf wrote")
     rob.add_argument("--workers", type=int, help="local processes (default: every core)")
     rob.add_argument("--T", type=float, default=50.0,
                      help="horizon in seconds (default 50, the paper's)")
@@ -350,9 +355,36 @@ def _check_table_name(out: str) -> str | None:
     return None
 
 
+def _is_table(path: Path) -> bool:
+    """Return whether ``path`` is a sweep or robustness table safecbf wrote (its columns)."""
+    try:
+        if path.suffix.lower() == ".parquet":
+            import pyarrow.parquet as pq
+
+            names = pq.read_schema(path).names
+        else:
+            with open(path, encoding="utf-8", errors="replace") as f:
+                names = f.readline().rstrip("\r\n").split(",")
+    except Exception:  # unreadable, foreign: not ours
+        return False
+    return any(n.endswith("max_position_excess") for n in names) and \
+        any(n == "error" or n.endswith("_error") for n in names)
+
+
+def _partial_path(out: str) -> str:
+    """Return where an interrupted sweep's rows go: beside the table, never over a user's file."""
+    path = Path(out)
+    candidate, k = path.with_name(f"{path.stem}.partial{path.suffix}"), 1
+    while candidate.exists() and not _is_table(candidate):
+        candidate = path.with_name(f"{path.stem}.partial-{k}{path.suffix}")
+        k += 1
+    return str(candidate)
+
+
 def _write_table(table, out: str, complete: bool = True) -> None:
     """Write ``table`` to ``out`` atomically (a partial one with its scenarios' positions)."""
     path = Path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         if out.lower().endswith(".parquet"):
@@ -372,6 +404,7 @@ def _sweep(args) -> int:
     if problem:
         print(f"error: {problem}", file=sys.stderr)
         return 2
+    check_destination(out, _is_table, "sweep table", args.force)
     spec = read_sweep_file(args.file)
     workers = args.workers or spec["workers"]
     try:
@@ -380,9 +413,12 @@ def _sweep(args) -> int:
     except BaseException as exc:  # Ctrl-C included: keep the finished rows
         part = getattr(exc, "partial_result", None)
         if part is not None and len(part):  # next to the table, never over a complete one
-            path = Path(out)
-            partial = str(path.with_name(f"{path.stem}.partial{path.suffix}"))
-            _write_table(part, partial, complete=False)
+            partial = _partial_path(out)
+            try:
+                _write_table(part, partial, complete=False)
+            except OSError:  # the folder filled up or went away meanwhile: rows kept anyway
+                partial = str(rescue_path(Path(partial).name))
+                _write_table(part, partial, complete=False)
             print(f"{len(part)} of {len(spec['scenarios'])} scenarios finished, saved to "
                   f"{partial} (column 'scenario': their positions in the sweep)",
                   file=sys.stderr)
@@ -390,7 +426,7 @@ def _sweep(args) -> int:
     try:
         _write_table(table, out)
     except Exception as exc:  # the sweep ran: keep its rows whatever the writer says
-        rescue = str(Path(out).with_name(f"{Path(out).stem}.unsaved.csv"))
+        rescue = str(rescue_path(f"{Path(out).stem}.unsaved.csv"))
         _write_table(table, rescue)
         raise SafeCBFError(f"could not write {out} ({type(exc).__name__}: {exc}); the table "
                            f"is in {rescue}") from exc
@@ -407,6 +443,7 @@ def _robustness(args) -> int:
     if problem:
         print(f"error: {problem}", file=sys.stderr)
         return 2
+    check_destination(args.out, _is_table, "robustness table", args.force)
     table = robustness.study(args.draws, seed=args.seed, workers=args.workers,
                              progress=args.progress, T=args.T, after=args.after)
     summary = robustness.summarize(table, robustness.verdicts_of(table))

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 __all__ = [
     "InfeasibleStepError", "ResultFileError", "SafeCBFError", "SamplingBoundWarning",
-    "ScenarioError", "SolverFailureError", "Terminated",
+    "DestinationError", "ScenarioError", "SolverFailureError", "Terminated",
 ]
 
 
@@ -140,4 +140,12 @@ class Terminated(KeyboardInterrupt):
 
     The command line raises it from its signal handler; every writer treats it as an
     interruption and says "terminated"; the exit status is 143.
+    """
+
+
+class DestinationError(SafeCBFError):
+    """A place to write that cannot be used: a file safecbf did not write, a folder, no access.
+
+    Raised before any work starts, so that nothing is computed for a table that could not be
+    kept, and nothing of the user's is replaced.
     """

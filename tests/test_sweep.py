@@ -372,13 +372,14 @@ def test_cli_sweep_interrupted_keeps_the_finished_rows(tmp_path, monkeypatch, ca
                 raise KeyboardInterrupt
 
     monkeypatch.setattr(progress, "update", interrupt_on_second)
-    out.write_text("a complete table of an earlier sweep\n")
+    earlier = "name,max_position_excess,error\nan earlier sweep's complete table,0.0,\n"
+    out.write_text(earlier)
     assert main(["sweep", str(spec), "--out", str(out)]) == 130
     err = capsys.readouterr().err
     partial = tmp_path / "table.partial.csv"
     assert f"2 of 3 scenarios finished, saved to {partial}" in err
     assert err.strip().endswith("interrupted")
-    assert out.read_text() == "a complete table of an earlier sweep\n"  # never overwritten
+    assert out.read_text() == earlier  # never overwritten by a partial table
     table = pd.read_csv(partial)
     assert list(table["scenario"]) == [0, 1] and table["error"].isna().all()
 
@@ -393,3 +394,70 @@ def test_a_parameter_equal_for_some_scenarios_and_per_agent_for_others_is_text(t
     assert table["p"].tolist() == ["4.0", "[4.0, 4.5, 5.0, 5.5, 6.0]"]  # one type per column
     _write_table(table, str(tmp_path / "t.parquet"))
     assert pd.read_parquet(tmp_path / "t.parquet")["p"].tolist() == table["p"].tolist()
+
+
+# --------------------------------------------------------------------------- destinations
+def _spec(tmp_path):
+    spec = tmp_path / "sweep.toml"
+    spec.write_text('base = "fig3"\nn = 2\nseed = 2\nworkers = 1\n[overrides]\nT = 0.2\n'
+                    '[ranges]\np = [2.5, 4.0]\n')
+    return spec
+
+
+def test_cli_sweep_never_replaces_a_users_file_and_checks_the_place_first(tmp_path, capsys,
+                                                                          monkeypatch):
+    """A table is written over only a table safecbf wrote; a user's CSV, a folder, a path under
+    a file or a read-only folder is refused before any scenario runs, and nothing is touched."""
+    import os
+
+    import safecbf.run.sweeps as sweeps_module
+    from safecbf.__main__ import main
+
+    ran = []
+    real = sweeps_module.sweep
+    monkeypatch.setattr(sweeps_module, "sweep", lambda *a, **k: ran.append(1) or real(*a, **k))
+    spec = _spec(tmp_path)
+    mine = tmp_path / "grades.csv"
+    mine.write_text("student,grade\nada,20\n")
+    under_file = tmp_path / "grades.csv" / "t.csv"
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    (tmp_path / "folder.csv").mkdir()
+    cases = [(mine, "exists and is not a sweep table safecbf wrote; nothing was touched"),
+             (tmp_path / "folder.csv", "is a directory"),
+             (under_file, "is a file, not a folder")]
+    if os.geteuid() != 0:  # root writes anywhere
+        cases.append((locked / "t.csv", "cannot write in"))
+    for out, message in cases:
+        assert main(["sweep", str(spec), "--out", str(out)]) == 2, out
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
+    assert ran == [] and mine.read_text() == "student,grade\nada,20\n"
+    # a table safecbf wrote is replaced; --force replaces the user's file when asked
+    ours = tmp_path / "new" / "sweep.csv"  # its folder is made
+    assert main(["sweep", str(spec), "--out", str(ours)]) == 0
+    assert main(["sweep", str(spec), "--out", str(ours)]) == 0
+    assert main(["sweep", str(spec), "--out", str(mine), "--force"]) == 0
+    assert "max_position_excess" in mine.read_text().splitlines()[0]
+
+
+def test_interrupted_rows_never_go_over_a_users_file_and_a_failed_write_is_rescued(
+        tmp_path, monkeypatch, capsys):
+    import pandas as pd
+
+    import safecbf.__main__ as cli
+
+    out = tmp_path / "t.csv"
+    users = tmp_path / "t.partial.csv"
+    users.write_text("my,own\n1,2\n")
+    assert cli._partial_path(str(out)) == str(tmp_path / "t.partial-1.csv")
+    table = pd.DataFrame({"max_position_excess": [0.0], "error": [None]})
+    cli._write_table(table, str(tmp_path / "t.partial-1.csv"), complete=False)
+    assert cli._partial_path(str(out)) == str(tmp_path / "t.partial-1.csv")  # ours: replaced
+    assert users.read_text() == "my,own\n1,2\n"
+    # the rescue goes where it can be written, with a fresh name
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "t.unsaved.csv").write_text("older rescue")
+    from safecbf.files import rescue_path
+    assert rescue_path("t.unsaved.csv") == tmp_path / "t.unsaved-1.csv"
