@@ -175,3 +175,27 @@ def test_a_drift_just_outside_its_band_is_refused_and_rounding_is_not(over, refu
             run()
     else:
         assert run().steps_completed == 10
+
+
+def test_bound_use_is_the_largest_fraction_of_each_bound_over_the_run():
+    res = safecbf.simulate(paper("fig6").replace(T=8.0), "qp2")
+    use = res.bound_use()
+    want = {"position": np.max(np.abs(res.x1) / res.p),
+            "velocity": np.max(np.abs(res.x2) / res.v),
+            "input": np.max(np.abs(res.u) / res.q)}
+    for k in want:
+        assert use[k] == pytest.approx(want[k], rel=1e-14, abs=0), k
+    assert 0.5 < use["position"] < 1.0 and use["velocity"] < 0.95
+
+
+def test_the_ledger_says_which_bound_a_run_never_approached():
+    safety = {"position_excess": 0.0, "position_excess_between_samples": 0.0,
+              "velocity_excess": 0.0, "input_excess": 0.0, "infeasible_steps": 0,
+              "min_h_plus": 0.1, "min_h_minus": 0.1, "min_h_s": 0.1}
+    near = {"position": 0.977, "velocity": 0.951, "input": 1.0}
+    text = claims._closest_text({"safety": safety, "bound_use": near})
+    assert "position 97.7 %, velocity 95.1 %, input 100.0 %" in text and "never" not in text
+    idle = dict(near, velocity=0.949)
+    text = claims._closest_text({"safety": safety, "bound_use": idle})
+    assert "the velocity bound never came within 5 %" in text
+    assert claims._closest_text({"safety": safety}) == ""  # a robustness row has none

@@ -340,6 +340,24 @@ class SimulationResult:
         return {"position": maxima(self.x1, self.p), "velocity": maxima(self.x2, self.v),
                 "input": maxima(self.u, self.q)}
 
+    def bound_use(self) -> dict:
+        r"""Return how close the run came to each bound, as a fraction of it.
+
+        The largest :math:`|x_{i1}|/p_i`, :math:`|x_{i2}|/v_i` and :math:`|u_i|/q_i` over every
+        agent and sample (the input over every step), from the accumulators, so in
+        every record mode. 1 means a bound was reached; above 1 it was exceeded (by
+        :meth:`violations`' excess).
+
+        Returns
+        -------
+        dict
+            ``"position"``, ``"velocity"``, ``"input"`` -> float.
+        """
+        return {name: float(np.max(1.0 + self._acc(row) / bound))
+                for name, row, bound in (("position", "position_excess", self.p),
+                                         ("velocity", "velocity_excess", self.v),
+                                         ("input", "input_excess", self.q))}
+
     def infeasible_steps(self) -> dict:
         """Count and first occurrence of steps without a QP solution.
 

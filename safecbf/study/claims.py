@@ -110,6 +110,27 @@ def _safe(v: Mapping) -> bool:
             and s["infeasible_steps"] == 0)
 
 
+#: A bound counts as exercised by a run that comes within this fraction of it (claim C5's,
+#: C7's and C8's "keeps every constraint" says something about a bound only then).
+EXERCISED = 0.95
+
+
+def _closest_text(v: Mapping) -> str:
+    """Say how close the claim's run came to each bound, and which it never approached."""
+    use = v.get("bound_use")
+    if not use:
+        return ""
+    parts = ", ".join(f"{k} {100 * use[k]:.1f} %" for k in ("position", "velocity", "input"))
+    closest = max(use, key=use.get)
+    idle = [k for k in ("position", "velocity", "input") if use[k] < EXERCISED]
+    text = f"; closest to each bound (largest |x|/bound): {parts}, the {closest} bound closest"
+    if idle:
+        text += (f"; the {' and '.join(idle)} bound{'s' if len(idle) > 1 else ''} never came "
+                 f"within {100 * (1 - EXERCISED):.0f} %, so this run tests "
+                 f"{'them' if len(idle) > 1 else 'it'} little")
+    return text
+
+
 def _safety_text(s: Mapping) -> str:
     if (s["position_excess"] == s["position_excess_between_samples"] == s["velocity_excess"]
             == s["input_excess"] == 0.0):
@@ -216,7 +237,8 @@ def _judge_c5(v):
 
 
 def _describe_c5(v):
-    return (f"{_safety_text(v['safety'])}; after t = {AFTER_S:g} s, while the leader is "
+    return (f"{_safety_text(v['safety'])}{_closest_text(v)}; after t = {AFTER_S:g} s, while "
+            f"the leader is "
             f"inside the box, RMS error from the leader {v['rms_inside']:.3f} against "
             f"{v['rms_clf_inside']:.3f} for the unconstrained CLF-only run "
             f"({v['rms_inside'] / v['rms_clf_inside']:.2f} times); while it is outside, "
@@ -246,7 +268,8 @@ def _judge_c7(v):
 
 
 def _describe_c7(v):
-    return (f"{_safety_text(v['safety'])}; RMS error from the leader after t = {AFTER_S:g} s "
+    return (f"{_safety_text(v['safety'])}{_closest_text(v)}; RMS error from the leader after "
+            f"t = {AFTER_S:g} s "
             f"{v['rms']:.3f}, against {v['rms_clf']:.3f} for the unconstrained CLF-only run "
             f"(which reaches |x_i1| = {v['clf_max_abs_x1']:.2f})")
 
@@ -275,7 +298,8 @@ def _describe_c8(v):
     limits = ", ".join(f"{x:.2f}" for x in v["limits"])
     gaps = _limit_gaps(v)
     far = max(range(len(gaps)), key=lambda i: gaps[i])
-    return (f"{_safety_text(v['safety'])}; max |x_i1| per agent: {reach} (bounds {bounds}; "
+    return (f"{_safety_text(v['safety'])}{_closest_text(v)}; max |x_i1| per agent: {reach} "
+            f"(bounds {bounds}; "
             f"the leader reaches {v['leader_peak']:.2f}); agent {worst + 1} stays "
             f"{_shortfalls(v)[worst]:.2f} short of where its own bound would let it go; "
             f"where its own and its neighbours' bounds let each go: {limits}, agent "
