@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 export MPLBACKEND := Agg
 
-.PHONY: venv test lint report report-teacher course lab lab-teacher warm bench freeze clean
+.PHONY: venv test check lint report report-teacher course lab lab-teacher warm bench freeze clean
 
 venv: $(VENV)/.installed
 
@@ -20,6 +20,14 @@ lint: venv
 
 test: lint
 	$(PY) -m pytest
+
+# The edit-test loop: ruff and the library's tests, without the pages' tests (notebooks,
+# report, course, browser) or the slow ones (long runs, fresh processes, worker pools); about
+# two minutes once the kernels are compiled. make test runs everything.
+PAGES_TESTS := tests/test_notebooks.py tests/test_report.py tests/test_site.py \
+               tests/test_course.py tests/test_classroom.py
+check: lint
+	$(PY) -m pytest -q -m "not slow" $(addprefix --ignore=,$(PAGES_TESTS))
 
 report: venv
 	@$(PY) -m safecbf report

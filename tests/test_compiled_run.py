@@ -37,6 +37,7 @@ def mixed_team():
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["fig1", "fig2", "fig3", "fig4", "fig5", "fig6"])
 def test_compiled_run_is_the_step_by_step_run_on_every_paper_scenario(name):
     sc = paper(name).replace(T=13.0 if name == "fig2" else 3.0)  # fig2: past QP1's failure
@@ -47,6 +48,7 @@ def test_compiled_run_is_the_step_by_step_run_on_every_paper_scenario(name):
         assert (a.status != 0).any()
 
 
+@pytest.mark.slow
 def test_full_length_compiled_run_is_the_step_by_step_run():
     sc = paper("fig3")
     agree(simulate(sc, "qp2"), simulate(sc, "qp2", compiled=False))
@@ -72,6 +74,7 @@ def braking_rows_only(w, s):
     return (C.braking_cbf_plus(w, s), C.braking_cbf_minus(w, s), upper, lower)
 
 
+@pytest.mark.slow
 def test_a_user_controller_runs_compiled(monkeypatch):
     from safecbf.control.rows import CONTROLLERS, Controller
 
@@ -229,6 +232,7 @@ def test_record_every_keeps_every_kth_sample_and_all_metrics():
         simulate(sc, "qp2", record="all")
 
 
+@pytest.mark.slow
 def test_threads_give_the_same_bits():
     sc = ring(64, T=0.5)
     one, two = simulate(sc, "qp2", threads=1), simulate(sc, "qp2", threads=2)
@@ -309,6 +313,7 @@ def _run_driver(tmp_path, cache):
     return json.loads(out.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_disk_cache_serves_a_new_process_and_never_stale_code(tmp_path):
     cache = tmp_path / "cache"
     (tmp_path / "my_controller.py").write_text(USER_MODULE.format(gain=1.0))
@@ -354,6 +359,7 @@ def test_the_cache_key_sees_global_arrays_and_tuples(tmp_path):
     assert keys[0] == keys[1] and len(set(keys)) == 4
 
 
+@pytest.mark.slow
 def test_an_unwritable_cache_is_not_an_error(tmp_path):
     blocked = tmp_path / "file"
     blocked.write_text("not a directory")
@@ -388,6 +394,7 @@ def test_the_accumulator_functions_return_one_value_per_row_they_update():
     assert max(STATE_ROWS + INPUT_ROWS) < len(ACC_ROWS)
 
 
+@pytest.mark.slow
 def test_the_benchmark_floor_computes_the_runs_mathematics(mixed_team):
     """The bench's floor is the run without metrics, records and policy: the same states."""
     from safecbf.bench import mathematics_floor

@@ -195,6 +195,7 @@ def test_the_readme_layout_lists_every_file():
                               f"{sorted(listed - actual)}, which do not exist")
 
 
+@pytest.mark.slow
 def test_kernel_show_prints_the_module_that_runs(capsys):
     """``python -m safecbf kernel --show`` prints the very text the cache compiles, per part."""
     from pathlib import Path as _Path

@@ -44,7 +44,7 @@ def record_copying_notebook(path: Path, records: Path, fail_claim: str | None = 
     src = textwrap.dedent(f"""
         import json, os, shutil
         from pathlib import Path
-        from safecbf import claims
+        from safecbf.study import claims
         src, dst = Path({str(records)!r}), Path(os.environ["SAFECBF_RECORD_DIR"])
         for f in src.iterdir():
             shutil.copy(f, dst / f.name)

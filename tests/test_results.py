@@ -411,6 +411,7 @@ def test_cli_checks_out_before_the_run(tmp_path):
     assert time.monotonic() - start < 60  # a generous bound: no 50 000-step run happened
 
 
+@pytest.mark.slow
 def test_cli_out_directory_gets_the_run_inside(tmp_path):
     r = _cli("simulate", "fig3", "--T", "0.1", "--controller", "qp1", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr
@@ -469,6 +470,7 @@ def test_cli_errors_are_one_line(capsys, args, match):
     assert match in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_cli_ctrl_c_saves_the_partial_run_and_says_interrupted(tmp_path):
     out = tmp_path / "long"
     # Children of a shell started in the background inherit SIGINT ignored; restore the

@@ -158,6 +158,7 @@ def test_summary_and_ranges_are_stated(table):
     assert len(robustness.range_lines()) == len(robustness.RANGES) == len(robustness.REASONS)
 
 
+@pytest.mark.slow
 def test_cli_robustness_writes_a_table(tmp_path):
     out = tmp_path / "robustness.csv"
     r = subprocess.run([sys.executable, "-m", "safecbf", "robustness", "--draws", "2",

@@ -79,6 +79,7 @@ def test_brake_policy_applies_full_braking():
     assert np.allclose(r.w[bad], (-paper("fig2").w_max * np.sign(r.x2[:-1]))[bad])
 
 
+@pytest.mark.slow
 def test_clarabel_simulation_matches_exact_over_a_second():
     sc = paper("fig3").replace(T=1.0)
     a = simulate(sc, "qp2", solver="exact")
@@ -100,6 +101,7 @@ def test_steps_argument_is_checked():
         simulate(paper("fig3"), "qp2", steps=-1)
 
 
+@pytest.mark.slow
 def test_cli_prints_summary(tmp_path):
     out = subprocess.run(
         [sys.executable, "-m", "safecbf", "simulate", "fig2", "--T", "13", "--out",

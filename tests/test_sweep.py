@@ -159,6 +159,7 @@ def test_sweep_rows_equal_single_runs_in_one_process(scenarios):
     check_rows(sweep(scenarios, workers=1), scenarios)
 
 
+@pytest.mark.slow
 def test_sweep_on_two_local_processes(scenarios):
     table = sweep(scenarios, workers=2)
     assert table.attrs["workers"] == 2
@@ -179,6 +180,7 @@ def sweep_module():
     module.close_workers()  # whatever the test left, even when it failed
 
 
+@pytest.mark.slow
 def test_workers_are_kept_for_the_next_sweep_and_restarted_when_the_code_changes(
         scenarios, monkeypatch, sweep_module):
     first = sweep(scenarios, workers=2)
@@ -219,6 +221,7 @@ class DyingLeader:
         return CosineLeader()(t)
 
 
+@pytest.mark.slow
 def test_a_scenario_that_kills_its_worker_becomes_a_row(scenarios, sweep_module):
     dying = scenarios[1].replace(leader=DyingLeader(), name="dies")
     items = [scenarios[0], dying, *scenarios[2:]]
@@ -234,6 +237,7 @@ def test_a_scenario_that_kills_its_worker_becomes_a_row(scenarios, sweep_module)
     sweep_module.close_workers()
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_the_workers_at_once(scenarios, monkeypatch, sweep_module):
     import importlib
 
@@ -268,6 +272,7 @@ def _sweep_in_a_child(queue):
     queue.put(len(table))
 
 
+@pytest.mark.slow
 def test_a_child_process_that_sweeps_exits():
     # multiprocessing joins a child's children before its exit hooks: kept workers in a
     # child would never let it exit, so a child's sweep gets workers for that sweep only
@@ -285,6 +290,7 @@ def test_a_child_process_that_sweeps_exits():
     assert queue.get(timeout=10) == 2
 
 
+@pytest.mark.slow
 def test_a_script_without_a_main_guard_gets_one_clear_error(tmp_path):
     # spawned workers import the main script: an unguarded sweep there cannot start them
     script = tmp_path / "unguarded.py"
@@ -318,6 +324,7 @@ def test_a_lambda_leader_is_named_before_anything_runs():
         sweep([paper("fig3").replace(T=0.1), sc], workers=2)
 
 
+@pytest.mark.slow
 def test_sweep_on_a_dask_local_cluster(scenarios):
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
@@ -328,6 +335,7 @@ def test_sweep_on_a_dask_local_cluster(scenarios):
     assert table.attrs["workers"] == 2  # two workers of one thread each
 
 
+@pytest.mark.slow
 def test_cli_sweep_writes_a_table(tmp_path):
     spec = tmp_path / "sweep.toml"
     spec.write_text('base = "fig3"\nn = 3\nseed = 2\nworkers = 1\n[overrides]\nT = 1.0\n'
