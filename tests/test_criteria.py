@@ -9,8 +9,6 @@ import pytest
 
 import safecbf
 from safecbf import ScenarioError
-from safecbf.control.rows import CONTROLLERS, Controller
-from safecbf.model import constraints as C
 from safecbf.model import disturbances as D
 from safecbf.model.scenarios import paper
 from safecbf.study import claims
@@ -84,28 +82,13 @@ def test_consensus_limits_are_the_clipped_consensus():
 
 
 # --------------------------------------------------------------------------- real runs
-@C.jittable
-def frozen_rows(w, s):
-    """Two rows that leave only w = 0: a controller that never commands anything."""
-    return (w + 0.0 * s.x1, 0.0 * s.x1 - w)
-
-
-@C.jittable
-def unconstrained_rows(w, s):
-    """One row that always holds: the CLF condition alone, without even the input bound."""
-    return (1.0 + 0.0 * w + 0.0 * s.x1,)
-
-
 @pytest.fixture(scope="module")
-def runs():
-    CONTROLLERS["frozen_test"] = Controller(frozen_rows, ("w <= 0", "w >= 0"))
-    CONTROLLERS["unconstrained_test"] = Controller(unconstrained_rows, ("always",))
+def runs(test_controllers):
     out = {"clf": safecbf.simulate(paper("fig1"), "clf")}
     for ctrl in ("qp2", "frozen_test", "unconstrained_test"):
         for fig in ("fig3", "fig5", "fig6"):
             out[ctrl, fig] = safecbf.simulate(paper(fig), ctrl)
-    yield out
-    del CONTROLLERS["frozen_test"], CONTROLLERS["unconstrained_test"]
+    return out
 
 
 def measurement(key, res, clf):

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 import safecbf
-from safecbf.control.rows import CONTROLLERS, Controller
 from safecbf.model import constraints as C
 from safecbf.model import disturbances as D
 from safecbf.model.scenarios import paper
@@ -22,25 +21,6 @@ from safecbf.run.metrics import ACC_ROWS
 BETWEEN = ACC_ROWS.index("position_excess_between_samples")
 
 
-# --------------------------------------------------------------------------- test controllers
-@C.jittable
-def frozen_rows(w, s):
-    """Two rows that leave only w = 0: a controller that never commands anything."""
-    return (w + 0.0 * s.x1, 0.0 * s.x1 - w)
-
-
-@C.jittable
-def unconstrained_rows(w, s):
-    """One row that always holds: the CLF condition alone, without even the input bound."""
-    return (1.0 + 0.0 * w + 0.0 * s.x1,)
-
-
-@pytest.fixture(scope="module")
-def test_controllers():
-    CONTROLLERS["frozen_test"] = Controller(frozen_rows, ("w <= 0", "w >= 0"))
-    CONTROLLERS["unconstrained_test"] = Controller(unconstrained_rows, ("always",))
-    yield
-    del CONTROLLERS["frozen_test"], CONTROLLERS["unconstrained_test"]
 
 
 def per_agent_between(res):

@@ -252,7 +252,7 @@ def interval(qp: QPData):
     Parameters
     ----------
     qp : QPData
-    Rows of all agents.
+        Rows of all agents.
 
     Returns
     -------
