@@ -4,7 +4,14 @@ A reproduction of J. Fu, G. Wen, X. Yu, "Safe Consensus Tracking With Guaranteed
 and Input Constraints: A Control Barrier Function-Based Approach", IEEE TAC 68(12), 2023.
 
 Main entry points: :class:`Scenario`, :func:`scenarios.paper`, :func:`solve_step`,
-:func:`simulate`, :func:`sweep` (with :func:`scenarios.vary`).
+:func:`simulate`, :func:`sweep` (with :func:`scenarios.vary`), :func:`cvxpy_problem` and
+:class:`SimulationResult`.
+
+The package reads in the pipeline's order, each layer importing only from those below it:
+:mod:`safecbf.model` (the paper's objects), :mod:`safecbf.control` (one control step),
+:mod:`safecbf.run` (many steps), :mod:`safecbf.study` (judged conclusions) and
+:mod:`safecbf.pages` (what a reader sees), on a floor of :mod:`safecbf.errors`,
+:mod:`safecbf.files` and :mod:`safecbf.version`.
 """
 
 from .control.exact import solve_exact
