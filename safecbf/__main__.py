@@ -46,11 +46,8 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-_Terminated = Terminated  # SIGTERM, handled like Ctrl-C so that a run in progress is saved
-
-
 def _on_sigterm(signum, frame):
-    raise _Terminated("terminated")
+    raise Terminated("terminated")
 
 
 def _fmt_summary(s: dict) -> str:
@@ -274,9 +271,9 @@ def _simulate(args) -> int:
                 print(f"({what})", file=sys.stderr)
             raise
         if isinstance(exc, KeyboardInterrupt):
-            word = "terminated" if isinstance(exc, _Terminated) else "interrupted"
+            word = "terminated" if isinstance(exc, Terminated) else "interrupted"
             print(f"{word}{tail}", file=sys.stderr)
-            return 143 if isinstance(exc, _Terminated) else 130
+            return 143 if isinstance(exc, Terminated) else 130
         if isinstance(exc, SafeCBFError):
             print(f"error: {exc}{tail}", file=sys.stderr)
             return 2
@@ -490,7 +487,7 @@ def _grade(args) -> int:
     except KeyboardInterrupt as exc:
         if args.debug:
             raise
-        return 143 if isinstance(exc, _Terminated) else 130  # grade said what it kept
+        return 143 if isinstance(exc, Terminated) else 130  # grade said what it kept
     finally:
         if previous is not None:
             signal.signal(signal.SIGHUP, previous)
@@ -559,7 +556,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as exc:
         if args.debug:
             raise
-        terminated = isinstance(exc, _Terminated)
+        terminated = isinstance(exc, Terminated)
         print("terminated" if terminated else "interrupted", file=sys.stderr)
         return 143 if terminated else 130
     except SafeCBFError as exc:

@@ -413,6 +413,19 @@ def test_jobs_must_be_a_whole_number(tmp_path, jobs):
     assert not (tmp_path / "out").exists()
 
 
+def _signal_once_started(proc: subprocess.Popen, started: Path, sig) -> tuple[str, str]:
+    """Send ``sig`` to a build once its sleeping notebook has started; return its output."""
+    try:
+        deadline = time.monotonic() + 120
+        while not started.exists() and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+        assert started.exists(), proc.communicate()
+        proc.send_signal(sig)
+        return proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+
+
 @pytest.mark.parametrize("sigint_ignored", [False, True], ids=["sigint", "sigint-was-ignored"])
 def test_ctrl_c_keeps_the_previous_report(report, tmp_path, sigint_ignored):
     """Ctrl-C stops the build, its kernel and what the kernel started, even in a process
@@ -425,15 +438,7 @@ def test_ctrl_c_keeps_the_previous_report(report, tmp_path, sigint_ignored):
     before = (out / "index.html").read_text()
     proc = subprocess.Popen(_build_script(out, slow, sigint_ignored), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 120
-        while not started.exists() and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.2)
-        assert started.exists(), proc.communicate()
-        proc.send_signal(signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=60)
-    finally:
-        proc.kill()
+    stdout, stderr = _signal_once_started(proc, started, signal.SIGINT)
     assert proc.returncode == 130, (stdout, stderr)
     assert stderr.strip().splitlines() == [f"interrupted: the report in {out} was not changed"]
     assert (out / "index.html").read_text() == before
@@ -458,15 +463,7 @@ def test_sigterm_answers_143_and_keeps_the_previous_report(report, tmp_path):
             f"sys.exit(main(['report', '--out', {str(out)!r}]))\n")
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 120
-        while not started.exists() and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.2)
-        assert started.exists(), proc.communicate()
-        proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=60)
-    finally:
-        proc.kill()
+    stdout, stderr = _signal_once_started(proc, started, signal.SIGTERM)
     assert proc.returncode == 143, (stdout, stderr)
     assert stderr.strip().splitlines()[-1] == f"terminated: the report in {out} was not changed"
     assert (out / "index.html").read_text() == before
