@@ -26,7 +26,11 @@ PASSING = {
            "qp2_infeasible_random": 0, "qp1_infeasible_in_safe_set": 240697,
            "qp1_infeasible_in_box": 861071},
     "C5": {"safety": SAFE, "rms_reachable": 0.702, "rms_clf": 0.389, "rms_inside": 0.929,
-           "rms_clf_inside": 0.563, "rms_outside": 0.43},
+           "rms_clf_inside": 0.563, "rms_outside": 0.43,
+           "bound_use": {"position": 0.977, "velocity": 0.421, "input": 1.0},
+           "bound_runs": [{"name": "fig3-velocity", "why": "v = 1, rho1 = 20", "safety": SAFE,
+                           "bound_use": {"position": 0.977, "velocity": 0.976,
+                                         "input": 1.0}}]},
     "C6": {"T": 50.0, "reversals_fig3": 1023, "reversals_fig4": 26, "tv_u_fig3": 137.3,
            "tv_u_fig4": 83.5, "tv_w_fig3": 13.0, "tv_w_fig4": 12.0},
     "C7": {"safety": SAFE, "rms": 0.426, "rms_clf": 0.389, "clf_max_abs_x1": 6.01},
@@ -70,6 +74,11 @@ CASES = [
     ("C5", (("safety", "velocity_excess"), 1e-3), "not reproduced"),
     ("C5", (("safety", "input_excess"), 1e-3), "not reproduced"),
     ("C5", (("safety", "infeasible_steps"), 1), "not reproduced"),
+    # the variant that binds the velocity bound is judged as Fig. 3's run is
+    ("C5", (("bound_runs", 0, "safety", "velocity_excess"), 1e-3), "not reproduced"),
+    ("C5", (("bound_runs", 0, "safety", "position_excess_between_samples"), 1e-9),
+     "not reproduced"),
+    ("C5", (("bound_runs", 0, "safety", "infeasible_steps"), 1), "not reproduced"),
     ("C6", (("reversals_fig4",), 2000), "not reproduced"),
     ("C6", (("reversals_fig4",), 1023), "not reproduced"),      # as many: not fewer
     ("C6", (("tv_u_fig4",), 200.0), "reproduced"),              # u's variation is not judged
@@ -92,7 +101,7 @@ def test_passing_measurement_is_reproduced(key):
 
 
 @pytest.mark.parametrize(("key", "change", "verdict"), CASES,
-                         ids=[f"{k}-{'.'.join(c[0])}" for k, c, _ in CASES])
+                         ids=[f"{k}-{'.'.join(map(str, c[0]))}" for k, c, _ in CASES])
 def test_criterion_discriminates(key, change, verdict):
     assert judge(key, changed(key, *change)) == verdict
 
@@ -114,6 +123,16 @@ def test_boundaries_of_the_stated_tolerances():
     assert judge("C7", changed("C7", ("rms",), 1.25 * 0.389)) == "reproduced"
     assert judge("C9", changed("C9", ("clarabel_p99_s",), 0.05)) == "partly"  # "below"
     assert judge("C2", changed("C2", ("max_abs_x1",), 3.0)) == "partly"       # "> p"
+
+
+def test_c5_says_which_run_tests_which_bound():
+    """The paper's run leaves velocity idle, the sentence says so, and names the variant."""
+    text = CLAIMS["C5"].describe(PASSING["C5"])
+    first, variant = text.split("; on the reconstructed variant ")
+    assert "velocity 42.1 %" in first
+    assert "the velocity bound never came within 5 %" in first
+    assert variant.startswith("fig3-velocity (v = 1, rho1 = 20): no excess over any bound")
+    assert "velocity 97.6 %" in variant and "never came within" not in variant
 
 
 def test_unknown_claim_and_missing_value_are_named():

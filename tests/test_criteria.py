@@ -10,6 +10,7 @@ import pytest
 import safecbf
 from safecbf import ScenarioError
 from safecbf.model import disturbances as D
+from safecbf.model import scenarios
 from safecbf.model.scenarios import paper
 from safecbf.study import claims
 
@@ -142,6 +143,27 @@ def test_todays_numbers_of_c5_and_c8(runs):
     assert np.all((gaps > 0.02) & (gaps < 0.04))  # 0.03 short: inside the tolerance 0.1
     frozen = measurement("C8", runs["frozen_test", "fig6"], runs["clf"])
     assert np.subtract(frozen["limits"], frozen["reach"]).max() == pytest.approx(1.8)
+
+
+def test_the_velocity_variant_binds_every_bound_and_qp2_keeps_them(runs):
+    """C5's second run: within 5 % of the velocity bound (and of the others), no excess.
+
+    Fig. 3's run comes no closer than 42 % to v, so a wrong robust term of the velocity row
+    (8) changes no verdict there; here it lets the speed past v and C5 fails.
+    """
+    sc = scenarios.velocity_binding()
+    assert sc.provenance["v"] == sc.provenance["rho"] == "reconstructed"
+    res = safecbf.simulate(sc, "qp2")
+    use = res.bound_use()
+    assert min(use.values()) >= claims.EXERCISED, use
+    assert use["velocity"] <= 1.0
+    safety = res.safety_margins()
+    assert safety["velocity_excess"] == 0.0 and safety["infeasible_steps"] == 0
+    # recomputed from the samples, not from the accumulators
+    assert np.abs(res.x2).max() <= sc.v.max()
+    assert np.abs(res.x2).max() >= claims.EXERCISED * sc.v.max()
+    fig3 = runs["qp2", "fig3"].bound_use()
+    assert fig3["velocity"] < claims.EXERCISED  # why the variant exists
 
 
 # --------------------------------------------------------------------------- the band

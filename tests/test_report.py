@@ -17,6 +17,7 @@ from markupsafe import escape
 
 from safecbf.pages.execute import RunningKernels, kernel_target
 from safecbf.pages.report import MARKER, ROOT, ReportError, build_report, render_index
+from safecbf.study import claims
 from safecbf.study.claims import CLAIMS
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -78,6 +79,17 @@ def test_ledger_prints_criterion_measurement_and_verdict_of_each_record(report):
         assert "{" not in re.search(r'class="measured">([^<]*)<', cells).group(1), c
         assert escape(CLAIMS[c].criterion) in cells, c
         assert f'>{rec["verdict"]}</td>' in cells, c
+
+
+def test_every_bound_comes_within_five_percent_in_a_judged_run(report):
+    """Position, velocity and input: each is approached by a run a safety claim is judged on."""
+    records = report.parent / "records"
+    runs = []
+    for c in ("C5", "C7", "C8"):
+        values = json.loads((records / f"claim-{c}.json").read_text())["values"]
+        runs += [values, *values.get("bound_runs", [])]
+    for bound in ("position", "velocity", "input"):
+        assert max(r["bound_use"][bound] for r in runs) >= claims.EXERCISED, bound
 
 
 def test_every_summary_number_comes_from_a_record(report):

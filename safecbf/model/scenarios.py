@@ -19,6 +19,7 @@ from .scenario import CosineLeader, Scenario, check_memory, graph_components
 __all__ = [
     "FIGURES", "PAPER_CONTROLLER", "PROVENANCE", "REASONS", "paper", "path_adjacency",
     "random_connected_adjacency", "ring", "ring_adjacency", "star_adjacency", "vary",
+    "velocity_binding",
 ]
 
 #: Estimated masses m_hat (paper).
@@ -86,6 +87,16 @@ FIG4_REASONS = {
     "m_hat (g = 1/m_hat)": "Fig. 4, 'dynamics known': the controller uses the true masses "
                            "(g = 1/m_true) instead of the estimates.",
     "alpha": "Fig. 4, 'dynamics known': no uncertainty left, alpha = 0.",
+}
+#: The reconstructed variant of Fig. 3 in which the velocity bound binds (see
+#: :func:`velocity_binding`): what it changes, and why.
+VELOCITY_BINDING_REASONS = {
+    "v": "1.0 for every agent, below the 1.05 m/s the team reaches in Fig. 3's run, so that "
+         "the transient towards the leader runs into the velocity bound.",
+    "rho": "rho1 = 20 (the others as in the paper): at cruising speed (u = 0) the robust "
+           "term of (8) stops the speed where rho1 (v^2 - x2^2) = 2 alpha x2, which is "
+           "within 5 % of v only when rho1 v >= 19.5 alpha; with rho1 = 1 and v = 2.5 agent "
+           "1 (alpha = 1) could cruise at 67 % of v at most.",
 }
 P_BOUNDS = {"fig5": 5.0, "fig6": np.array([2.0, 3.0, 2.0, 4.0, 2.0])}
 
@@ -287,6 +298,26 @@ def paper(name: str) -> Scenario:
         name=name,
         provenance=provenance,
     )
+
+
+def velocity_binding() -> Scenario:
+    """Return Fig. 3's scenario with a velocity bound that binds (a reconstructed variant).
+
+    In the paper's figures, with the reconstructed v = 2.5, no agent comes within 5 % of its
+    velocity bound, so "QP2 keeps every constraint" says little about velocity there. This
+    variant lowers the bound to v = 1.0 and raises the velocity barrier's rate to rho1 = 20
+    (:data:`VELOCITY_BINDING_REASONS` says why both are needed); claim C5 is judged on it
+    as well as on Fig. 3.
+
+    Returns
+    -------
+    Scenario
+        Named ``"fig3-velocity"``; ``provenance`` marks ``v`` and ``rho`` reconstructed.
+    """
+    sc = paper("fig3")
+    provenance = dict(sc.provenance, v=RECON, rho=RECON)
+    return sc.replace(v=1.0, rho=(20.0,) + tuple(sc.rho[1:]), name="fig3-velocity",
+                      provenance=provenance)
 
 
 def ring(n: int, base: str = "fig3", T: float | None = None) -> Scenario:

@@ -233,7 +233,15 @@ def rms_inside_box(t, leader, tracking_error, p) -> float:
 
 def _judge_c5(v):
     tracks = v["rms_inside"] <= C5_TRACKING_FACTOR * v["rms_clf_inside"]
-    return _three(_safe(v) and tracks, _safe(v))
+    safe = _safe(v) and all(_safe(run) for run in v.get("bound_runs", ()))
+    return _three(safe and tracks, safe)
+
+
+def _bound_runs_text(v: Mapping) -> str:
+    """Describe the variants a claim is also judged on, each with its safety and reach."""
+    return "".join(f"; on the reconstructed variant {run['name']} ({run['why']}): "
+                   f"{_safety_text(run['safety'])}{_closest_text(run)}"
+                   for run in v.get("bound_runs", ()))
 
 
 def _describe_c5(v):
@@ -244,7 +252,7 @@ def _describe_c5(v):
             f"({v['rms_inside'] / v['rms_clf_inside']:.2f} times); while it is outside, "
             f"distance to the clipped leader {v['rms_outside']:.3f}; over the whole window, "
             f"distance to the clipped leader {v['rms_reachable']:.3f} against "
-            f"{v['rms_clf']:.3f} for CLF-only's error from the leader")
+            f"{v['rms_clf']:.3f} for CLF-only's error from the leader{_bound_runs_text(v)}")
 
 
 # --------------------------------------------------------------------------- C6
@@ -363,8 +371,11 @@ CLAIMS = {c.key: c for c in [
           "inside [-3, 3]",
           "bound excess, barrier minima and infeasible steps of Fig. 3's run; its RMS error "
           f"from the leader after t = {AFTER_S:g} s while the leader is inside the box, against "
-          "the CLF-only run's over the same samples",
-          f"reproduced when there is {_SAFE_SENTENCE}, and while the leader is inside the box "
+          "the CLF-only run's over the same samples; the same safety measurements on a "
+          "reconstructed variant of it in which the velocity bound binds, because Fig. 3's "
+          "run never comes near that bound",
+          f"reproduced when there is {_SAFE_SENTENCE}, in Fig. 3's run and in the variant, "
+          "and while the leader is inside the box "
           f"(t >= {AFTER_S:g} s) QP2 tracks it: its RMS error from the leader is at most "
           f"{C5_TRACKING_FACTOR:g} times the unconstrained CLF-only run's over the same "
           "samples; partly when safe but tracking worse; not reproduced when a bound is "
