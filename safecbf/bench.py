@@ -19,7 +19,11 @@ Prints, row by row as each is measured:
    directly with one solver reused for every QP (only its data updated);
 4. :func:`safecbf.sweep` of paper-size scenarios with one worker and with every core (new
    workers, and the same workers kept for later sweeps; medians of alternated sweeps);
-5. a machine reference, a fixed compiled loop's time per element, at the start and at the
+5. threads under load (:func:`threads_under_load`): a ring of 10^4 agents on one thread, on
+   two threads and with the threads chosen automatically (which fall back to one thread
+   where two do not pay), with the machine as it is and with a busy process per core
+   started by the bench;
+6. a machine reference, a fixed compiled loop's time per element, at the start and at the
    end, and in each run's process just before its warm runs: the column ``x ref`` is the
    run's time over it, comparable between days and between minutes of a shared machine.
 
@@ -70,6 +74,10 @@ FLOOR_REPEATS = 5
 #: Its runs: fig3's whole run, and a ring of 10^4 agents, as in the rows above (with
 #: ``--sizes`` and no 10^4 among them: the largest size below it).
 FLOOR_RUNS = ((5, 50_000), (10_000, 1000))
+
+#: :func:`threads_under_load`: the ring, its steps, and the rounds of alternated runs.
+THREADS_RUN = (10_000, 400)
+THREADS_REPEATS = 3
 
 #: Runs of at most this many agent-steps time their warm run three times (the median): one
 #: run of a few seconds on this kind of shared machine can take twice as long as the next.
@@ -467,6 +475,57 @@ def mathematics_floor(scenario, steps: int, repeats: int = FLOOR_REPEATS,
     return out
 
 
+def threads_under_load(n: int = THREADS_RUN[0], steps: int = THREADS_RUN[1],
+                       repeats: int = THREADS_REPEATS) -> list[dict]:
+    """Time a ring on one thread, on every core and with the automatic choice, idle and busy.
+
+    ``threads=1``, ``threads=<cores>`` and ``threads=None`` (the default, which times both
+    versions as it goes and keeps the faster) are alternated in this process, ``repeats``
+    rounds; then again with one busy process per core started here (a loop that never
+    sleeps), as a browser or another job would load a student's machine. Returns one dict
+    per load: the medians of wall and CPU ns per agent-step of each, and the share of the
+    automatic run's steps that ran on threads.
+    """
+    from .model.scenarios import ring
+    from .run.driver import simulate
+
+    cores = os.cpu_count() or 1
+    sc = ring(n, T=steps * 1e-3)
+    choices = {"1 thread": 1, f"{cores} threads": cores, "automatic": None}
+
+    def timed(threads):
+        w0, c0 = time.perf_counter(), time.process_time()
+        res = simulate(sc, "qp2", record="summary", threads=threads)
+        scale = 1e9 / (n * steps)
+        return ((time.perf_counter() - w0) * scale, (time.process_time() - c0) * scale,
+                res.metadata.get("threaded_steps", 0) / steps)
+
+    for threads in choices.values():  # compile or load every version first
+        timed(threads)
+    rows = []
+    for load in ("as it is", f"{cores} busy processes"):
+        busy = []
+        if load != "as it is":
+            busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
+                    for _ in range(cores)]
+            time.sleep(0.5)
+        try:
+            times = {k: [] for k in choices}
+            for _ in range(repeats):
+                for name, threads in choices.items():
+                    times[name].append(timed(threads))
+        finally:
+            for proc in busy:
+                proc.kill()
+                proc.wait()
+        rows.append({"load": load, "machine_load": _load(), **{
+            name: {"wall_ns": statistics.median(t[0] for t in v),
+                   "cpu_ns": statistics.median(t[1] for t in v),
+                   "threaded_share": statistics.median(t[2] for t in v)}
+            for name, v in times.items()}})
+    return rows
+
+
 @njit(cache=False)
 def _reference(x, reps):
     total = 0.0
@@ -619,6 +678,7 @@ def _print_table(args) -> None:
         f"{sw['cold_1000_s']:.0f} s ({sw['speedup_cold_1000']:.2f}x); {k} kept workers "
         f"{sw['warm_1000_s']:.0f} s ({sw['speedup_warm_1000']:.2f}x)  "
         "(target <= 60 s and >= 1.7x)")
+    _print_threads(out)
     out(f"machine reference at the end: {machine_reference():.1f} ns per element  "
         f"load {_load()}")
 
@@ -643,6 +703,21 @@ def _print_floor(out, sizes) -> None:
             f"{alone_ms:.0f} ms for the run ({f['floor_ns'] / f['states_ns']:.0%} of the "
             f"states run) | ends in the run's state: {'yes' if f['same_states'] else 'no'} | "
             f"load {_load()}")
+
+
+def _print_threads(out) -> None:
+    n, steps = THREADS_RUN
+    out(f"\nthreads under load: ring {n} x {steps} summary, QP2, ns/agent-step wall (CPU), "
+        f"medians of {THREADS_REPEATS} alternated rounds; 'automatic' is the default, which "
+        "falls back to one thread while threads do not pay (share of its steps on threads "
+        "in brackets)")
+    for row in threads_under_load():
+        cells = []
+        for name, r in row.items():
+            if isinstance(r, dict):
+                share = (f" [{r['threaded_share']:.0%}]" if name == "automatic" else "")
+                cells.append(f"{name} {r['wall_ns']:6.1f} ({r['cpu_ns']:5.1f}){share}")
+        out(f"{row['load']:>22} | " + " | ".join(cells) + f" | load {row['machine_load']}")
 
 
 def _line(label: str, r: dict) -> str:

@@ -269,6 +269,56 @@ def test_large_teams_use_every_core_by_default(monkeypatch):
     assert module._choose_threads(3, 10) == 3
 
 
+def chunk_share(n_threads, seconds_per_step, n_total=20_000, first=50):
+    """Drive Chunks on a fake clock; return the share of steps run on threads."""
+    from safecbf.run.driver import Chunks
+
+    chunks, k, threaded = Chunks(n_threads, adapt=True, first=first), 0, 0
+    while k < n_total:
+        th, steps = chunks.next()
+        steps = min(steps, n_total - k)
+        chunks.done(th, steps, steps * seconds_per_step[th])
+        threaded += steps if th > 1 else 0
+        k += steps
+    return threaded / n_total
+
+
+@pytest.mark.parametrize("slower, at_most", [(8.0, 0.02), (1.3, 0.10)])
+def test_threads_step_aside_where_they_do_not_pay(slower, at_most):
+    """A loaded machine (threads 8x or 1.3x slower): nearly every step on one thread."""
+    assert chunk_share(2, {1: 1e-4, 2: slower * 1e-4}) <= at_most
+
+
+@pytest.mark.parametrize("faster", [1.3, 1.8])
+def test_threads_run_where_they_pay(faster):
+    assert chunk_share(2, {1: 1e-4, 2: 1e-4 / faster}) >= 0.9
+
+
+def test_a_run_that_switches_threads_gives_the_same_bits(monkeypatch):
+    """The automatic run switches between one thread and two every chunk: the same bits."""
+    import importlib
+
+    import numba
+
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("one core")
+    module = importlib.import_module("safecbf.run.driver")
+    monkeypatch.setattr(module, "THREAD_MIN_AGENTS", 64)
+    monkeypatch.setattr(module, "AGENTS_PER_THREAD", 32)
+    monkeypatch.setattr(module, "PROBE_EVERY", 1)  # try the other version every other chunk
+    monkeypatch.setattr(module, "FIRST_CHUNK_AGENT_STEPS", 64 * 7)  # chunks of a few steps
+    monkeypatch.setattr(module, "CHUNK_SECONDS", 1e-5)
+    monkeypatch.setattr(module, "PROBE_SECONDS", 1e-5)
+    sc = ring(64, T=0.3)
+    auto, one = simulate(sc, "qp2", record="full"), simulate(sc, "qp2", threads=1, record="full")
+    assert auto.metadata["threads"] == 2 and auto.metadata["chunks"] >= 20
+    assert 0 < auto.metadata["threaded_steps"] < sc.n_steps  # it ran on both
+    for name in ("x1", "x2", "w", "delta", "status", "rows_a", "rows_b", "lower", "upper"):
+        np.testing.assert_array_equal(getattr(auto, name), getattr(one, name))
+    assert auto.tracking_rms() == one.tracking_rms()
+    assert auto.safety_margins() == one.safety_margins()
+
+
 # --------------------------------------------------------------------------- disk cache
 USER_MODULE = '''
 from safecbf import constraints as C

@@ -12,6 +12,7 @@ constant over the period. With the exact solver the whole time loop runs compile
 from __future__ import annotations
 
 import contextlib
+import os
 import time
 import warnings
 
@@ -39,6 +40,13 @@ from .result_file import versions
 
 __all__ = ["check_initial_state", "check_sampling_period", "simulate"]
 
+#: The threaded run's OpenMP threads sleep while they wait instead of spinning, unless the
+#: environment says otherwise (read once, when the first threaded run loads OpenMP). Spinning
+#: threads take the cores a busy machine's other processes need, and each other's: measured
+#: on 2 cores at load 6.4, a ring of 10^4 agents on two threads took 1365 ns per agent-step
+#: spinning against 177 sleeping (103 and 68 on one thread in the same two processes).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 CHUNK_SECONDS = 0.25
 #: Agent-steps of the first chunk (before the speed of this run is known).
 FIRST_CHUNK_AGENT_STEPS = 200_000
@@ -50,6 +58,15 @@ THREAD_MIN_AGENTS = 2000
 #: ... and at most one thread per this many agents (a machine of many cores gives each thread
 #: a block of agents as large as that measurement's).
 AGENTS_PER_THREAD = THREAD_MIN_AGENTS // 2
+#: With the threads chosen automatically, a run that has threads starts on one thread and
+#: times its chunks on both versions, running on the faster: after the first chunk, and then
+#: every :data:`PROBE_EVERY` chunks, a short chunk (:data:`PROBE_SECONDS` at the other
+#: version's last speed; a quarter of the first chunk before it has one) tries the other
+#: version. A busy machine can make threads much slower than one: measured on 2 cores at
+#: load 5.5, a ring of 10^4 agents took 819 ns per agent-step on two threads against 100 on
+#: one. The result is the same bits on either.
+PROBE_EVERY = 8
+PROBE_SECONDS = 0.02
 
 
 def _choose_threads(threads, n_agents: int) -> int:
@@ -118,8 +135,10 @@ def simulate(
     threads : int, optional
         Threads over the agents for the compiled run; default: every core for teams of at
         least :data:`THREAD_MIN_AGENTS` agents (at most one per :data:`AGENTS_PER_THREAD`),
-        one thread below. The result is the same bits
-        whatever the number.
+        one thread below, and a run with threads falls back to one thread while two do not
+        pay (:data:`PROBE_EVERY`; ``metadata["threaded_steps"]`` counts the steps run on
+        threads). A number given is used as given. The result is the same bits whatever
+        the number.
     compiled : bool, optional
         ``None`` (default): the compiled run for ``solver="exact"``; ``False``: one
         compiled step per Python loop iteration (the step-by-step path, which the tests
@@ -273,7 +292,8 @@ def simulate(
     try:
         if use_compiled:
             done = _run_compiled(mod, sc, n_total, every, POLICIES.index(on_infeasible),
-                                 n_threads, xa, xb, lead_pos, used_vel, the_plant, dt,
+                                 n_threads, threads is None, xa, xb, lead_pos, used_vel,
+                                 the_plant, dt,
                                  half_dt2, x1, x2, w, delta, status, full, lower, upper, rows_a,
                                  rows_b, step_time, metrics, sampled, bar, info, controller,
                                  t_grid)
@@ -370,8 +390,59 @@ def leader_samples(sc: Scenario, n_total: int) -> tuple[np.ndarray, ...]:
     return t_grid, np.ascontiguousarray(lead_pos), lead_vel, np.ascontiguousarray(used_vel)
 
 
-def _run_compiled(mod, sc, n_total, every, policy, n_threads, xa, xb, lead_pos, used_vel,
-                  the_plant, dt, half_dt2, x1, x2, w, delta, status, full, lower, upper,
+class Chunks:
+    """Which version of the time loop runs the next chunk of steps, and how many.
+
+    Chunks last about :data:`CHUNK_SECONDS` each at the speed the version last ran at (the
+    first is ``first`` steps; each at most 8 times the one before). With ``adapt`` and
+    threads, the run starts on one thread and, after the first chunk and then every
+    :data:`PROBE_EVERY` chunks, runs a short chunk on the other version (:data:`PROBE_SECONDS`
+    at its last speed, at most its usual chunk; a quarter of ``first`` before it has one);
+    every other chunk runs on the version whose last chunk was the faster.
+
+    >>> c = Chunks(2, adapt=True, first=100)
+    >>> c.next()
+    (1, 100)
+    >>> c.done(1, 100, elapsed=0.01)  # 10^4 steps per second on one thread
+    >>> c.next()  # a short try on two threads
+    (2, 25)
+    >>> c.done(2, 25, elapsed=0.01)   # 2500 per second: slower
+    >>> c.next()  # one thread again, a chunk 8 times the first (0.25 s would be 2500 steps)
+    (1, 800)
+    """
+
+    def __init__(self, n_threads: int, adapt: bool, first: int):
+        self.n_threads, self.first = n_threads, first
+        self.adapt = adapt and n_threads > 1
+        self.chunk = {1: first, n_threads: first}  # steps of the next chunk on each version
+        self.rate: dict[int, float] = {}  # steps per second of each version's last chunk
+        self.current = 1 if self.adapt else n_threads
+        self.since_probe = 0
+
+    def next(self) -> tuple[int, int]:
+        """Return the threads and the number of steps of the next chunk."""
+        if not (self.adapt and self.rate):
+            return self.current, self.chunk[self.current]
+        best = max(self.rate, key=self.rate.get)
+        other = 1 if best == self.n_threads else self.n_threads
+        if other not in self.rate or self.since_probe >= PROBE_EVERY:  # try the other one
+            self.current, self.since_probe = other, 0
+            if other in self.rate:
+                return other, max(1, min(self.chunk[other],
+                                         int(PROBE_SECONDS * self.rate[other])))
+            return other, max(1, self.first // 4)
+        self.current, self.since_probe = best, self.since_probe + 1
+        return best, self.chunk[best]
+
+    def done(self, threads: int, steps: int, elapsed: float) -> None:
+        """Record that ``steps`` steps on ``threads`` took ``elapsed`` seconds."""
+        self.rate[threads] = steps / max(elapsed, 1e-6)
+        self.chunk[threads] = int(min(max(self.first, self.rate[threads] * CHUNK_SECONDS),
+                                      8 * max(self.chunk[threads], steps)))
+
+
+def _run_compiled(mod, sc, n_total, every, policy, n_threads, adapt, xa, xb, lead_pos,
+                  used_vel, the_plant, dt, half_dt2, x1, x2, w, delta, status, full, lower, upper,
                   rows_a, rows_b, step_time, metrics, sampled, bar, info, controller,
                   t_grid) -> int:
     """Run the compiled loop chunk by chunk; return the number of steps completed."""
@@ -390,34 +461,42 @@ def _run_compiled(mod, sc, n_total, every, policy, n_threads, xa, xb, lead_pos, 
     drift_now = np.array(pl.params[0], dtype=float)  # the constant drift, or overwritten
     band = np.full(1, -1, dtype=np.int64)  # the agent whose disturbance left its band
     info["_progress"] = progress
-    kernel = mod.run_parallel if n_threads > 1 else mod.run_serial
-    blocks = n_threads if n_threads > 1 else 1
+    kernels = {1: mod.run_serial}
+    if n_threads > 1:
+        kernels[n_threads] = mod.run_parallel
+        info["threaded_steps"] = 0
     previous = numba.get_num_threads()
 
-    def call(k0, k1):
-        return kernel(k0, k1, every, policy, blocks, xa, xb, lead_pos, used_vel, csr,
-                      const["a0"], const["per_agent"], const["scalars"], pl.gain, pl.kind,
-                      pl.params, pl.table, pl.hold, drift_now, band, g, q,
-                      dt, half_dt2, x1, x2, w, delta, status, full, lower, upper, rows_a,
-                      rows_b, *scratch, metrics["acc"], metrics["first"], metrics["series"],
-                      progress)
+    def call(k0, k1, th):
+        return kernels[th](k0, k1, every, policy, th, xa, xb, lead_pos, used_vel, csr,
+                           const["a0"], const["per_agent"], const["scalars"], pl.gain, pl.kind,
+                           pl.params, pl.table, pl.hold, drift_now, band, g, q,
+                           dt, half_dt2, x1, x2, w, delta, status, full, lower, upper, rows_a,
+                           rows_b, *scratch, metrics["acc"], metrics["first"],
+                           metrics["series"], progress)
 
     if n_threads > 1:
         numba.set_num_threads(n_threads)
+    adapt = adapt and n_threads > 1
     try:
         t0 = time.perf_counter()
-        call(0, 0)  # compile (or load from the disk cache) before anything is timed
+        call(0, 0, n_threads)  # compile (or load from the disk cache) before anything is timed
+        if adapt:
+            call(0, 0, 1)
         info["_compile_s"] = time.perf_counter() - t0
         k = 0
-        chunk = first_chunk = max(1, FIRST_CHUNK_AGENT_STEPS // n)
+        chunks = Chunks(n_threads, adapt, max(1, FIRST_CHUNK_AGENT_STEPS // n))
         while k < n_total:
-            k1 = min(n_total, k + chunk)
+            th, steps = chunks.next()
+            k1 = min(n_total, k + steps)
             t0 = time.perf_counter()
-            stopped = call(k, k1)
+            stopped = call(k, k1, th)
             elapsed = time.perf_counter() - t0
             sampled[0] = int(progress[1])
             info["chunks"] += 1
             reached = int(progress[0])
+            if th > 1:
+                info["threaded_steps"] += reached - k
             if reached > k:  # spread the chunk's time over its recorded steps
                 j0, j1 = (k + every - 1) // every, (reached + every - 1) // every
                 step_time[j0:j1] = elapsed / (reached - k)
@@ -433,8 +512,7 @@ def _run_compiled(mod, sc, n_total, every, policy, n_threads, xa, xb, lead_pos, 
                 raise InfeasibleStepError(
                     infeasible_message(controller, t, bad, scratch[3], scratch[4]),
                     agents=bad, time=t)
-            rate = (k1 - k) / max(elapsed, 1e-6)
-            chunk = int(min(max(first_chunk, rate * CHUNK_SECONDS), 8 * chunk))
+            chunks.done(th, k1 - k, elapsed)
             k = k1
             bar.update(k)
     finally:
