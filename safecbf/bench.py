@@ -16,7 +16,9 @@ Prints, row by row as each is measured:
    what the mathematics costs on this machine;
 3. the per-QP peers: the exact solver's time per agent-step against cvxpy + Clarabel (the
    reference of :class:`~safecbf.control.clarabel.ClarabelQP`) and against Clarabel called
-   directly with one solver reused for every QP (only its data updated);
+   directly with one solver reused for every QP (only its data updated); and the plane's
+   QP (:func:`active_set_per_solve`: m = 2, 4 rows, the compiled dual active set), wall and
+   CPU time per solve;
 4. :func:`safecbf.sweep` of paper-size scenarios with one worker and with every core (new
    workers, and the same workers kept for later sweeps; medians of alternated sweeps);
 5. threads under load (:func:`threads_under_load`): a ring of 10^4 agents on one thread, on
@@ -336,6 +338,63 @@ def qp_peers(n_qps: int = 300) -> dict:
         direct.append(time.perf_counter() - start)
     return {"cvxpy_clarabel_s": float(np.median(cvx)),
             "clarabel_direct_s": float(np.median(direct))}
+
+
+#: :func:`active_set_per_solve`: random QPs per timing, and timings (the median is printed).
+ACTIVE_SET_QPS, ACTIVE_SET_REPEATS = 100_000, 5
+
+
+def active_set_per_solve(m: int = 2, n_rows: int = 4, n: int = ACTIVE_SET_QPS,
+                         repeats: int = ACTIVE_SET_REPEATS, seed: int = 0) -> dict:
+    """Nanoseconds per agent-QP of the compiled active-set solver, wall and CPU time.
+
+    The QPs (:mod:`safecbf.control.active_set`) are random, as in its tests: half with rows
+    around a point (feasible, about a third of the rows tight there), half with random
+    constants (some empty). One call of the compiled loop
+    :func:`~safecbf.control.active_set.solve_batch_into` solves them all, one thread; the
+    first call (compiling or loading the cache) is not timed.
+
+    Parameters
+    ----------
+    m, n_rows : int
+        Axes and rows of each QP.
+    n : int
+        QPs per timing.
+    repeats : int
+        Timings.
+    seed : int
+
+    Returns
+    -------
+    dict
+        ``m``, ``rows``, ``n``, ``repeats``, ``wall_ns`` and ``cpu_ns`` (medians per QP; CPU
+        time of this process, :func:`time.process_time`), ``reference_ns`` (the median of
+        :func:`machine_reference` just before each timing, as :func:`timed_runs`) and
+        ``infeasible`` (the fraction of QPs found empty).
+    """
+    from .control.active_set import solve_batch_into
+
+    rng = np.random.default_rng(seed)
+    clf_a, clf_b = rng.normal(size=(n, m)), 3.0 * rng.normal(size=n)
+    a = rng.normal(size=(n, n_rows, m))
+    slack = np.where(rng.random((n, n_rows)) < 0.3, 0.0, rng.exponential(1.0, (n, n_rows)))
+    b = slack - np.einsum("nrm,nm->nr", a, 2.0 * rng.normal(size=(n, m)))
+    b[n // 2:] = 2.0 * rng.normal(size=(n - n // 2, n_rows))
+    out = (np.zeros((n, m)), np.zeros(n), np.zeros(n, dtype=np.int8), np.zeros((n, n_rows)),
+           np.zeros(n))
+    solve_batch_into(clf_a, clf_b, a, b, 1.0, *out)  # compiles, or loads the cache
+    walls, cpus, references = [], [], []
+    for _ in range(repeats):  # each just after one timing of the machine reference
+        references.append(machine_reference(best_of=1))
+        wall, cpu = time.perf_counter(), time.process_time()
+        solve_batch_into(clf_a, clf_b, a, b, 1.0, *out)
+        walls.append(time.perf_counter() - wall)
+        cpus.append(time.process_time() - cpu)
+    return {"m": m, "rows": n_rows, "n": n, "repeats": repeats,
+            "wall_ns": float(np.median(walls)) / n * 1e9,
+            "cpu_ns": float(np.median(cpus)) / n * 1e9,
+            "reference_ns": float(np.median(references)),
+            "infeasible": float(np.mean(out[2] == 1))}
 
 
 def sweep_speedup(n_scenarios: int) -> dict:
@@ -668,6 +727,11 @@ def _print_table(args) -> None:
         f"{peers['cvxpy_clarabel_s'] * 1e6:.1f} us ({peers['cvxpy_clarabel_s'] / exact:.0f}x); "
         f"Clarabel direct, reused solver {peers['clarabel_direct_s'] * 1e6:.1f} us "
         f"({peers['clarabel_direct_s'] / exact:.0f}x)")
+    act = active_set_per_solve()
+    out(f"per agent-QP in R^{act['m']} ({act['rows']} rows, compiled dual active set, "
+        f"{act['n']} random QPs, {act['infeasible']:.0%} infeasible, medians of "
+        f"{act['repeats']}): wall {act['wall_ns']:.0f} ns, CPU {act['cpu_ns']:.0f} ns per "
+        f"solve, {act['wall_ns'] / act['reference_ns']:.1f} x ref  load {_load()}")
     n_sweep = args.sweep_scenarios or (1000 if args.long else 40)
     sw = sweep_speedup(n_sweep)
     k = sw["workers"]
