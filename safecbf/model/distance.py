@@ -1,0 +1,497 @@
+r"""Distance barriers to neighbours and obstacles in R^m: each condition as its row coefficients.
+
+Beyond the paper (mathematics §10). Agent :math:`i` is a double integrator in
+:math:`\mathbb R^m` (:math:`m = 1, 2, 3`), :math:`\ddot p_i = w_i + \hat f_i + d_i` with the
+paper's bounds read axis by axis (our reconstruction): :math:`|d_{ik}| \le \alpha_i` for the
+unknown drift, :math:`|\hat f_{ik}| \le \beta_i`, :math:`|w_{ik}| \le q_i g_i`, and the usable
+deceleration :math:`\gamma_i = q_i g_i - \alpha_i - \beta_i` (:func:`usable_deceleration`).
+
+Each condition is one function of a :class:`DistanceInfo` ``s`` that returns its row
+coefficients ``(a, b)``: the condition is :math:`a^\top w_i + b \ge 0` in the agent's own
+input :math:`w_i` alone, so that each agent solves its own QP. The same source serves every
+caller, as the families of :mod:`safecbf.model.constraints` do:
+
+* numpy: ``s`` of one pair (``dp`` of shape (m,)) gives ``a`` of shape (m,) and a float
+  ``b``; ``s`` of K pairs stacked (``dp`` of shape (K, m), numbers of shape (K,) or scalars)
+  gives ``a`` of shape (K, m) and ``b`` of shape (K,);
+* cvxpy: ``a @ w + b >= 0`` with ``w`` a :class:`cvxpy.Variable` of shape (m,);
+* Numba: the functions are :func:`~safecbf.model.constraints.jittable`, so compiled code
+  calling them with one pair's float arrays gets the same arithmetic (the three primitives
+  :func:`inner`, :func:`norm1` and :func:`times` have compiled versions of their own).
+
+====================================  ==============================================
+function                              condition
+====================================  ==============================================
+:func:`braking_distance_row`          :math:`\dot h_{ij} + \rho_4 h_{ij} \ge 0`, agent i's share
+:func:`exponential_distance_row`      :math:`\dot\psi_1 + \rho_3\psi_1 \ge 0`, agent i's share
+====================================  ==============================================
+
+A neighbour and an obstacle are one barrier: an obstacle is a neighbour that never brakes
+(``gamma_other = 0``, so the agent takes the whole condition) at the safety distance
+:math:`r + D_s` from its centre. :func:`pair_info` and :func:`obstacle_info` build the
+information and refuse, in one line, the states the barriers are not defined at (agents at
+one position or in collision, an agent inside an obstacle or its margin).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numba.extending import overload
+
+from ..errors import ScenarioError
+from .constraints import jittable
+
+__all__ = [
+    "DistanceInfo",
+    "braking_distance_barrier",
+    "braking_distance_hdot",
+    "braking_distance_row",
+    "clearance",
+    "exponential_distance_barrier",
+    "exponential_distance_psi1",
+    "exponential_distance_row",
+    "inner",
+    "norm1",
+    "obstacle_info",
+    "pair_info",
+    "responsibility",
+    "times",
+    "usable_deceleration",
+]
+
+
+class DistanceInfo(NamedTuple):
+    r"""What agent ``i`` knows about one neighbour or obstacle (or K of them, stacked).
+
+    Attributes
+    ----------
+    dp : ndarray, shape (m,) or (K, m)
+        Relative position :math:`\Delta p = p_i - p_j` (obstacle: :math:`p_i - o`).
+    dv : ndarray, shape (m,) or (K, m)
+        Relative velocity :math:`\Delta v = v_i - v_j` (obstacle: :math:`v_i`).
+    gamma : float or ndarray, shape (K,)
+        The agent's usable deceleration :math:`\gamma_i`.
+    gamma_other : float or ndarray, shape (K,)
+        The neighbour's :math:`\gamma_j`; 0 for an obstacle, which does not brake.
+    alpha : float or ndarray, shape (K,)
+        The agent's per-axis bound on the unknown drift, :math:`|d_{ik}| \le \alpha_i`.
+    f_hat : ndarray, shape (m,) or (K, m)
+        The agent's nominal drift :math:`\hat f_i`.
+    reach : float or ndarray, shape (K,)
+        The distance the barriers keep between the centres: :math:`D_s` for a neighbour,
+        :math:`r + D_s` for an obstacle of radius :math:`r`.
+    rho2, rho3 : float
+        Rates of the exponential distance barrier (those of (10)).
+    rho4 : float
+        Rate of the braking-distance barrier (that of (11)/(12)).
+    """
+
+    dp: np.ndarray
+    dv: np.ndarray
+    gamma: float
+    gamma_other: float
+    alpha: float
+    f_hat: np.ndarray
+    reach: float
+    rho2: float
+    rho3: float
+    rho4: float
+
+
+# --------------------------------------------------------------------------- primitives
+def inner(x, y):
+    r"""Return :math:`x^\top y` over the last axis (one number per pair).
+
+    Parameters
+    ----------
+    x, y : ndarray, shape (m,) or (K, m)
+
+    Returns
+    -------
+    float or ndarray, shape (K,)
+    """
+    return np.sum(x * y, axis=-1)
+
+
+@overload(inner)
+def _inner_compiled(x, y):
+    def impl(x, y):
+        total = 0.0
+        for k in range(x.shape[0]):
+            total += x[k] * y[k]
+        return total
+    return impl
+
+
+def norm1(x):
+    r"""Return :math:`\|x\|_1` over the last axis (one number per pair).
+
+    Parameters
+    ----------
+    x : ndarray, shape (m,) or (K, m)
+
+    Returns
+    -------
+    float or ndarray, shape (K,)
+    """
+    return np.sum(np.abs(x), axis=-1)
+
+
+@overload(norm1)
+def _norm1_compiled(x):
+    def impl(x):
+        total = 0.0
+        for k in range(x.shape[0]):
+            total += abs(x[k])
+        return total
+    return impl
+
+
+def times(c, x):
+    r"""Return :math:`c\,x`, with one number :math:`c` per pair (a vector :math:`x` per pair).
+
+    Parameters
+    ----------
+    c : float or ndarray, shape (K,)
+    x : ndarray, shape (m,) or (K, m)
+
+    Returns
+    -------
+    ndarray, shape of ``x``
+    """
+    return np.asarray(c)[..., None] * x
+
+
+@overload(times)
+def _times_compiled(c, x):
+    return lambda c, x: c * x
+
+
+# --------------------------------------------------------------------------- barriers
+@jittable
+def clearance(s: DistanceInfo):
+    r"""Return the room before the safety distance, :math:`e = \|\Delta p\| - (r + D_s)`.
+
+    Parameters
+    ----------
+    s : DistanceInfo
+
+    Returns
+    -------
+    float or ndarray, shape (K,)
+    """
+    return np.sqrt(inner(s.dp, s.dp)) - s.reach
+
+
+@jittable
+def responsibility(s: DistanceInfo):
+    r"""Return the agent's share of the pair's condition, :math:`\gamma_i/(\gamma_i + \gamma_j)`.
+
+    1 for an obstacle (:math:`\gamma_j = 0`): the agent takes the whole condition.
+
+    Parameters
+    ----------
+    s : DistanceInfo
+
+    Returns
+    -------
+    float or ndarray, shape (K,)
+    """
+    return s.gamma / (s.gamma + s.gamma_other)
+
+
+@jittable
+def braking_distance_barrier(s: DistanceInfo):
+    r"""Braking-distance barrier :math:`h_{ij}` (§10; Wang, Ames & Egerstedt 2017).
+
+    .. math::
+
+        h_{ij} = \sqrt{2\Gamma_{ij}\,(\|\Delta p\| - r - D_s)}
+        + \frac{\Delta p^\top\Delta v}{\|\Delta p\|}, \qquad
+        \Gamma_{ij} = \gamma_i + \gamma_j
+
+    (:math:`r = 0` for a neighbour, :math:`\gamma_j = 0` for an obstacle). Non-negative
+    exactly when the pair, decelerating their relative motion along the line between them at
+    :math:`\Gamma_{ij}`, stop closing in before the safety distance.
+
+    Parameters
+    ----------
+    s : DistanceInfo
+
+    Returns
+    -------
+    float or ndarray, shape (K,)
+    """
+    d = np.sqrt(inner(s.dp, s.dp))
+    return np.sqrt(2.0 * (s.gamma + s.gamma_other) * (d - s.reach)) + inner(s.dp, s.dv) / d
+
+
+@jittable
+def braking_distance_hdot(s: DistanceInfo, da):
+    r"""Time derivative of :func:`braking_distance_barrier` at relative acceleration ``da``.
+
+    With :math:`d = \|\Delta p\|`, :math:`\hat n = \Delta p/d`, the radial speed
+    :math:`\sigma = \hat n^\top\Delta v` and :math:`z = \sqrt{2\Gamma_{ij}(d - r - D_s)}`:
+
+    .. math::
+
+        \dot h_{ij} = \frac{\Gamma_{ij}\,\sigma}{z} + \frac{\|\Delta v\|^2 - \sigma^2}{d}
+        + \hat n^\top\Delta a
+
+    Parameters
+    ----------
+    s : DistanceInfo
+    da : ndarray, shape of ``s.dp``
+        Relative acceleration :math:`\Delta a = \ddot p_i - \ddot p_j` (obstacle:
+        :math:`\ddot p_i`).
+
+    Returns
+    -------
+    float or ndarray, shape (K,)
+    """
+    d = np.sqrt(inner(s.dp, s.dp))
+    big_gamma = s.gamma + s.gamma_other
+    radial = inner(s.dp, s.dv) / d
+    z = np.sqrt(2.0 * big_gamma * (d - s.reach))
+    return (big_gamma * radial / z + (inner(s.dv, s.dv) - radial * radial) / d
+            + inner(s.dp, da) / d)
+
+
+@jittable
+def braking_distance_row(s: DistanceInfo):
+    r"""Agent ``i``'s share of the robust braking-distance condition (§10): ``a @ w + b >= 0``.
+
+    .. math::
+
+        \hat n^\top w_i + \hat n^\top\hat f_i - \alpha_i\|\hat n\|_1
+        + \frac{\gamma_i}{\gamma_i + \gamma_j}\Big(\frac{\Gamma_{ij}\,\sigma}{z}
+        + \frac{\|\Delta v\|^2 - \sigma^2}{d} + \rho_4 h_{ij}\Big) \ge 0
+
+    in the notation of :func:`braking_distance_hdot`: ``a`` is :math:`\hat n`, ``b`` the rest.
+    :math:`-\alpha_i\|\hat n\|_1` is the least :math:`\hat n^\top d_i` over the box
+    :math:`|d_{ik}| \le \alpha_i`. Agent ``j``'s row is the same function of its own
+    information (:math:`\hat n` and :math:`\Delta v` change sign, the bracket does not), and
+    the two rows add up to the pair's robust condition :math:`\dot h_{ij} + \rho_4 h_{ij} \ge 0`
+    for every drift in both bands.
+
+    Parameters
+    ----------
+    s : DistanceInfo
+
+    Returns
+    -------
+    a : ndarray, shape (m,) or (K, m)
+    b : float or ndarray, shape (K,)
+    """
+    d = np.sqrt(inner(s.dp, s.dp))
+    n = times(1.0 / d, s.dp)
+    big_gamma = s.gamma + s.gamma_other
+    radial = inner(n, s.dv)
+    z = np.sqrt(2.0 * big_gamma * (d - s.reach))
+    bracket = (big_gamma * radial / z + (inner(s.dv, s.dv) - radial * radial) / d
+               + s.rho4 * (z + radial))
+    return n, inner(n, s.f_hat) - s.alpha * norm1(n) + responsibility(s) * bracket
+
+
+@jittable
+def exponential_distance_barrier(s: DistanceInfo):
+    r"""Exponential (high-order) distance barrier :math:`h^e_{ij} = \|\Delta p\|^2 - (r + D_s)^2`.
+
+    Parameters
+    ----------
+    s : DistanceInfo
+
+    Returns
+    -------
+    float or ndarray, shape (K,)
+    """
+    return inner(s.dp, s.dp) - s.reach * s.reach
+
+
+@jittable
+def exponential_distance_psi1(s: DistanceInfo):
+    r"""Return :math:`\psi_1 = \dot h^e_{ij} + \rho_2 h^e_{ij}` of the exponential barrier.
+
+    :math:`\psi_1 = 2\Delta p^\top\Delta v + \rho_2 h^e_{ij}`. The exponential barrier's safe
+    set is :math:`h^e_{ij} \ge 0` and :math:`\psi_1 \ge 0` (the two initial conditions of (10)).
+
+    Parameters
+    ----------
+    s : DistanceInfo
+
+    Returns
+    -------
+    float or ndarray, shape (K,)
+    """
+    return 2.0 * inner(s.dp, s.dv) + s.rho2 * exponential_distance_barrier(s)
+
+
+@jittable
+def exponential_distance_row(s: DistanceInfo):
+    r"""Agent ``i``'s share of the robust exponential distance condition (§10): ``a @ w + b >= 0``.
+
+    :math:`\dot\psi_1 + \rho_3\psi_1 = \ddot h^e + (\rho_2 + \rho_3)\dot h^e + \rho_2\rho_3 h^e
+    \ge 0`, the counterpart of (10), split as :func:`braking_distance_row` is:
+
+    .. math::
+
+        2\Delta p^\top w_i + 2\Delta p^\top\hat f_i - 2\alpha_i\|\Delta p\|_1
+        + \frac{\gamma_i}{\gamma_i + \gamma_j}\Big(2\|\Delta v\|^2
+        + 2(\rho_2 + \rho_3)\Delta p^\top\Delta v + \rho_2\rho_3 h^e_{ij}\Big) \ge 0
+
+    Parameters
+    ----------
+    s : DistanceInfo
+
+    Returns
+    -------
+    a : ndarray, shape (m,) or (K, m)
+    b : float or ndarray, shape (K,)
+    """
+    bracket = (2.0 * inner(s.dv, s.dv) + 2.0 * (s.rho2 + s.rho3) * inner(s.dp, s.dv)
+               + s.rho2 * s.rho3 * exponential_distance_barrier(s))
+    return (2.0 * s.dp, 2.0 * inner(s.dp, s.f_hat) - 2.0 * s.alpha * norm1(s.dp)
+            + responsibility(s) * bracket)
+
+
+# --------------------------------------------------------------------------- information
+def usable_deceleration(w_max, alpha, beta):
+    r"""Return the paper's usable deceleration :math:`\gamma_i = q_i g_i - \alpha_i - \beta_i`.
+
+    Parameters
+    ----------
+    w_max, alpha, beta : float or ndarray, shape (N,)
+        The input authority :math:`q_i g_i` and the two drift bounds, per axis.
+
+    Returns
+    -------
+    float or ndarray, shape (N,)
+
+    Raises
+    ------
+    ScenarioError
+        If some :math:`\gamma_i \le 0` (Theorem 2's assumption fails).
+    """
+    gamma = np.asarray(w_max, dtype=float) - np.asarray(alpha, dtype=float) - np.asarray(
+        beta, dtype=float)
+    bad = np.flatnonzero(~(np.atleast_1d(gamma) > 0))
+    if bad.size:
+        k = int(bad[0])
+        value = float(np.atleast_1d(gamma)[k])
+        raise ScenarioError(f"agent {k + 1}: q g - alpha - beta = {value!r}, expected > 0 "
+                            "(the usable deceleration)", parameter="gamma",
+                            agent=k if gamma.ndim else None)
+    return gamma if gamma.ndim else float(gamma)
+
+
+def _vector(name, x, m=None):
+    x = np.asarray(x, dtype=float)
+    if x.ndim != 1 or x.shape[0] not in (1, 2, 3) or (m is not None and x.shape[0] != m):
+        want = f"({m},)" if m is not None else "(m,) with m = 1, 2 or 3"
+        raise ScenarioError(f"{name} has shape {x.shape}, expected {want}", parameter=name)
+    if not np.all(np.isfinite(x)):
+        raise ScenarioError(f"{name} = {x.tolist()}, expected finite numbers", parameter=name)
+    return x
+
+
+def _number(name, x, allow_zero=False):
+    x = float(x)
+    if not math.isfinite(x) or not (x >= 0 if allow_zero else x > 0):
+        raise ScenarioError(f"{name} = {x!r}, expected {'>= 0' if allow_zero else '> 0'}",
+                            parameter=name)
+    return x
+
+
+def pair_info(i, j, p_i, v_i, p_j, v_j, gamma_i, gamma_j, alpha_i, f_hat_i, D_s,
+              rho2=1.0, rho3=1.0, rho4=1.0) -> DistanceInfo:
+    r"""Return agent ``i``'s information about neighbour ``j``, refusing a collision.
+
+    Parameters
+    ----------
+    i, j : int
+        Zero-based indices of the agent and its neighbour (for the message).
+    p_i, v_i, p_j, v_j : array_like, shape (m,)
+        Positions and velocities.
+    gamma_i, gamma_j : float
+        Usable decelerations (:func:`usable_deceleration`).
+    alpha_i : float
+        Agent ``i``'s per-axis bound on the unknown drift.
+    f_hat_i : array_like, shape (m,)
+        Agent ``i``'s nominal drift.
+    D_s : float
+        Safety distance between the centres.
+    rho2, rho3, rho4 : float
+        Rates (:class:`DistanceInfo`).
+
+    Returns
+    -------
+    DistanceInfo
+
+    Raises
+    ------
+    ScenarioError
+        Shapes that disagree, a non-positive rate or deceleration, or
+        :math:`\|p_i - p_j\| \le D_s`: the barriers are not defined there (at
+        :math:`\Delta p = 0` not even a direction is).
+    """
+    p_i = _vector("p_i", p_i)
+    m = p_i.shape[0]
+    s = DistanceInfo(p_i - _vector("p_j", p_j, m), _vector("v_i", v_i, m) - _vector("v_j", v_j, m),
+                     _number("gamma_i", gamma_i), _number("gamma_j", gamma_j),
+                     _number("alpha_i", alpha_i, True), _vector("f_hat_i", f_hat_i, m),
+                     _number("D_s", D_s, True), _number("rho2", rho2), _number("rho3", rho3),
+                     _number("rho4", rho4))
+    d = float(np.sqrt(inner(s.dp, s.dp)))
+    if not d > s.reach:
+        what = "at the same position" if d == 0 else "in collision"
+        raise ScenarioError(f"agents {i + 1} and {j + 1} are {what}: |p_{i + 1} - p_{j + 1}| = "
+                            f"{d!r}, expected > D_s = {s.reach!r}", parameter="p", agent=i)
+    return s
+
+
+def obstacle_info(i, k, p_i, v_i, center, radius, gamma_i, alpha_i, f_hat_i, D_s,
+                  rho2=1.0, rho3=1.0, rho4=1.0) -> DistanceInfo:
+    r"""Return agent ``i``'s information about obstacle ``k``, refusing an agent inside it.
+
+    Parameters
+    ----------
+    i, k : int
+        Zero-based indices of the agent and the obstacle (for the message).
+    p_i, v_i : array_like, shape (m,)
+        The agent's position and velocity.
+    center : array_like, shape (m,)
+        The obstacle's centre :math:`o` (a disc for m = 2, a ball for m = 3).
+    radius : float
+        Its radius :math:`r \ge 0`.
+    gamma_i, alpha_i, f_hat_i, rho2, rho3, rho4
+        As for :func:`pair_info`.
+    D_s : float
+        Safety distance kept from the obstacle's surface.
+
+    Returns
+    -------
+    DistanceInfo
+        With ``gamma_other = 0`` (the agent takes the whole condition) and
+        ``reach = radius + D_s``.
+
+    Raises
+    ------
+    ScenarioError
+        Shapes that disagree, or :math:`\|p_i - o\| \le r + D_s`.
+    """
+    p_i = _vector("p_i", p_i)
+    m = p_i.shape[0]
+    reach = _number("radius", radius, True) + _number("D_s", D_s, True)
+    s = DistanceInfo(p_i - _vector("center", center, m), _vector("v_i", v_i, m),
+                     _number("gamma_i", gamma_i), 0.0, _number("alpha_i", alpha_i, True),
+                     _vector("f_hat_i", f_hat_i, m), reach, _number("rho2", rho2),
+                     _number("rho3", rho3), _number("rho4", rho4))
+    d = float(np.sqrt(inner(s.dp, s.dp)))
+    if not d > reach:
+        raise ScenarioError(f"agent {i + 1} is inside obstacle {k + 1} or its margin: "
+                            f"|p_{i + 1} - o_{k + 1}| = {d!r}, expected > r + D_s = {reach!r}",
+                            parameter="p", agent=i)
+    return s

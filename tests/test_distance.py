@@ -1,0 +1,312 @@
+"""The distance barriers of mathematics §10 against transcriptions written here, term by term,
+and their derivatives along the motion against finite differences.
+
+Every random state has a nonzero drift bound alpha and nominal drift f_hat, unequal usable
+decelerations, distinct rates, relative velocities that close in and that open out, and
+m = 1, 2, 3. Tolerances are relative to the sum of the magnitudes of a formula's terms
+(1e-12), and each term is checked to be far above that tolerance at most states, so that a
+changed sign, factor or term of any one of them shows.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from numba import njit
+
+from safecbf.errors import SafeCBFError, ScenarioError
+from safecbf.model import constraints as C
+from safecbf.model import distance as D
+
+RTOL = 1e-12
+RHO2, RHO3, RHO4 = 0.7, 1.9, 1.3
+
+
+# --------------------------------------------------------------------------- transcriptions
+def dot(x, y):
+    return sum(float(a) * float(b) for a, b in zip(x, y, strict=True))
+
+
+def ref_braking_terms(dp, dv, gamma_i, gamma_j, alpha, f_hat, reach, rho4, w):
+    """Agent i's braking-distance row at w, term by term (§10), for one pair."""
+    d = math.sqrt(dot(dp, dp))
+    n = [x / d for x in dp]
+    big = gamma_i + gamma_j
+    share = gamma_i / big
+    sigma = dot(n, dv)                      # radial speed, < 0 closing in
+    z = math.sqrt(2 * big * (d - reach))    # sqrt(2 Gamma e)
+    tangential2 = dot(dv, dv) - sigma**2
+    return [dot(n, w), dot(n, f_hat), -alpha * sum(abs(x) for x in n),
+            share * big * sigma / z, share * tangential2 / d, share * rho4 * z,
+            share * rho4 * sigma]
+
+
+def ref_exponential_terms(dp, dv, gamma_i, gamma_j, alpha, f_hat, reach, rho2, rho3, w):
+    """Agent i's exponential distance row at w, term by term (§10), for one pair."""
+    share = gamma_i / (gamma_i + gamma_j)
+    h = dot(dp, dp) - reach**2
+    return [2 * dot(dp, w), 2 * dot(dp, f_hat), -2 * alpha * sum(abs(x) for x in dp),
+            share * 2 * dot(dv, dv), share * 2 * (rho2 + rho3) * dot(dp, dv),
+            share * rho2 * rho3 * h]
+
+
+def ref_h(dp, dv, big_gamma, reach):
+    d = math.sqrt(dot(dp, dp))
+    return math.sqrt(2 * big_gamma * (d - reach)) + dot(dp, dv) / d
+
+
+def check_terms(got, terms, seen=0.9, zero=()):
+    """got == sum(terms) to RTOL of sum |terms|, and every term is far above that tolerance
+    at a fraction `seen` of the states (those listed in `zero` vanish identically)."""
+    terms = np.array(terms, dtype=float)  # (T, n)
+    scale = np.abs(terms).sum(axis=0)
+    np.testing.assert_array_less(np.abs(np.asarray(got) - terms.sum(axis=0)), RTOL * scale)
+    for k, t in enumerate(terms):
+        if k in zero:
+            np.testing.assert_array_less(np.abs(t), RTOL * scale)
+        else:
+            assert np.mean(np.abs(t) > 1e4 * RTOL * scale) >= seen, f"term {k} too small"
+
+
+def random_pair(rng, m, obstacle=False):
+    """One random pair (or agent and obstacle), with its pieces for the transcriptions."""
+    reach = rng.uniform(0.2, 1.0)
+    direction = rng.normal(size=m)
+    direction /= np.linalg.norm(direction)
+    dp = direction * (reach + rng.uniform(0.02, 3.0))
+    gamma_i, gamma_j = rng.uniform(0.2, 2.0), 0.0 if obstacle else rng.uniform(0.2, 2.0)
+    alpha = rng.uniform(0.05, 0.5)
+    f_hat = rng.uniform(-0.5, 0.5, m)
+    dv = rng.uniform(-2, 2, m)
+    return dict(dp=dp, dv=dv, gamma=gamma_i, gamma_other=gamma_j, alpha=alpha, f_hat=f_hat,
+                reach=reach, rho2=RHO2, rho3=RHO3, rho4=RHO4)
+
+
+# --------------------------------------------------------------------------- the rows
+@pytest.mark.parametrize("m", [1, 2, 3])
+@pytest.mark.parametrize("obstacle", [False, True])
+def test_braking_distance_row_is_its_formula(m, obstacle):
+    rng = np.random.default_rng(10 * m + obstacle)
+    got, terms, closing = [], [], 0
+    for _ in range(400):
+        st = random_pair(rng, m, obstacle)
+        s = D.DistanceInfo(**st)
+        w = rng.uniform(-2, 2, m)
+        a, b = D.braking_distance_row(s)
+        np.testing.assert_allclose(a, st["dp"] / np.linalg.norm(st["dp"]), rtol=1e-15)
+        got.append(a @ w + b)
+        terms.append(ref_braking_terms(st["dp"], st["dv"], st["gamma"], st["gamma_other"],
+                                       st["alpha"], st["f_hat"], st["reach"], RHO4, w))
+        closing += dot(st["dp"], st["dv"]) < 0
+        # the barrier itself
+        h = D.braking_distance_barrier(s)
+        want = ref_h(st["dp"], st["dv"], st["gamma"] + st["gamma_other"], st["reach"])
+        assert abs(h - want) <= RTOL * (abs(want) + np.linalg.norm(st["dv"]))
+    # in one dimension there is no tangential speed: that term is 0 (seen in m = 2, 3)
+    check_terms(got, np.array(terms).T, zero=(4,) if m == 1 else ())
+    assert 100 < closing < 300  # both signs of the radial speed
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+@pytest.mark.parametrize("obstacle", [False, True])
+def test_exponential_distance_row_is_its_formula(m, obstacle):
+    rng = np.random.default_rng(100 + 10 * m + obstacle)
+    got, terms, closing = [], [], 0
+    for _ in range(400):
+        st = random_pair(rng, m, obstacle)
+        s = D.DistanceInfo(**st)
+        w = rng.uniform(-2, 2, m)
+        a, b = D.exponential_distance_row(s)
+        np.testing.assert_array_equal(a, 2 * st["dp"])
+        got.append(a @ w + b)
+        terms.append(ref_exponential_terms(st["dp"], st["dv"], st["gamma"], st["gamma_other"],
+                                           st["alpha"], st["f_hat"], st["reach"], RHO2, RHO3,
+                                           w))
+        closing += dot(st["dp"], st["dv"]) < 0
+        psi1 = 2 * dot(st["dp"], st["dv"]) + RHO2 * (dot(st["dp"], st["dp"]) - st["reach"] ** 2)
+        assert D.exponential_distance_psi1(s) == pytest.approx(psi1, rel=1e-13, abs=1e-13)
+    check_terms(got, np.array(terms).T)
+    assert 100 < closing < 300
+
+
+def test_the_obstacle_row_is_the_pair_row_of_a_neighbour_that_does_not_brake():
+    s = D.obstacle_info(2, 4, [1.0, 2.0], [0.4, -1.1], [-0.5, 0.3], 0.7, 0.9, 0.3, [0.1, -0.2],
+                        0.25, RHO2, RHO3, RHO4)
+    np.testing.assert_array_equal(s.dp, [1.5, 1.7])
+    np.testing.assert_array_equal(s.dv, [0.4, -1.1])
+    assert s.gamma_other == 0.0 and s.reach == 0.95 and D.responsibility(s) == 1.0
+    terms = ref_braking_terms(s.dp, s.dv, 0.9, 0.0, 0.3, [0.1, -0.2], 0.95, RHO4, [0.0, 0.0])
+    assert D.braking_distance_row(s)[1] == pytest.approx(sum(terms), rel=1e-14)
+
+
+def test_rows_of_k_pairs_stacked_compiled_and_in_cvxpy_are_the_same_numbers():
+    import cvxpy as cp
+
+    rng = np.random.default_rng(7)
+    pairs = [D.DistanceInfo(**random_pair(rng, 2, obstacle=k % 3 == 0)) for k in range(12)]
+    stacked = D.DistanceInfo(*(np.stack(field) for field in zip(*pairs, strict=True)))
+
+    @njit
+    def compiled(s):
+        a1, b1 = D.braking_distance_row(s)
+        a2, b2 = D.exponential_distance_row(s)
+        return a1, b1, a2, b2, D.braking_distance_barrier(s), D.braking_distance_hdot(s, s.dv)
+
+    for row in (D.braking_distance_row, D.exponential_distance_row):
+        a_all, b_all = row(stacked)
+        assert a_all.shape == (12, 2) and b_all.shape == (12,)
+        for k, s in enumerate(pairs):
+            a, b = row(s)
+            np.testing.assert_allclose(a_all[k], a, rtol=1e-15)
+            assert b_all[k] == pytest.approx(b, rel=1e-14, abs=1e-14)
+    for s in pairs:
+        a1, b1, a2, b2, h, hdot = compiled(s)
+        np.testing.assert_allclose(a1, D.braking_distance_row(s)[0], rtol=1e-15)
+        assert b1 == pytest.approx(D.braking_distance_row(s)[1], rel=1e-14, abs=1e-14)
+        np.testing.assert_array_equal(a2, D.exponential_distance_row(s)[0])
+        assert b2 == pytest.approx(D.exponential_distance_row(s)[1], rel=1e-14, abs=1e-14)
+        assert h == pytest.approx(D.braking_distance_barrier(s), rel=1e-14, abs=1e-14)
+        assert hdot == pytest.approx(D.braking_distance_hdot(s, s.dv), rel=1e-14, abs=1e-14)
+        w = cp.Variable(2)
+        a, b = D.braking_distance_row(s)
+        expr = a @ w + b
+        assert expr.is_affine()
+        w.value = np.array([0.3, -0.8])
+        assert expr.value == pytest.approx(a @ w.value + b, rel=1e-14)
+
+
+# --------------------------------------------------------------------------- along the motion
+def motion(dp, dv, da, tau):
+    return dp + dv * tau + 0.5 * da * tau * tau, dv + da * tau
+
+
+def central(barrier, s, da, step):
+    """Central difference of barrier(s) along the motion of relative acceleration da."""
+    at = [barrier(s._replace(dp=x, dv=y))
+          for x, y in (motion(s.dp, s.dv, da, t) for t in (-step, step))]
+    return (at[1] - at[0]) / (2 * step)
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+def test_the_two_shares_add_up_to_the_pair_condition_along_the_motion(m):
+    """For every drift in both bands, hdot + rho4 h >= row_i(w_i) + row_j(w_j), with equality
+    at the worst drifts; hdot is checked against a finite difference of h along the motion."""
+    rng = np.random.default_rng(20 + m)
+    eq_seen = 0
+    for trial in range(300):
+        D_s = rng.uniform(0.2, 1.0)
+        p_i, p_j = rng.uniform(-3, 3, m), rng.uniform(-3, 3, m)
+        if np.linalg.norm(p_i - p_j) <= D_s + 0.05:
+            continue
+        v_i, v_j = rng.uniform(-2, 2, m), rng.uniform(-2, 2, m)
+        g_i, g_j = rng.uniform(0.2, 2.0, 2)
+        al_i, al_j = rng.uniform(0.05, 0.5, 2)
+        fh_i, fh_j = rng.uniform(-0.4, 0.4, m), rng.uniform(-0.4, 0.4, m)
+        w_i, w_j = rng.uniform(-2, 2, m), rng.uniform(-2, 2, m)
+        s_i = D.pair_info(0, 1, p_i, v_i, p_j, v_j, g_i, g_j, al_i, fh_i, D_s, RHO2, RHO3, RHO4)
+        s_j = D.pair_info(1, 0, p_j, v_j, p_i, v_i, g_j, g_i, al_j, fh_j, D_s, RHO2, RHO3, RHO4)
+        n = s_i.dp / np.linalg.norm(s_i.dp)
+        worst = trial % 2 == 0
+        d_i = -al_i * np.sign(n) if worst else rng.uniform(-al_i, al_i, m)
+        d_j = al_j * np.sign(n) if worst else rng.uniform(-al_j, al_j, m)
+        da = (w_i + fh_i + d_i) - (w_j + fh_j + d_j)
+        # the braking-distance barrier
+        a_i, b_i = D.braking_distance_row(s_i)
+        a_j, b_j = D.braking_distance_row(s_j)
+        rows = a_i @ w_i + b_i + a_j @ w_j + b_j
+        h = D.braking_distance_barrier(s_i)
+        assert D.braking_distance_barrier(s_j) == pytest.approx(h, rel=1e-13, abs=1e-13)
+        hdot = D.braking_distance_hdot(s_i, da)
+        step = 1e-4 * min(1.0, D.clearance(s_i))
+        fd = central(D.braking_distance_barrier, s_i, da, step)
+        assert fd == pytest.approx(hdot, rel=1e-5, abs=1e-6)
+        cond = hdot + RHO4 * h
+        scale = abs(cond) + abs(rows) + np.abs(da).sum() + abs(h)
+        assert cond >= rows - 1e-12 * scale
+        if worst:
+            assert cond == pytest.approx(rows, abs=1e-12 * scale)
+            eq_seen += 1
+        # the exponential barrier: psi1' + rho3 psi1, psi1' by a finite difference
+        a_i, b_i = D.exponential_distance_row(s_i)
+        a_j, b_j = D.exponential_distance_row(s_j)
+        rows = a_i @ w_i + b_i + a_j @ w_j + b_j
+        # psi1 is a quartic in time: Richardson's step removes the central difference's error
+        psi1_dot = (4 * central(D.exponential_distance_psi1, s_i, da, 5e-4)
+                    - central(D.exponential_distance_psi1, s_i, da, 1e-3)) / 3
+        cond = psi1_dot + RHO3 * D.exponential_distance_psi1(s_i)
+        scale = abs(cond) + abs(rows) + 1.0
+        assert cond >= rows - 1e-10 * scale
+        if worst:
+            assert cond == pytest.approx(rows, abs=1e-10 * scale)
+    assert eq_seen > 100
+
+
+def test_the_obstacle_row_bounds_hdot_along_the_agents_motion():
+    rng = np.random.default_rng(3)
+    for trial in range(200):
+        m = 1 + trial % 3
+        center = rng.uniform(-1, 1, m)
+        p = center + rng.normal(size=m) * 3
+        radius, D_s = 0.4, 0.2
+        if np.linalg.norm(p - center) <= radius + D_s + 0.05:
+            continue
+        s = D.obstacle_info(0, 0, p, rng.uniform(-2, 2, m), center, radius, 0.8, 0.3,
+                            rng.uniform(-0.3, 0.3, m), D_s, RHO2, RHO3, RHO4)
+        w = rng.uniform(-1.5, 1.5, m)
+        n = s.dp / np.linalg.norm(s.dp)
+        d = -0.3 * np.sign(n) if trial % 2 else rng.uniform(-0.3, 0.3, m)
+        acc = w + s.f_hat + d
+        a, b = D.braking_distance_row(s)
+        cond = D.braking_distance_hdot(s, acc) + RHO4 * D.braking_distance_barrier(s)
+        scale = abs(cond) + abs(a @ w + b) + 1.0
+        assert cond >= a @ w + b - 1e-12 * scale
+        if trial % 2:
+            assert cond == pytest.approx(a @ w + b, abs=1e-12 * scale)
+
+
+def test_in_one_dimension_the_barrier_keeps_the_papers_set():
+    """A wall at +p as an obstacle (centre p + r, radius r): h >= 0 exactly where h+ >= 0."""
+    rng = np.random.default_rng(4)
+    p, gamma, r = 3.0, 0.7, 5.0
+    x1, x2 = rng.uniform(-3, 2.99, 4000), rng.uniform(-3, 3, 4000)
+    for a, b in zip(x1, x2, strict=True):
+        s = D.obstacle_info(0, 0, [a], [b], [p + r], r, gamma, 0.1, [0.0], 0.0)
+        h = D.braking_distance_barrier(s)
+        h_plus = C.h_r_plus(a, b, p, gamma)
+        if abs(h_plus) > 1e-9:
+            assert (h >= 0) == (h_plus >= 0)
+
+
+# --------------------------------------------------------------------------- refused states
+@pytest.mark.parametrize("case, text", [
+    ("same", "agents 1 and 3 are at the same position: |p_1 - p_3| = 0.0, expected > D_s"),
+    ("collision", "agents 1 and 3 are in collision: |p_1 - p_3| = 0.3, expected > D_s = 0.5"),
+    ("inside", "agent 2 is inside obstacle 4 or its margin: |p_2 - o_4| = 1.0, expected > "
+               "r + D_s = 1.5"),
+    ("margin", "agent 2 is inside obstacle 4 or its margin: |p_2 - o_4| = 1.5, expected > "
+               "r + D_s = 1.5"),
+])
+def test_states_the_barriers_are_not_defined_at_are_refused_in_one_line(case, text):
+    with pytest.raises(ScenarioError) as info:
+        if case in ("same", "collision"):
+            far = 0.0 if case == "same" else 0.3
+            D.pair_info(0, 2, [1.0, far], [0.0, 0.0], [1.0, 0.0], [0.0, 0.0], 1.0, 1.0, 0.1,
+                        [0.0, 0.0], 0.5)
+        else:
+            D.obstacle_info(1, 3, [0.0, 1.0 if case == "inside" else 1.5], [0.0, 0.0],
+                            [0.0, 0.0], 1.0, 1.0, 0.1, [0.0, 0.0], 0.5)
+    assert isinstance(info.value, SafeCBFError)
+    assert str(info.value).startswith(text) and "\n" not in str(info.value)
+
+
+def test_bad_shapes_rates_and_decelerations_are_refused():
+    args = ([0.0, 2.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], 1.0, 1.0, 0.1, [0.0, 0.0], 0.5)
+    with pytest.raises(ScenarioError, match=r"p_j has shape \(3,\), expected \(2,\)"):
+        D.pair_info(0, 1, args[0], args[1], [0.0, 0.0, 0.0], *args[3:])
+    with pytest.raises(ScenarioError, match="rho4 = 0.0, expected > 0"):
+        D.pair_info(0, 1, *args, rho4=0.0)
+    with pytest.raises(ScenarioError, match="gamma_j = -1.0, expected > 0"):
+        D.pair_info(0, 1, *args[:5], -1.0, *args[6:])
+    with pytest.raises(ScenarioError, match=r"agent 2: q g - alpha - beta = -0.1"):
+        D.usable_deceleration([1.0, 0.5], [0.2, 0.4], [0.1, 0.2])
+    assert D.usable_deceleration(1.0, 0.25, 0.25) == 0.5
