@@ -1,5 +1,6 @@
 """The distance barriers of mathematics §10 against transcriptions written here, term by term,
-and their derivatives along the motion against finite differences.
+their derivatives along the motion against finite differences, and the exact smallest
+distance between samples against dense sub-sampling.
 
 Every random state has a nonzero drift bound alpha and nominal drift f_hat, unequal usable
 decelerations, distinct rates, relative velocities that close in and that open out, and
@@ -310,3 +311,58 @@ def test_bad_shapes_rates_and_decelerations_are_refused():
     with pytest.raises(ScenarioError, match=r"agent 2: q g - alpha - beta = -0.1"):
         D.usable_deceleration([1.0, 0.5], [0.2, 0.4], [0.1, 0.2])
     assert D.usable_deceleration(1.0, 0.25, 0.25) == 0.5
+
+
+# --------------------------------------------------------------------------- between samples
+def sampled_min(dp, dv, da, dt, n=20001):
+    tau = np.linspace(0, dt, n)[:, None]
+    x = dp + dv * tau + 0.5 * da * tau * tau
+    return np.linalg.norm(x, axis=1).min()
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+def test_held_minimum_distance_against_dense_sampling(m):
+    rng = np.random.default_rng(50 + m)
+    dp, dv, da = rng.normal(size=(300, m)), rng.normal(size=(300, m)) * 3, rng.normal(
+        size=(300, m)) * 5
+    dt = 0.7
+    dist, tau = D.held_min_distance(dp, dv, da, dt)
+    inside = 0
+    for k in range(300):
+        dense = sampled_min(dp[k], dv[k], da[k], dt)
+        # attained, so never below the true minimum; and no farther above it than the grid
+        x = dp[k] + dv[k] * tau[k] + 0.5 * da[k] * tau[k] ** 2
+        assert dist[k] == pytest.approx(np.linalg.norm(x), rel=1e-14)
+        assert dist[k] <= dense + 1e-12
+        speed = np.linalg.norm(dv[k]) + np.linalg.norm(da[k]) * dt
+        assert dense - dist[k] <= speed * dt / 20000
+        inside += 0 < tau[k] < dt
+        assert 0 <= tau[k] <= dt
+    assert inside > 50  # the minimum inside the period, not only at an end
+
+
+def test_held_minimum_distance_exact_cases():
+    # a straight line (no acceleration): closest approach at -dp.dv/|dv|^2
+    dp, dv = np.array([1.0, 2.0]), np.array([-1.0, -0.5])
+    t_star = -(dp @ dv) / (dv @ dv)
+    dist, tau = D.held_min_distance(dp, dv, np.zeros(2), 10.0)
+    assert tau == pytest.approx(t_star, rel=1e-14)
+    assert dist == pytest.approx(np.linalg.norm(dp + dv * t_star), rel=1e-12)
+    # a parabola through the origin at tau = 0.3: the distance reaches 0 there
+    da, dv = np.array([2.0, -1.0]), np.array([0.5, 1.5])
+    dp = -(dv * 0.3 + 0.5 * da * 0.09)
+    dist, tau = D.held_min_distance(dp, dv, da, 1.0)
+    assert dist == pytest.approx(0.0, abs=1e-12) and tau == pytest.approx(0.3, abs=1e-9)
+    # standing still, and a period of length 0
+    assert D.held_min_distance([3.0, 4.0], [0.0, 0.0], [0.0, 0.0], 1.0) == (5.0, 0.0)
+    assert D.held_min_distance([3.0, 4.0], [1.0, 1.0], [1.0, 0.0], 0.0)[0] == 5.0
+    # the helpers: a pair, and an obstacle's surface
+    got = D.held_pair_distance([1.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0],
+                               [0.0, 0.0], 1.0)
+    assert got == (1.0, 0.0)
+    got, _ = D.held_obstacle_distance([2.0, 0.0], [-1.0, 0.0], [0.0, 0.0], [0.0, 0.0], 0.5, 1.0)
+    assert got == pytest.approx(0.5)
+    with pytest.raises(ScenarioError, match="dt = -1.0, expected a finite period >= 0"):
+        D.held_min_distance([1.0], [0.0], [0.0], -1.0)
+    with pytest.raises(ScenarioError, match="expected one shape"):
+        D.held_min_distance([1.0, 0.0], [0.0], [0.0], 1.0)

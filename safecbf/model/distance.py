@@ -1,4 +1,4 @@
-r"""Distance barriers to neighbours and obstacles in R^m: each condition as its row coefficients.
+r"""Distance barriers to neighbours and obstacles in R^m, and the exact gap between samples.
 
 Beyond the paper (mathematics §10). Agent :math:`i` is a double integrator in
 :math:`\mathbb R^m` (:math:`m = 1, 2, 3`), :math:`\ddot p_i = w_i + \hat f_i + d_i` with the
@@ -31,6 +31,9 @@ A neighbour and an obstacle are one barrier: an obstacle is a neighbour that nev
 :math:`r + D_s` from its centre. :func:`pair_info` and :func:`obstacle_info` build the
 information and refuse, in one line, the states the barriers are not defined at (agents at
 one position or in collision, an agent inside an obstacle or its margin).
+
+Between samples, :func:`held_min_distance` is the exact smallest distance over a period of
+held accelerations.
 """
 
 from __future__ import annotations
@@ -53,6 +56,9 @@ __all__ = [
     "exponential_distance_barrier",
     "exponential_distance_psi1",
     "exponential_distance_row",
+    "held_min_distance",
+    "held_obstacle_distance",
+    "held_pair_distance",
     "inner",
     "norm1",
     "obstacle_info",
@@ -495,3 +501,129 @@ def obstacle_info(i, k, p_i, v_i, center, radius, gamma_i, alpha_i, f_hat_i, D_s
                             f"|p_{i + 1} - o_{k + 1}| = {d!r}, expected > r + D_s = {reach!r}",
                             parameter="p", agent=i)
     return s
+
+
+# --------------------------------------------------------------------------- between samples
+def _held_min_one(dp, dv, da, dt):
+    # (1/2) d/dtau |dp + dv tau + da tau^2/2|^2 = c3 tau^3 + c2 tau^2 + c1 tau + c0
+    c3, c2 = 0.5 * float(np.dot(da, da)), 1.5 * float(np.dot(dv, da))
+    c1, c0 = float(np.dot(dv, dv) + np.dot(dp, da)), float(np.dot(dp, dv))
+
+    def slope(t):
+        return ((c3 * t + c2) * t + c1) * t + c0
+
+    def curvature(t):
+        return (3.0 * c3 * t + 2.0 * c2) * t + c1
+
+    candidates = [0.0, dt]
+    if c3 != 0 or c2 != 0 or c1 != 0:  # else the slope is a constant: no stationary point
+        for root in np.roots([c3, c2, c1, c0]):
+            t = min(max(float(root.real), 0.0), dt)
+            for _ in range(2):  # Newton on the cubic from the root found, kept in the period
+                c = curvature(t)
+                if c > 0:
+                    t = min(max(t - slope(t) / c, 0.0), dt)
+            candidates.append(t)
+    best, tau = math.inf, 0.0
+    for t in candidates:
+        x = dp + dv * t + 0.5 * da * (t * t)
+        val = math.sqrt(float(np.dot(x, x)))
+        if val < best:
+            best, tau = val, t
+    return best, tau
+
+
+def held_min_distance(dp, dv, da, dt):
+    r"""Return the exact smallest :math:`\|\Delta p(\tau)\|` over a period of held accelerations.
+
+    With the relative acceleration :math:`\Delta a` constant over the period,
+    :math:`\Delta p(\tau) = \Delta p + \Delta v\,\tau + \Delta a\,\tau^2/2`, and
+    :math:`\phi(\tau) = \|\Delta p(\tau)\|^2` is a quartic whose derivative is the cubic
+
+    .. math::
+
+        \tfrac12\phi'(\tau) = \tfrac12\|\Delta a\|^2\tau^3 + \tfrac32\Delta v^\top\Delta a\,\tau^2
+        + (\|\Delta v\|^2 + \Delta p^\top\Delta a)\,\tau + \Delta p^\top\Delta v.
+
+    The minimum over :math:`[0, \Delta t]` is at an end or at a real root of the cubic inside
+    the period. The candidates are the two ends and the real parts of the cubic's roots
+    (``numpy.roots``) clipped to the period and polished by two Newton steps; every candidate
+    is a point of the period, so the value returned is attained, and it is the minimum up to
+    rounding.
+
+    Parameters
+    ----------
+    dp, dv, da : array_like, shape (m,) or (K, m)
+        Relative position, velocity and held acceleration at the period's start; K pairs are
+        done one after the other.
+    dt : float
+        The period, ``>= 0``.
+
+    Returns
+    -------
+    distance : float or ndarray, shape (K,)
+        :math:`\min_{0 \le \tau \le \Delta t}\|\Delta p(\tau)\|`.
+    tau : float or ndarray, shape (K,)
+        Where it is attained.
+
+    Raises
+    ------
+    ScenarioError
+        A negative or non-finite ``dt``, or shapes that disagree.
+    """
+    dt = float(dt)
+    if not (dt >= 0 and math.isfinite(dt)):
+        raise ScenarioError(f"dt = {dt!r}, expected a finite period >= 0", parameter="dt")
+    dp, dv, da = (np.asarray(x, dtype=float) for x in (dp, dv, da))
+    if not dp.shape == dv.shape == da.shape or dp.ndim not in (1, 2):
+        raise ScenarioError(f"dp, dv, da have shapes {dp.shape}, {dv.shape}, {da.shape}; "
+                            "expected one shape, (m,) or (K, m)", parameter="dp")
+    if dp.ndim == 1:
+        return _held_min_one(dp, dv, da, dt)
+    out = np.array([_held_min_one(a, b, c, dt) for a, b, c in zip(dp, dv, da, strict=True)])
+    out = out.reshape(-1, 2)
+    return out[:, 0], out[:, 1]
+
+
+def held_pair_distance(p_i, v_i, a_i, p_j, v_j, a_j, dt):
+    r"""Exact smallest distance between two agents over one period of held accelerations.
+
+    :func:`held_min_distance` of :math:`p_i - p_j`, :math:`v_i - v_j`, :math:`a_i - a_j`.
+
+    Parameters
+    ----------
+    p_i, v_i, a_i, p_j, v_j, a_j : array_like, shape (m,) or (K, m)
+        States at the period's start and the accelerations each agent holds over it (input
+        plus drift).
+    dt : float
+
+    Returns
+    -------
+    distance, tau : float or ndarray, shape (K,)
+    """
+    return held_min_distance(np.subtract(p_i, p_j), np.subtract(v_i, v_j),
+                             np.subtract(a_i, a_j), dt)
+
+
+def held_obstacle_distance(p, v, a, center, radius, dt):
+    r"""Exact smallest distance from an agent to an obstacle's surface over one held period.
+
+    :math:`\min_\tau\|p(\tau) - o\| - r`: :func:`held_min_distance` of :math:`p - o`,
+    :math:`v`, :math:`a`, less the radius (negative when the agent enters the obstacle).
+
+    Parameters
+    ----------
+    p, v, a : array_like, shape (m,) or (K, m)
+    center : array_like, shape (m,)
+    radius : float
+    dt : float
+
+    Returns
+    -------
+    distance, tau : float or ndarray, shape (K,)
+    """
+    p = np.asarray(p, dtype=float)
+    distance, tau = held_min_distance(p - np.asarray(center, dtype=float),
+                                      np.broadcast_to(np.asarray(v, dtype=float), p.shape),
+                                      np.broadcast_to(np.asarray(a, dtype=float), p.shape), dt)
+    return distance - float(radius), tau
