@@ -1,6 +1,7 @@
 """The distance barriers of mathematics §10 against transcriptions written here, term by term,
-their derivatives along the motion against finite differences, and the exact smallest
-distance between samples against dense sub-sampling.
+their derivatives along the motion against finite differences, what §10 proves checked on
+random states (and where it is tight, and where it fails), and the exact smallest distance
+between samples against dense sub-sampling.
 
 Every random state has a nonzero drift bound alpha and nominal drift f_hat, unequal usable
 decelerations, distinct rates, relative velocities that close in and that open out, and
@@ -311,6 +312,184 @@ def test_bad_shapes_rates_and_decelerations_are_refused():
     with pytest.raises(ScenarioError, match=r"agent 2: q g - alpha - beta = -0.1"):
         D.usable_deceleration([1.0, 0.5], [0.2, 0.4], [0.1, 0.2])
     assert D.usable_deceleration(1.0, 0.25, 0.25) == 0.5
+
+
+# --------------------------------------------------------------------------- feasibility (§10)
+def boundary_state(rng, m, n, reach, big_gamma, on_boundary):
+    """dp, dv along the unit vector n with h >= 0 (h = 0 when on_boundary)."""
+    dp = n * (reach + rng.uniform(1e-3, 2.0))
+    z = math.sqrt(2 * big_gamma * (np.linalg.norm(dp) - reach))
+    sigma = -z if on_boundary else -z + rng.uniform(0, 2 * z + 1.0)
+    tangent = rng.normal(size=m)
+    tangent -= (tangent @ n) * n
+    return dp, sigma * n + tangent * rng.uniform(0, 1.5)
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+def test_pushing_away_satisfies_every_row_when_the_others_share_an_orthant(m):
+    """Proposition 10.1 on random states: K neighbours and obstacles in one closed orthant,
+    every barrier >= 0 (a third of them exactly 0): full authority away from them keeps every
+    braking-distance row >= 0."""
+    rng = np.random.default_rng(30 + m)
+    for _ in range(300):
+        sign = rng.choice([-1.0, 1.0], m)
+        w_max = rng.uniform(0.5, 3.0)
+        alpha, beta = rng.uniform(0.05, 0.3) * w_max, rng.uniform(0.0, 0.3) * w_max
+        gamma = D.usable_deceleration(w_max, alpha, beta)
+        f_hat = rng.uniform(-1, 1, m) * beta
+        infos = []
+        for k in range(rng.integers(1, 6)):
+            n = np.abs(rng.normal(size=m)) * sign
+            n /= np.linalg.norm(n)
+            gamma_j = 0.0 if k % 2 else rng.uniform(0.1, 3.0)
+            reach = rng.uniform(0.1, 1.0)
+            dp, dv = boundary_state(rng, m, n, reach, gamma + gamma_j, rng.random() < 1 / 3)
+            infos.append(D.DistanceInfo(dp, dv, gamma, gamma_j, alpha, f_hat, reach, RHO2,
+                                        RHO3, RHO4))
+        rows = [D.braking_distance_row(s) for s in infos]
+        assert all(D.braking_distance_barrier(s) >= -1e-12 for s in infos)
+        w = D.push_away_input(np.array([a for a, _ in rows]), w_max)
+        np.testing.assert_array_equal(np.abs(w), w_max)
+        for a, b in rows:
+            value = a @ w + b
+            assert value >= -1e-12 * (abs(b) + w_max)
+
+
+def test_pushing_away_is_tight_and_the_split_ratio_is_what_makes_it_hold():
+    """On an axis, at h = 0, closing in radially, drift at the edge of its bound: the row is 0
+    at the push-away input; any larger share than gamma_i/(gamma_i + gamma_j) would fail."""
+    w_max, alpha, beta = 2.0, 0.3, 0.2
+    gamma, gamma_j, reach = 1.5, 4.0, 0.5
+    n = np.array([0.0, 1.0])
+    dp = n * 1.7
+    z = math.sqrt(2 * (gamma + gamma_j) * (1.7 - reach))
+    s = D.DistanceInfo(dp, -z * n, gamma, gamma_j, alpha, -beta * n, reach, RHO2, RHO3, RHO4)
+    assert D.braking_distance_barrier(s) == pytest.approx(0.0, abs=1e-14)
+    a, b = D.braking_distance_row(s)
+    w = D.push_away_input([a], w_max)
+    assert a @ w + b == pytest.approx(0.0, abs=1e-13)
+    # the same row with the pair's condition split evenly: the push-away input no longer holds
+    terms = ref_braking_terms(dp, -z * n, gamma, gamma_j, alpha, -beta * n, reach, RHO4, w)
+    even = terms[:3] + [t * 0.5 / (gamma / (gamma + gamma_j)) for t in terms[3:]]
+    assert sum(even) < -0.5
+
+
+def test_two_others_on_opposite_sides_can_leave_no_input_at_all():
+    """Where Proposition 10.1's orthant is missing it can fail: squeezed between two others
+    on one line, both at h = 0 and closing in, the two rows add up to a negative number
+    whatever w_i is (their a's cancel)."""
+    gamma, alpha, reach = 0.8, 0.25, 0.5
+    n = np.array([0.6, 0.8])
+    f_hat = np.array([0.1, -0.3])
+    rows = []
+    for side, gamma_j in ((1.0, 1.2), (-1.0, 0.0)):  # a neighbour, and an obstacle
+        dp = side * n * 1.4
+        z = math.sqrt(2 * (gamma + gamma_j) * (1.4 - reach))
+        s = D.DistanceInfo(dp, -z * side * n, gamma, gamma_j, alpha, f_hat, reach, RHO2, RHO3,
+                           RHO4)
+        assert D.braking_distance_barrier(s) == pytest.approx(0.0, abs=1e-14)
+        rows.append(D.braking_distance_row(s))
+    (a1, b1), (a2, b2) = rows
+    np.testing.assert_allclose(a1 + a2, 0.0, atol=1e-16)
+    assert b1 + b2 == pytest.approx(-2 * alpha * 1.4 - 2 * gamma, rel=1e-13)
+    assert D.common_orthant([a1, a2]) is None and D.push_away_input([a1, a2], 1.0) is None
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+def test_rows_beyond_the_idle_clearance_hold_for_every_input(m):
+    """Lemma 10.2 on random states (the least of a w + b over the box is b - w_max |a|_1), and
+    its bound reached at the worst state (diagonal direction, sigma = -V, no tangential
+    speed, nominal drift at the edge of its bound)."""
+    rng = np.random.default_rng(40 + m)
+    for trial in range(400):
+        w_max = rng.uniform(0.5, 3.0)
+        alpha, beta = rng.uniform(0.05, 0.3) * w_max, rng.uniform(0.0, 0.3) * w_max
+        gamma = w_max - alpha - beta
+        gamma_j = 0.0 if trial % 2 else rng.uniform(0.1, 3.0)
+        speed = rng.uniform(0.1, 4.0)
+        e_star = D.idle_clearance(gamma, gamma_j, w_max + alpha + beta, speed, RHO4, m)
+        n = rng.normal(size=m)
+        n /= np.linalg.norm(n)
+        dv = rng.normal(size=m)
+        dv *= rng.uniform(0, speed) / np.linalg.norm(dv)
+        reach = rng.uniform(0.1, 1.0)
+        s = D.DistanceInfo(n * (reach + e_star * rng.uniform(1.0, 3.0)), dv, gamma, gamma_j,
+                           alpha, rng.uniform(-1, 1, m) * beta, reach, RHO2, RHO3, RHO4)
+        a, b = D.braking_distance_row(s)
+        assert b - w_max * np.abs(a).sum() >= -1e-12 * abs(b)
+    # the worst state, at the clearance e* itself: the least value over the box is 0
+    n = np.ones(m) / math.sqrt(m)
+    w_max, alpha, beta, gamma_j, speed, reach = 2.0, 0.3, 0.2, 0.9, 1.7, 0.4
+    gamma = w_max - alpha - beta
+    e_star = D.idle_clearance(gamma, gamma_j, w_max + alpha + beta, speed, RHO4, m)
+    s = D.DistanceInfo(n * (reach + e_star), -speed * n, gamma, gamma_j, alpha,
+                       -beta * np.sign(n), reach, RHO2, RHO3, RHO4)
+    a, b = D.braking_distance_row(s)
+    assert b - w_max * np.abs(a).sum() == pytest.approx(0.0, abs=1e-12 * abs(b))
+
+
+def test_obstacles_apart_leave_every_agent_a_feasible_input():
+    """Corollary 10.3: obstacles whose surfaces are more than 2 (D_s + e*) apart; at random
+    states with every barrier >= 0, pushing away from the one obstacle nearer than e* (if
+    any) satisfies every obstacle row."""
+    rng = np.random.default_rng(5)
+    w_max, alpha, beta, v_max, D_s, radius = 2.0, 0.3, 0.2, 0.6, 0.2, 0.5
+    gamma = w_max - alpha - beta
+    e_star = D.idle_clearance(gamma, 0.0, w_max + alpha + beta, math.sqrt(2) * v_max, RHO4, 2)
+    spacing = 2 * radius + 2 * (D_s + e_star) + 1e-6
+    centers = np.array([[i * spacing, j * spacing] for i in range(4) for j in range(4)])
+    near_seen = 0
+    for _ in range(2000):
+        p = rng.uniform(-1, 4 * spacing, 2)
+        gaps = np.linalg.norm(centers - p, axis=1) - radius - D_s
+        if gaps.min() <= 1e-3:
+            continue
+        v = rng.uniform(-v_max, v_max, 2)
+        # all sixteen obstacles at once, stacked
+        s = D.DistanceInfo(p - centers, np.tile(v, (16, 1)), gamma, 0.0, alpha,
+                           rng.uniform(-beta, beta, 2), radius + D_s, RHO2, RHO3, RHO4)
+        if D.braking_distance_barrier(s).min() < 0:
+            continue
+        near = np.flatnonzero(gaps < e_star)
+        assert near.size <= 1
+        a, b = D.braking_distance_row(s)
+        w = D.push_away_input(a[near] if near.size else [[1.0, 1.0]], w_max)
+        near_seen += near.size
+        assert np.all(a @ w + b >= -1e-12 * (np.abs(b) + w_max))
+    assert near_seen > 300
+
+
+def test_braking_along_the_velocity_fails_a_row_and_does_enter_the_margin():
+    """Not a proof but a counterexample: no drift, one obstacle, on h = 0 and closing in with
+    a small tangential speed, nearer than 4/3 of the safety distance: braking along -v at
+    gamma breaks the row, and the straight braking path does come closer than r + D_s."""
+    gamma, reach = 1.0, 1.0
+    d, tangential = 1.2, 0.05  # d < 4 reach / 3
+    z = math.sqrt(2 * gamma * (d - reach))
+    n, t = np.array([1.0, 0.0]), np.array([0.0, 1.0])
+    v = -z * n + tangential * t
+    s = D.DistanceInfo(d * n, v, gamma, 0.0, 0.0, np.zeros(2), reach, RHO2, RHO3, RHO4)
+    assert D.braking_distance_barrier(s) == pytest.approx(0.0, abs=1e-15)
+    a, b = D.braking_distance_row(s)
+    brake = -gamma * v / np.linalg.norm(v)
+    want = tangential**2 * (1 / d - gamma / (np.linalg.norm(v) * (np.linalg.norm(v) + z)))
+    assert a @ brake + b == pytest.approx(want, rel=1e-9) and want < 0
+    stop = np.linalg.norm(v) / gamma  # the braking path until the agent stands still
+    closest, _ = D.held_min_distance(d * n, v, brake, stop)
+    assert closest < reach - 1e-4
+    w = D.push_away_input([a], gamma)  # while pushing away keeps it
+    assert a @ w + b >= 0
+
+
+def test_the_exponential_barrier_can_ask_for_more_than_the_box():
+    """Nothing is proved for the exponential rows: a state of their safe set (h >= 0 and
+    psi1 >= 0) where no input in the box satisfies the row."""
+    w_max, reach = 0.2, 1.0
+    s = D.DistanceInfo(np.array([2.0, 0.0]), np.array([-0.75, 0.0]), 0.15, 0.0, 0.05,
+                       np.zeros(2), reach, 1.0, 1.0, RHO4)
+    assert D.exponential_distance_barrier(s) > 0 and D.exponential_distance_psi1(s) >= 0
+    a, b = D.exponential_distance_row(s)
+    assert b + w_max * np.abs(a).sum() < 0
 
 
 # --------------------------------------------------------------------------- between samples

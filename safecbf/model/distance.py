@@ -1,4 +1,4 @@
-r"""Distance barriers to neighbours and obstacles in R^m, and the exact gap between samples.
+r"""Distance barriers to neighbours and obstacles in R^m, what is proved of them, the held gap.
 
 Beyond the paper (mathematics §10). Agent :math:`i` is a double integrator in
 :math:`\mathbb R^m` (:math:`m = 1, 2, 3`), :math:`\ddot p_i = w_i + \hat f_i + d_i` with the
@@ -32,8 +32,12 @@ A neighbour and an obstacle are one barrier: an obstacle is a neighbour that nev
 information and refuse, in one line, the states the barriers are not defined at (agents at
 one position or in collision, an agent inside an obstacle or its margin).
 
-Between samples, :func:`held_min_distance` is the exact smallest distance over a period of
-held accelerations.
+What is proved of feasibility (mathematics §10): :func:`push_away_input` satisfies every
+braking-distance row at once when the others the agent must mind lie in one closed orthant as
+seen from it; beyond :func:`idle_clearance` a row holds for every input in the box; braking
+along :math:`-v` does not satisfy even one row in general. Nothing is proved for the
+exponential rows. Between samples, :func:`held_min_distance` is the exact smallest distance
+over a period of held accelerations.
 """
 
 from __future__ import annotations
@@ -53,16 +57,19 @@ __all__ = [
     "braking_distance_hdot",
     "braking_distance_row",
     "clearance",
+    "common_orthant",
     "exponential_distance_barrier",
     "exponential_distance_psi1",
     "exponential_distance_row",
     "held_min_distance",
     "held_obstacle_distance",
     "held_pair_distance",
+    "idle_clearance",
     "inner",
     "norm1",
     "obstacle_info",
     "pair_info",
+    "push_away_input",
     "responsibility",
     "times",
     "usable_deceleration",
@@ -501,6 +508,93 @@ def obstacle_info(i, k, p_i, v_i, center, radius, gamma_i, alpha_i, f_hat_i, D_s
                             f"|p_{i + 1} - o_{k + 1}| = {d!r}, expected > r + D_s = {reach!r}",
                             parameter="p", agent=i)
     return s
+
+
+# --------------------------------------------------------------------------- feasibility (§10)
+def common_orthant(directions):
+    r"""Return the closed orthant every row's direction lies in, as a sign vector, or ``None``.
+
+    A sign vector :math:`\sigma \in \{-1, 1\}^m` with :math:`\sigma_k a_{lk} \ge 0` for every
+    row :math:`l` and axis :math:`k`; ``None`` if the directions share no closed orthant.
+
+    Parameters
+    ----------
+    directions : array_like, shape (K, m)
+        The rows' ``a`` (any positive multiple of :math:`\hat n`, from the other to the agent).
+
+    Returns
+    -------
+    ndarray of shape (m,), or None
+        Where every direction has a zero component, :math:`\sigma_k = +1`.
+    """
+    a = np.atleast_2d(np.asarray(directions, dtype=float))
+    up, down = np.all(a >= 0, axis=0), np.all(a <= 0, axis=0)
+    if not np.all(up | down):
+        return None
+    return np.where(up, 1.0, -1.0)
+
+
+def push_away_input(directions, w_max):
+    r"""Return the input of Proposition 10.1: full authority away from every other, per axis.
+
+    :math:`w_i = q_i g_i\,\sigma` with :math:`\sigma` of :func:`common_orthant`, so that
+    :math:`\hat n_l^\top w_i = q_i g_i\|\hat n_l\|_1` for every row :math:`l`, the largest value
+    the box allows. At every state where each barrier is non-negative it satisfies every
+    braking-distance row at once (mathematics §10).
+
+    Parameters
+    ----------
+    directions : array_like, shape (K, m)
+        The rows' ``a``.
+    w_max : float
+        :math:`q_i g_i`.
+
+    Returns
+    -------
+    ndarray of shape (m,), or None
+        ``None`` when the directions share no closed orthant (nothing is proved then).
+    """
+    sigma = common_orthant(directions)
+    return None if sigma is None else float(w_max) * sigma
+
+
+def idle_clearance(gamma, gamma_other, a_max, speed, rho4, m):
+    r"""Clearance beyond which a braking-distance row holds for every input (Lemma 10.2).
+
+    With :math:`\Gamma = \gamma_i + \gamma_j`, :math:`V \ge |\hat n^\top\Delta v|`,
+    :math:`K = \sqrt m\,a^{\max}_i\,\Gamma/\gamma_i` and
+    :math:`a^{\max}_i = q_i g_i + \alpha_i + \beta_i`:
+
+    .. math::
+
+        e^* = \frac{z^{*2}}{2\Gamma}, \qquad
+        z^* = \frac{\rho_4 V + K + \sqrt{(\rho_4 V + K)^2 + 4\rho_4\Gamma V}}{2\rho_4}
+
+    At a clearance :math:`\|\Delta p\| - r - D_s \ge e^*` the row is non-negative for every
+    :math:`w_i` in the box and every :math:`|\hat f_{ik}| \le \beta_i`.
+
+    Parameters
+    ----------
+    gamma, gamma_other : float
+        :math:`\gamma_i` and :math:`\gamma_j` (0 for an obstacle).
+    a_max : float
+        :math:`a^{\max}_i`.
+    speed : float
+        A bound :math:`V` on the relative speed (per-axis velocity bounds give
+        :math:`\sqrt m\,(v_i + v_j)`, and :math:`\sqrt m\,v_i` for an obstacle).
+    rho4 : float
+    m : int
+        Dimension.
+
+    Returns
+    -------
+    float
+    """
+    big_gamma = gamma + gamma_other
+    k = math.sqrt(m) * a_max * big_gamma / gamma
+    lin = rho4 * speed + k
+    z = (lin + math.sqrt(lin * lin + 4.0 * rho4 * big_gamma * speed)) / (2.0 * rho4)
+    return z * z / (2.0 * big_gamma)
 
 
 # --------------------------------------------------------------------------- between samples
