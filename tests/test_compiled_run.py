@@ -411,18 +411,27 @@ def test_the_cache_key_sees_global_arrays_and_tuples(tmp_path):
 
 @pytest.mark.slow
 def test_an_unwritable_cache_is_not_an_error(tmp_path):
+    """One line on stderr (no warning machinery), the run goes on, nothing left behind
+    (before: a two-line UserWarning and a module in a new /tmp/safecbf-kernel-*)."""
     blocked = tmp_path / "file"
     blocked.write_text("not a directory")
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
     code = ("import warnings, sys; from safecbf import simulate; "
             "from safecbf.model.scenarios import paper\n"
             "with warnings.catch_warnings(record=True) as w:\n"
             "    warnings.simplefilter('always')\n"
             "    r = simulate(paper('fig3').replace(T=0.01), 'qp2')\n"
-            "print(r.steps_completed, any('kernel cache' in str(x.message) for x in w))")
-    env = dict(os.environ, SAFECBF_CACHE_DIR=str(blocked / "sub"))
-    out = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True,
-                         text=True, env=env, check=True).stdout.split()
-    assert out == ["10", "True"]
+            "print(r.steps_completed, len(w))")
+    env = dict(os.environ, SAFECBF_CACHE_DIR=str(blocked / "sub"), TMPDIR=str(scratch))
+    done = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True,
+                          text=True, env=env, check=True)
+    assert done.stdout.split() == ["10", "0"]
+    assert done.stderr.splitlines() == [
+        f"safecbf: cannot write the kernel cache in {blocked / 'sub'} (Not a directory); "
+        "compiling in memory, for this process only (set SAFECBF_CACHE_DIR to a writable "
+        "directory to keep compiled code between processes)"]
+    assert list(scratch.iterdir()) == []
 
 
 def test_the_accumulator_functions_return_one_value_per_row_they_update():

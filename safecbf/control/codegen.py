@@ -11,39 +11,50 @@ generation does; ``python -m safecbf kernel --show CONTROLLER`` prints the modul
 
 **Compiled once per machine.** A generated module is written into a cache directory
 (:func:`cache_dir`: ``$SAFECBF_CACHE_DIR``, else ``$XDG_CACHE_HOME/safecbf`` or
-``~/.cache/safecbf``) and compiled there with Numba's ``cache=True``. Numba's own cache only
-notices edits to the file of the function it caches, not to the functions it calls in other
-modules (numba/numba#1833), so the module's *name* carries a hash of the source of every
-function it compiles (:func:`source_key`): an edited family or controller gets a new module
-and is compiled afresh; an unchanged one is loaded from disk in a new process. A cache
-directory that cannot be written is not an error: the module is then compiled in memory only.
+``~/.cache/safecbf``) and its functions are compiled with :func:`njit`, Numba's with a disk
+cache of its own (:class:`DiskCache`). Numba's cache only notices edits to the file of the
+function it caches, not to the functions it calls in other modules (numba/numba#1833), so the
+module's *name* carries a hash of the source of every function it compiles
+(:func:`source_key`): an edited family or controller gets a new module and is compiled
+afresh; an unchanged one is loaded from disk in a new process.
+
+**A cache that heals.** Numba reads its entries (an index ``.nbi`` and compiled code
+``.nbc`` per function, in ``__pycache__``) with :mod:`pickle` and trusts them: a truncated
+or bit-flipped entry used to fail every later run (``UnpicklingError``, ``EOFError``), and a
+flipped bit in the machine code would not even be noticed. :class:`DiskCache` seals each
+entry it writes with a SHA-256 of its contents and reads only what it sealed: an entry that
+is unreadable, truncated, damaged or not its own is discarded and compiled again, with one
+line on stderr (once per entry and process). A cache that cannot be written (read-only, a
+full disk) is not an error either: the module is compiled in memory, with one line saying
+so, and nothing is left on disk. The generated module itself is compiled from its text,
+never from a ``.pyc``.
 """
 
 from __future__ import annotations
 
 import builtins
+import contextlib
 import hashlib
-import importlib.util
 import inspect
+import linecache
 import os
+import pickle
 import re
 import sys
-import tempfile
 import types as pytypes
-import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import NamedTuple
 
 import numba
 import numpy as np
-from numba.core.errors import NumbaError
+from numba.core import caching
 
 from ..errors import ScenarioError
 from ..model import constraints as C
 
-__all__ = ["CACHE_ENV", "block", "cache_dir", "cannot_compile", "expand", "generated_module",
-           "module_name", "source_key"]
+__all__ = ["CACHE_ENV", "DiskCache", "block", "cache_dir", "cannot_compile", "check_entries",
+           "expand", "generated_module", "module_name", "njit", "notice", "source_key"]
 
 #: Environment variable that overrides :func:`cache_dir`.
 CACHE_ENV = "SAFECBF_CACHE_DIR"
@@ -231,6 +242,205 @@ def source_key(roots, texts=()) -> str:
     return hashlib.sha256("\n\0".join(out).encode()).hexdigest()[:24]
 
 
+# --------------------------------------------------------------------------- the disk cache
+_NOTICED: set[str] = set()
+
+
+def notice(text: str) -> None:
+    """Print ``safecbf: text`` on stderr, once per process for one text.
+
+    Parameters
+    ----------
+    text : str
+        One line.
+    """
+    if text not in _NOTICED:
+        _NOTICED.add(text)
+        print(f"safecbf: {text}", file=sys.stderr, flush=True)
+
+
+def _reason(exc: BaseException) -> str:
+    said = getattr(exc, "strerror", None) or str(exc).strip()
+    return said.splitlines()[0] if said else type(exc).__name__
+
+
+def _cannot_write(directory, exc: BaseException) -> None:
+    notice(f"cannot write the kernel cache in {directory} ({_reason(exc)}); compiling in "
+           f"memory, for this process only (set {CACHE_ENV} to a writable directory to keep "
+           "compiled code between processes)")
+
+
+#: The start of every cache entry :class:`DiskCache` writes; a SHA-256 of the rest follows.
+SEAL = b"safecbf kernel cache entry 1\n"
+
+
+class DamagedEntry(Exception):
+    """A cache entry that is not whole, or not one :class:`DiskCache` wrote."""
+
+
+def _sealed(payload: bytes) -> bytes:
+    return SEAL + hashlib.sha256(payload).digest() + payload
+
+
+def _unsealed(raw: bytes) -> bytes:
+    head = len(SEAL) + 32
+    if not raw.startswith(SEAL):
+        raise DamagedEntry("truncated" if SEAL.startswith(raw) else "not written by safecbf")
+    if len(raw) < head or hashlib.sha256(raw[head:]).digest() != raw[len(SEAL):head]:
+        raise DamagedEntry("truncated or damaged: its checksum does not match")
+    return raw[head:]
+
+
+class _Locator(caching.InTreeCacheLocator):
+    """``__pycache__`` beside the generated module, also when it can only be read.
+
+    Numba's own locators give up on a directory they cannot write and fall back to one
+    elsewhere (``~/.cache/numba``); here a read-only cache still serves what it holds, and
+    :meth:`DiskCache.save_overload` says that it cannot keep the rest.
+    """
+
+    @classmethod
+    def from_function(cls, py_func, py_file):
+        return cls(py_func, py_file) if os.path.isfile(py_file) else None
+
+
+class _Impl(caching.CompileResultCacheImpl):
+    _locator_classes = [_Locator]
+
+
+class _SealedFile(caching.IndexDataCacheFile):
+    """Numba's index and data files, each sealed with a SHA-256 of its contents."""
+
+    def _read(self, path) -> bytes:
+        return _unsealed(Path(path).read_bytes())
+
+    def _write_sealed(self, path, payload: bytes) -> None:
+        with self._open_for_write(path) as f:
+            f.write(_sealed(payload))
+
+    def _load_index(self):
+        try:
+            raw = self._read(self._index_path)
+        except FileNotFoundError:
+            return {}
+        version, stamp, overloads = pickle.loads(raw)
+        if version != self._version or stamp != self._source_stamp:
+            return {}  # another Numba, or an edited file: stale, not damaged
+        return overloads
+
+    def _save_index(self, overloads):
+        self._write_sealed(self._index_path,
+                           self._dump((self._version, self._source_stamp, overloads)))
+
+    def _load_data(self, name):
+        return pickle.loads(self._read(self._data_path(name)))
+
+    def _save_data(self, name, data):
+        self._write_sealed(self._data_path(name), self._dump(data))
+
+    def entries(self) -> list[Path]:
+        """Return the index and the data files of this function (those that exist)."""
+        base = Path(self._index_path)
+        stem = base.name[: -len(".nbi")]
+        return [p for p in (base, *base.parent.glob(f"{stem}.*.nbc")) if p.is_file()]
+
+    def discard(self) -> None:
+        """Remove the index and the data files (what cannot be removed stays unread)."""
+        for path in self.entries():
+            with contextlib.suppress(OSError):
+                path.unlink()
+
+
+class DiskCache(caching.FunctionCache):
+    """Numba's per-function disk cache, sealed: what is not whole is discarded, not loaded.
+
+    Every entry is written under a temporary name and renamed (Numba's own writing) and
+    sealed with a SHA-256 of its contents (:data:`SEAL`). Loading an entry that is missing
+    or stale is a miss, as in Numba; one that is unreadable, truncated, damaged or foreign
+    (anything :func:`pickle.loads` or Numba's rebuilding of the compiled code raises) is
+    discarded, with one line on stderr, and the function is compiled again and saved anew.
+    A cache that cannot be written costs the saving only: one line says that the code is
+    compiled in memory, and the run goes on.
+    """
+
+    _impl_class = _Impl
+
+    def __init__(self, py_func):
+        super().__init__(py_func)
+        self._cache_file = _SealedFile(cache_path=self._cache_path,
+                                       filename_base=self._impl.filename_base,
+                                       source_stamp=self._impl.locator.get_source_stamp())
+
+    def load_overload(self, sig, target_context):
+        """Load the compiled code of ``sig``; None if missing, stale, or discarded as damaged.
+
+        Parameters
+        ----------
+        sig : signature
+            What to load.
+        target_context : BaseContext
+            Numba's target context.
+
+        Returns
+        -------
+        CompileResult or None
+        """
+        try:
+            return super().load_overload(sig, target_context)
+        except Exception as exc:  # noqa: BLE001  (whatever reading a damaged entry raises)
+            name = Path(self._cache_file._index_path).name[: -len(".nbi")]
+            self._cache_file.discard()
+            why = str(exc) if isinstance(exc, DamagedEntry) else \
+                f"{type(exc).__name__}: {_reason(exc)}"
+            notice(f"the kernel cache entry {name} in {self._cache_path} could not be read "
+                   f"({why}); discarded, compiling it again")
+            return None
+
+    def save_overload(self, sig, data):
+        """Save the compiled code of ``sig``; a cache that cannot be written is said, once.
+
+        Parameters
+        ----------
+        sig : signature
+            What was compiled.
+        data : CompileResult
+            Numba's result.
+        """
+        try:
+            super().save_overload(sig, data)
+        except OSError as exc:
+            self.disable()
+            _cannot_write(self._cache_path, exc)
+
+
+def njit(**options):
+    """:func:`numba.njit`, whose ``cache=True`` is the sealed :class:`DiskCache`.
+
+    The generated modules compile every function with it (``njit`` in their namespace).
+
+    Parameters
+    ----------
+    **options
+        Numba's options; ``cache`` (default False) attaches a :class:`DiskCache`.
+
+    Returns
+    -------
+    callable
+        A decorator returning Numba's dispatcher.
+    """
+    cache = options.pop("cache", False)
+
+    def decorate(fn):
+        dispatcher = numba.njit(**options)(fn)
+        if cache:
+            try:
+                dispatcher._cache = DiskCache(dispatcher.py_func)  # Numba's enable_caching
+            except (OSError, RuntimeError) as exc:
+                _cannot_write(cache_dir(), exc)
+        return dispatcher
+    return decorate
+
+
 # --------------------------------------------------------------------------- loading
 class Spec(NamedTuple):
     """What a generated module compiles: ``ROWS``, ``N_ROWS`` and ``CACHE`` in its namespace."""
@@ -247,22 +457,43 @@ PENDING: dict[str, Spec] = {}
 def _write(directory: Path, name: str, text: str) -> Path:
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / f"{name}.py"
-    if path.is_file() and path.read_text() == text:
-        return path
+    data = text.encode()
+    try:
+        if path.read_bytes() == data:
+            return path
+        damaged = True  # its name is the hash of its text: another text is a damaged file
+    except FileNotFoundError:
+        damaged = False
+    except OSError:
+        damaged = True
     tmp = directory / f".{name}.{os.getpid()}.tmp"
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    if damaged:
+        notice(f"the kernel module {path} was damaged; written again")
     return path
 
 
-def _import(path: Path, name: str, spec: Spec) -> pytypes.ModuleType:
+def _import(name: str, text: str, path: Path | None, spec: Spec) -> pytypes.ModuleType:
+    """Run ``text`` as module ``name`` (its file ``path``, or in memory only if None)."""
+    if path is None:  # tracebacks and Numba's messages still quote the lines
+        filename = f"<safecbf kernel {name}>"
+        linecache.cache[filename] = (len(text), None, text.splitlines(keepends=True), filename)
+    else:
+        filename = str(path)
     PENDING[name] = spec
     try:
-        module_spec = importlib.util.spec_from_file_location(name, path)
-        module = importlib.util.module_from_spec(module_spec)
+        module = pytypes.ModuleType(name)
+        if path is not None:
+            module.__file__ = filename
         sys.modules[name] = module
-        try:
-            module_spec.loader.exec_module(module)
+        try:  # from the text, never a .pyc that could itself be damaged
+            exec(compile(text, filename, "exec"), module.__dict__)
         except BaseException:
             sys.modules.pop(name, None)
             raise
@@ -324,17 +555,48 @@ def generated_module(kind: str, controller: str, text: str, roots, rows,
     name = module_name(kind, controller, text, roots)
     if name in sys.modules:
         return sys.modules[name]
+    directory = cache_dir()
     try:
-        path = _write(cache_dir(), name, text)
-        return _import(path, name, Spec(rows, n_rows, True))
-    except NumbaError:
-        raise
-    except (OSError, RuntimeError) as exc:  # cache not writable: compile in memory only
-        warnings.warn(f"safecbf: cannot use the kernel cache in {cache_dir()} ({exc}); "
-                      f"compiling without a disk cache (set {CACHE_ENV} to a writable "
-                      "directory to keep compiled code between processes)", stacklevel=4)
-        path = _write(Path(tempfile.mkdtemp(prefix="safecbf-kernel-")), name, text)
-        return _import(path, name, Spec(rows, n_rows, False))
+        path = _write(directory, name, text)
+    except OSError as exc:  # no cache: compiled in memory, nothing written anywhere
+        _cannot_write(directory, exc)
+        path = None
+    return _import(name, text, path, Spec(rows, n_rows, path is not None))
+
+
+def check_entries(names) -> int:
+    """Discard the damaged cache entries of the generated modules ``names``, before they load.
+
+    What :class:`DiskCache` would discard at the first call (an entry not sealed by it, or
+    whose checksum does not match), found without compiling anything: a build checks its
+    kernels' entries here, where a notice can be printed, before running notebooks whose
+    kernels must not write to stderr.
+
+    Parameters
+    ----------
+    names : iterable of str
+        Generated module names (:func:`module_name`).
+
+    Returns
+    -------
+    int
+        How many entries were discarded.
+    """
+    folder = cache_dir() / "__pycache__"
+    discarded = 0
+    for name in names:
+        for path in sorted((*folder.glob(f"{name}.*.nbi"), *folder.glob(f"{name}.*.nbc"))):
+            try:
+                _unsealed(path.read_bytes())
+            except FileNotFoundError:  # replaced or removed meanwhile by another process
+                continue
+            except (OSError, DamagedEntry) as exc:
+                with contextlib.suppress(OSError):
+                    path.unlink()
+                discarded += 1
+                notice(f"the kernel cache entry {path.name} in {folder} could not be read "
+                       f"({_reason(exc)}); discarded, it will be compiled again")
+    return discarded
 
 
 def cannot_compile(controller: str, rows, exc: Exception) -> ScenarioError:
