@@ -4,12 +4,17 @@ The rule every writer follows: a destination is checked before any work starts
 (:func:`check_destination`: a file we did not write is replaced only when asked, a folder
 that cannot be written is refused); the output is written under a temporary name and
 renamed into place, so an interrupted write leaves the previous version as it was; what
-cannot be written where asked is rescued where it can be (:func:`rescue_path`).
+cannot be written where asked is rescued where it can be (:func:`rescue_path`). A temporary
+directory carries the number of the process that made it (:func:`private_directory`), so
+that what a process killed outright (SIGKILL, a power cut) left behind is found and removed
+by the next one, once that process no longer exists (:func:`remove_leftovers`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+import re
 import shutil
 import signal
 import tempfile
@@ -18,7 +23,8 @@ from pathlib import Path
 
 from .errors import DestinationError
 
-__all__ = ["check_destination", "fsync_directory", "rescue_path", "swap_directory"]
+__all__ = ["check_destination", "fsync_directory", "private_directory", "process_exists",
+           "remove_leftovers", "rescue_path", "scratch_directory", "swap_directory"]
 
 
 def check_destination(path, is_ours: Callable[[Path], bool], what: str,
@@ -121,7 +127,7 @@ def swap_directory(tmp: Path, out: Path) -> None:
     masked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f"{out.name}.old-", dir=out.parent))
+            old = private_directory(out.parent, f"{out.name}.old-")
             os.rename(out, old / out.name)
         try:
             os.rename(tmp, out)
@@ -133,3 +139,114 @@ def swap_directory(tmp: Path, out: Path) -> None:
         signal.pthread_sigmask(signal.SIG_SETMASK, masked)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
+
+
+def process_exists(pid: int) -> bool:
+    """Whether process ``pid`` exists (on this machine; a zombie still counts).
+
+    Parameters
+    ----------
+    pid : int
+        Process number.
+
+    Returns
+    -------
+    bool
+        False only when the system says there is no such process.
+    """
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's, or a system that cannot tell: assume it runs
+        return True
+    return True
+
+
+def remove_leftovers(folder, prefix: str, suffix: str = "") -> list[Path]:
+    """Remove ``folder/{prefix}{pid}-...{suffix}`` left by processes that no longer exist.
+
+    Only names of that form are touched (what :func:`private_directory` makes, or a
+    temporary file named the same way), and only when process ``pid`` has ended: a
+    process that was killed outright could not remove its own. A name without a process
+    number, or of a process still running, is left as it is.
+
+    Parameters
+    ----------
+    folder : str or Path
+        Where to look.
+    prefix : str
+        The names' start, before the process number.
+    suffix : str
+        The names' end.
+
+    Returns
+    -------
+    list of Path
+        What was removed.
+    """
+    pattern = re.compile(rf"{re.escape(prefix)}(\d+)-.*{re.escape(suffix)}", re.S)
+    removed = []
+    try:
+        entries = list(Path(folder).iterdir())
+    except OSError:
+        return removed
+    for entry in entries:
+        match = pattern.fullmatch(entry.name)
+        if match is None or process_exists(int(match.group(1))):
+            continue
+        with contextlib.suppress(OSError):
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+            removed.append(entry)
+    return removed
+
+
+def private_directory(parent, prefix: str) -> Path:
+    """Make a new directory ``parent/{prefix}{pid}-XXXXXXXX``, first removing dead ones'.
+
+    The leftovers of processes that ended without removing theirs (:func:`remove_leftovers`
+    with the same prefix) go first; the new directory carries this process's number, so
+    that the next process can tell whether it is still in use.
+
+    Parameters
+    ----------
+    parent : str or Path
+        Where (default of :func:`tempfile.mkdtemp` if None).
+    prefix : str
+        The name's start.
+
+    Returns
+    -------
+    Path
+        The new directory (private to this user, as :func:`tempfile.mkdtemp` makes it).
+    """
+    parent = Path(tempfile.gettempdir() if parent is None else parent)
+    remove_leftovers(parent, prefix)
+    return Path(tempfile.mkdtemp(prefix=f"{prefix}{os.getpid()}-", dir=parent))
+
+
+@contextlib.contextmanager
+def scratch_directory(prefix: str, parent=None):
+    """Make a :func:`private_directory` for the ``with`` block; remove it, and all in it, after.
+
+    Parameters
+    ----------
+    prefix : str
+        The name's start.
+    parent : str or Path, optional
+        Where (default: the temporary directory).
+
+    Yields
+    ------
+    Path
+    """
+    path = private_directory(parent, prefix)
+    try:
+        yield path
+    finally:
+        shutil.rmtree(path, ignore_errors=True)

@@ -5,7 +5,6 @@ Each test compiles a one-line function through the generated-module machinery of
 slow test at the end does it once with a real kernel, in fresh processes.
 """
 
-import contextlib
 import errno
 import os
 import subprocess
@@ -148,6 +147,12 @@ class _FullFile:
     def __init__(self, f):
         self._f = f
 
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self._f.close()
+
     def write(self, data):
         raise OSError(errno.ENOSPC, "No space left on device")
 
@@ -193,23 +198,18 @@ def test_a_cache_that_cannot_be_written_compiles_in_memory(cache, capsys, reques
 def test_a_cache_full_when_saving_compiled_code(cache, capsys, request, monkeypatch):
     """The module is written but its compiled code is not: one line, the run goes on, and
     no partial entry stays (before: the run failed after compiling)."""
-    from numba.core import caching
+    import builtins
 
-    real = caching.IndexDataCacheFile._open_for_write
-
-    @contextlib.contextmanager
-    def full(self, path):
-        with real(self, path) as f:
-            yield _FullFile(f)
-    monkeypatch.setattr(caching.IndexDataCacheFile, "_open_for_write", full)
+    def full(path, mode="r"):
+        return _FullFile(builtins.open(path, mode))
+    monkeypatch.setattr(codegen, "open", full, raising=False)
     text = toy(request)
     mod, hits, misses = load(text)
     assert (hits, misses) == (0, 1)
     said = notices(capsys)
     assert len(said) == 1 and "(No space left on device); compiling in memory" in said[0]
     assert _left(cache) == ["__pycache__", Path(mod.__file__).name]
-    monkeypatch.undo()
-    monkeypatch.setenv(codegen.CACHE_ENV, str(cache))
+    monkeypatch.delattr(codegen, "open")
     assert load(text)[1:] == (0, 1)  # room again: compiled and kept
     assert load(text)[1:] == (1, 0)
 

@@ -1,5 +1,6 @@
 """The report: built from this build's records, never destructive, rendered by a real browser."""
 
+import contextlib
 import json
 import os
 import re
@@ -561,3 +562,71 @@ def test_a_missing_study_stops_the_index(report, tmp_path):
     (records / "study-robustness.json").unlink()
     with pytest.raises(ReportError, match=r"no notebook recorded the study \['robustness'\]"):
         render_index(records)
+
+
+def _stale(*folders: Path) -> list[str]:
+    """The temporary directories of builds in ``folders``: a report's, a kernel log's."""
+    return sorted(p.name for folder in folders for p in folder.iterdir()
+                  if re.search(r"\.(tmp|old)-|^safecbf-kernel-", p.name))
+
+
+@pytest.mark.slow
+def test_sigterm_answers_143_and_leaves_nothing_behind(tmp_path):
+    """``python -m safecbf report`` stopped by SIGTERM exits 143 and says "terminated" (it
+    answered 130 and "interrupted"), with no temporary directory, kernel log or kernel left
+    (no earlier report needed: a new target stays absent)."""
+    started, scratch = tmp_path / "started", tmp_path / "tmp"
+    notebooks = tmp_path / "notebooks"
+    notebooks.mkdir()
+    scratch.mkdir()
+    sleeping_notebook(notebooks / "slow.ipynb", started)
+    out = tmp_path / "reports" / "build"
+    code = ("import sys\nfrom pathlib import Path\nimport safecbf.pages.report as R\n"
+            f"R.NOTEBOOKS = Path({str(notebooks)!r})\n"
+            "from safecbf.__main__ import main\n"
+            f"sys.exit(main(['report', '--out', {str(out)!r}]))\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, TMPDIR=str(scratch)))
+    stdout, stderr = _signal_once_started(proc, started, signal.SIGTERM)
+    assert proc.returncode == 143, (stdout, stderr)
+    assert stderr.strip().splitlines()[-1] == f"terminated: the report in {out} was not changed"
+    assert list(out.parent.iterdir()) == [] and _stale(scratch) == []
+    pids = [int(p) for p in started.read_text().split()]
+    assert not any(alive(pid) for pid in pids), pids
+
+
+@pytest.mark.slow
+def test_a_build_killed_outright_is_cleaned_up_by_the_next(tmp_path):
+    """SIGKILL mid-build left ``DIR.tmp-*`` and ``/tmp/safecbf-kernel-*`` forever; they carry
+    the dead build's process number now, and the next build removes them (whether it
+    succeeds or not), with its own. A directory of another name, or of a process still
+    running, is left alone."""
+    started, scratch = tmp_path / "started", tmp_path / "tmp"
+    scratch.mkdir()
+    slow = sleeping_notebook(tmp_path / "slow.ipynb", started)
+    out = tmp_path / "reports" / "build"
+    env = dict(os.environ, TMPDIR=str(scratch))
+    proc = subprocess.Popen(_build_script(out, slow), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        _signal_once_started(proc, started, signal.SIGKILL)
+    finally:
+        for pid in (int(p) for p in started.read_text().split()) if started.exists() else ():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)  # the orphaned kernel and its child
+    assert proc.returncode == -signal.SIGKILL
+    left = _stale(out.parent, scratch)
+    assert [re.sub(r"-\w+$", "", name) for name in left] == [
+        f"build.tmp-{proc.pid}", f"safecbf-kernel-{proc.pid}"], left
+    kept = [out.parent / "build.tmp-notes", out.parent / f"build.tmp-{os.getpid()}-in-use"]
+    for path in kept:
+        path.mkdir()
+    bad = tmp_path / "bad.ipynb"
+    nbformat.write(nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(
+        "raise ValueError('bad notebook')")]), bad)
+    rebuild = subprocess.run(_build_script(out, bad), capture_output=True, text=True, env=env,
+                             timeout=600)
+    assert rebuild.returncode != 0 and "bad notebook" in rebuild.stderr, rebuild.stderr
+    assert _stale(scratch) == []
+    assert sorted(p.name for p in out.parent.iterdir()) == sorted(p.name for p in kept)

@@ -42,6 +42,7 @@ import pickle
 import re
 import sys
 import types as pytypes
+import uuid
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import NamedTuple
@@ -51,6 +52,7 @@ import numpy as np
 from numba.core import caching
 
 from ..errors import ScenarioError
+from ..files import remove_leftovers
 from ..model import constraints as C
 
 __all__ = ["CACHE_ENV", "DiskCache", "block", "cache_dir", "cannot_compile", "check_entries",
@@ -315,8 +317,19 @@ class _SealedFile(caching.IndexDataCacheFile):
         return _unsealed(Path(path).read_bytes())
 
     def _write_sealed(self, path, payload: bytes) -> None:
-        with self._open_for_write(path) as f:
-            f.write(_sealed(payload))
+        # under a temporary name carrying this process's number (Numba's carries none), so
+        # that what a process killed while writing left is removed by the next one
+        path = Path(path)
+        remove_leftovers(path.parent, ".tmp-", ".nbx")
+        tmp = path.with_name(f".tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}-{path.name}.nbx")
+        try:
+            with open(tmp, "wb") as f:
+                f.write(_sealed(payload))
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+            raise
 
     def _load_index(self):
         try:
@@ -466,7 +479,8 @@ def _write(directory: Path, name: str, text: str) -> Path:
         damaged = False
     except OSError:
         damaged = True
-    tmp = directory / f".{name}.{os.getpid()}.tmp"
+    remove_leftovers(directory, ".tmp-", ".py")  # of a process killed while writing
+    tmp = directory / f".tmp-{os.getpid()}-{name}.py"
     try:
         tmp.write_bytes(data)
         os.replace(tmp, path)

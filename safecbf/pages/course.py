@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import SafeCBFError
-from ..files import swap_directory
+from ..files import private_directory, scratch_directory, swap_directory
 
 __all__ = [
     "ANSWER_TAG", "COURSE_MARKER", "REPORT_TAG", "CourseError", "build_course",
@@ -618,7 +618,7 @@ def build_course(out="course", notebooks: list[Path] | None = None, jobs: int | 
         raise CourseError("no notebook has a graded question ('# BEGIN QUESTION')")
     _check_course_target(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
+    tmp = private_directory(out.parent, f"{out.name}.tmp-")  # a killed build's go first
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; a course is for the class
@@ -866,7 +866,7 @@ def _grade_one(student: str, path: Path, zips: dict, timeout: float,
         row.message = (f"{path.name}: no autograder for assignment {assignment!r} "
                        f"(have {', '.join(sorted(zips))})")
         return row
-    with tempfile.TemporaryDirectory(prefix="safecbf-grade-") as d:
+    with scratch_directory("safecbf-grade-") as d:  # a killed grading's go first
         work = Path(d)
         # Under the assignment's own name (otter's first cell opens it by that name, so a
         # renamed copy grades as well), with the cells no grade needs marked for otter.

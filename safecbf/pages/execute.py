@@ -15,11 +15,11 @@ import os
 import re
 import shutil
 import signal
-import tempfile
 import threading
 from pathlib import Path
 
 from ..errors import SafeCBFError
+from ..files import private_directory
 from ..study.records import HEADLESS_ENV, RECORD_DIR_ENV
 
 __all__ = ["INLINE_BACKEND", "NotebookError", "RunningKernels", "first_problem", "kernel_target",
@@ -208,8 +208,9 @@ def run_notebook(path, record_dir=None, timeout: int = 600,
         if kernels is not None:
             kernels.add(id(client), kernel_target(getattr(client.km, "provisioner", None)))
 
-    # A private directory for the kernel's log (see below).
-    scratch = Path(tempfile.mkdtemp(prefix="safecbf-kernel-"))
+    # A private directory for the kernel's log (see below), named by this process: those of
+    # a build killed outright are removed here.
+    scratch = private_directory(None, "safecbf-kernel-")
     client = NotebookClient(nb, timeout=timeout, kernel_name="python3",
                             resources={"metadata": {"path": str(path.parent)}},
                             on_cell_start=on_cell_start, on_notebook_start=on_notebook_start)

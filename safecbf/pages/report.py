@@ -33,13 +33,12 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
 
 from ..errors import SafeCBFError, Terminated
-from ..files import swap_directory
+from ..files import private_directory, swap_directory
 from ..model.scenarios import CAPTIONS, FIG4_REASONS, FIGURES, PAPER_CONTROLLER, REASONS, paper
 from ..run.result_file import versions
 from ..study.claims import CLAIMS, VERDICTS
@@ -766,7 +765,8 @@ def build_report(out="reports/build", notebooks: list[Path] | None = None,
                           f"({exc.strerror or exc}); choose a directory you can write") from None
     try:
         _check_target(out)  # again: the build we waited for may have changed it
-        tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
+        # (a build killed outright left its own, named by its process: removed here first)
+        tmp = private_directory(out.parent, f"{out.name}.tmp-")
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; a report is for reading
