@@ -15,6 +15,8 @@ from pathlib import Path
 import pytest
 
 from safecbf.control import codegen
+from safecbf.control.rows import CONTROLLERS
+from safecbf.run.compiled import ROOTS, module_text
 
 TOY = '''
 import numpy as np
@@ -134,6 +136,26 @@ def test_check_entries_discards_a_damaged_entry_before_anything_loads(cache, cap
     said = notices(capsys)
     assert len(said) == 1 and "discarded, it will be compiled again" in said[0], said
     assert load(text)[1:] == (0, 1) and notices(capsys) == []  # a plain miss now
+
+
+
+def test_the_report_checks_its_kernels_entries_without_compiling(cache, capsys):
+    """``build_report`` calls ``check_cache`` first: a notebook's kernel then never has to say
+    that it discarded an entry (its stderr would fail the build)."""
+    from safecbf.run.compiled import check_cache
+
+    assert check_cache() == 0  # an empty cache: nothing to check
+    folder = cache / "__pycache__"
+    folder.mkdir(parents=True)
+    name = codegen.module_name("run", "qp2", module_text(), (CONTROLLERS["qp2"].rows, *ROOTS))
+    (folder / f"{name}._run-1.py311.1.nbc").write_bytes(b"\x80\x04 half a pickle")
+    (folder / f"{name}._run-1.py311.nbi").write_bytes(codegen._sealed(b"whole"))
+    (folder / "safecbf_run_someone_else.f-1.py311.1.nbc").write_bytes(b"not ours to judge")
+    assert check_cache(["qp2", "qp1"]) == 1
+    assert sorted(p.name for p in folder.iterdir()) == [
+        f"{name}._run-1.py311.nbi", "safecbf_run_someone_else.f-1.py311.1.nbc"]
+    said = notices(capsys)
+    assert len(said) == 1 and f"{name}._run-1.py311.1.nbc" in said[0], said
 
 
 def _left(cache: Path) -> list[str]:

@@ -40,6 +40,7 @@ from pathlib import Path
 from ..errors import SafeCBFError, Terminated
 from ..files import private_directory, swap_directory
 from ..model.scenarios import CAPTIONS, FIG4_REASONS, FIGURES, PAPER_CONTROLLER, REASONS, paper
+from ..run.compiled import check_cache
 from ..run.result_file import versions
 from ..study.claims import CLAIMS, VERDICTS
 from . import site
@@ -765,6 +766,9 @@ def build_report(out="reports/build", notebooks: list[Path] | None = None,
                           f"({exc.strerror or exc}); choose a directory you can write") from None
     try:
         _check_target(out)  # again: the build we waited for may have changed it
+        # a damaged kernel-cache entry is discarded here, said on this console, rather than
+        # by a notebook's kernel, whose stderr would fail the build
+        check_cache()
         # (a build killed outright left its own, named by its process: removed here first)
         tmp = private_directory(out.parent, f"{out.name}.tmp-")
         umask = os.umask(0)

@@ -55,8 +55,8 @@ from ..model.scenario import Scenario
 from . import metrics
 from .metrics import INPUT_ROWS, STATE_ROWS
 
-__all__ = ["CSR", "RUN_TEMPLATE", "DistinctArrays", "kernel_constants", "module_text",
-           "run_kernels"]
+__all__ = ["CSR", "RUN_TEMPLATE", "DistinctArrays", "check_cache", "kernel_constants",
+           "module_text", "run_kernels"]
 
 
 class CSR(NamedTuple):
@@ -433,6 +433,34 @@ def run_kernels(controller: str) -> pytypes.ModuleType:
             raise codegen.cannot_compile(controller, ctrl.rows, exc) from exc
         _LOADED[cache_key] = mod
     return mod
+
+
+def check_cache(controllers=None) -> int:
+    """Discard the damaged disk-cache entries of the compiled step and run of ``controllers``.
+
+    Compiles nothing: the entries of each module (its name computed as
+    :func:`~safecbf.control.codegen.module_name` computes it) are checked as
+    :func:`~safecbf.control.codegen.check_entries` does, each discarded one said in a line
+    on stderr. The report build calls it before starting the notebooks' kernels, which must
+    not write to stderr, so that they find a cache whose entries are whole or missing.
+
+    Parameters
+    ----------
+    controllers : iterable of str, optional
+        Default: every registered controller.
+
+    Returns
+    -------
+    int
+        How many entries were discarded.
+    """
+    step_text, run_text = compiled.module_text(), module_text()
+    names = []
+    for controller in CONTROLLERS if controllers is None else controllers:
+        rows = CONTROLLERS[check_controller(controller)].rows
+        names += [codegen.module_name("step", controller, step_text, (rows, *compiled.ROOTS)),
+                  codegen.module_name("run", controller, run_text, (rows, *ROOTS))]
+    return codegen.check_entries(names)
 
 
 
