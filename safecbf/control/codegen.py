@@ -542,6 +542,10 @@ def generated_module(kind: str, controller: str, text: str, roots, rows,
                      n_rows: int) -> pytypes.ModuleType:
     """Write ``text`` into the cache as ``safecbf_{kind}_{controller}_{key}`` and import it.
 
+    The module runs from ``text`` (never a ``.pyc``); the file is what Numba's cache keys on
+    and what a reader opens. A cache directory that cannot be written is said in one line
+    and the module is then compiled in memory only, with nothing written anywhere.
+
     Parameters
     ----------
     kind : str
