@@ -9,7 +9,7 @@ import sys
 import traceback
 from pathlib import Path
 
-from .errors import SafeCBFError, Terminated
+from .errors import ResultFileError, SafeCBFError, Terminated
 from .files import check_destination, rescue_path
 
 DESCRIPTION = """\
@@ -109,7 +109,10 @@ def _build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", metavar="FILE_OR_DIR",
                      help="save the result to FILE (.npz appended when missing; an "
                           "existing directory gets SCENARIO_CONTROLLER.npz inside); checked "
-                          "before the run starts")
+                          "before the run starts; an existing file is replaced only if it is "
+                          "a safecbf result")
+    sim.add_argument("--force", action="store_true",
+                     help="replace --out even if it is not a result safecbf wrote")
     sim.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                      help="report progress on stderr every few seconds (default: in a "
                           "terminal)")
@@ -218,10 +221,8 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _save_partial(exc: BaseException, out) -> str:
+def _save_partial(exc: BaseException, out, force: bool = False) -> str:
     """Save the run an exception carries to ``out``; return what happened, for the message."""
-    from .errors import ResultFileError
-
     part = getattr(exc, "partial_result", None)
     if part is None:
         return "before the first step, nothing to save" if isinstance(
@@ -234,7 +235,7 @@ def _save_partial(exc: BaseException, out) -> str:
     if done == 0:
         return f"{ran}, nothing saved to {out}"
     try:
-        path = part.save(out)
+        path = part.save(out, overwrite=force)
     except ResultFileError as err:
         return f"{ran}; the partial run could not be saved: {err}"
     except KeyboardInterrupt:
@@ -253,10 +254,14 @@ def _simulate(args) -> int:
         sc = sc.replace(**changes)
     controller = args.controller or PAPER_CONTROLLER[args.scenario]
     target = args.out
+    if target is not None and not target.strip():
+        raise ResultFileError(f"--out {target!r}: expected a file or directory name",
+                              target)
     if target and (Path(target).is_dir() or target.endswith(("/", os.sep))):  # a directory:
         # the run's own name inside it (created if missing, as any parent of FILE)
         target = Path(target) / f"{args.scenario}_{controller}.npz"
-    out = check_writable(target) if target else None
+    out = (check_writable(target, args.force, option="--out", force_option="--force")
+           if target is not None else None)
     try:
         result = simulate(sc, controller, solver=args.solver,
                           on_infeasible=args.on_infeasible, steps=args.steps,
@@ -264,7 +269,7 @@ def _simulate(args) -> int:
     except BaseException as exc:
         if isinstance(exc, SystemExit):
             raise
-        what = _save_partial(exc, out)
+        what = _save_partial(exc, out, args.force)
         tail = f"; {what}" if what else ""
         if args.debug:
             if what:
@@ -282,7 +287,16 @@ def _simulate(args) -> int:
         return 1
     print(_fmt_summary(result.summary()))
     if out is not None:
-        print(f"wrote {result.save(out)}")
+        try:
+            print(f"wrote {result.save(out, overwrite=args.force)}")
+        except ResultFileError as exc:  # the run is done: keep it where it can be written
+            rescue = rescue_path(out.name)
+            try:
+                result.save(rescue)
+            except ResultFileError as again:
+                raise ResultFileError(f"{exc}; nor could it be kept in {rescue}: {again}",
+                                      out) from exc
+            raise ResultFileError(f"{exc}; the result is in {rescue}", out) from exc
     return 0
 
 

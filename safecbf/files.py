@@ -28,7 +28,8 @@ __all__ = ["check_destination", "fsync_directory", "private_directory", "process
 
 
 def check_destination(path, is_ours: Callable[[Path], bool], what: str,
-                      force: bool = False) -> Path:
+                      force: bool = False, option: str = "--out",
+                      force_option: str = "--force") -> Path:
     """Check, before any work, that ``path`` may be written; return it.
 
     Parameters
@@ -41,6 +42,10 @@ def check_destination(path, is_ours: Callable[[Path], bool], what: str,
         What the file is, for the message (``"sweep table"``).
     force : bool
         Replace an existing file even if safecbf did not write it.
+    option, force_option : str
+        How the caller names the destination and the permission to replace, for the
+        message: ``"--out"`` and ``"--force"`` on the command line, ``"path"`` and
+        ``"overwrite=True"`` in the library.
 
     Returns
     -------
@@ -53,20 +58,20 @@ def check_destination(path, is_ours: Callable[[Path], bool], what: str,
         ``force``), or under a file, or the nearest existing folder cannot be written.
     """
     path = Path(path)
-    if not str(path).strip() or path.name in ("", ".", ".."):
-        raise DestinationError(f"--out {str(path)!r}: expected a file name")
+    if not str(path).strip() or not path.name.strip() or path.name in (".", ".."):
+        raise DestinationError(f"{option} {str(path)!r}: expected a file name")
     if path.is_dir():
-        raise DestinationError(f"--out {path} is a directory; give the {what}'s file name")
+        raise DestinationError(f"{option} {path} is a directory; give the {what}'s file name")
     if path.exists() and not force and not is_ours(path):
-        raise DestinationError(f"--out {path} exists and is not a {what} safecbf wrote; "
-                               "nothing was touched: choose another name, or --force to "
-                               "replace it")
+        raise DestinationError(f"{option} {path} exists and is not a {what} safecbf wrote; "
+                               f"nothing was touched: choose another name, or {force_option} "
+                               "to replace it")
     for folder in (path.parent, *path.parent.parents):
         if folder.exists():
             if not folder.is_dir():
-                raise DestinationError(f"--out {path}: {folder} is a file, not a folder")
+                raise DestinationError(f"{option} {path}: {folder} is a file, not a folder")
             if not os.access(folder, os.W_OK | os.X_OK):
-                raise DestinationError(f"--out {path}: cannot write in {folder}")
+                raise DestinationError(f"{option} {path}: cannot write in {folder}")
             break
     return path
 

@@ -128,15 +128,30 @@ def test_ctrl_c_during_a_save_leaves_the_old_file_and_no_temporary(tmp_path, sho
 
 
 def test_save_never_overwrites_a_file_that_is_not_a_result(tmp_path, short):
+    """save follows safecbf.files' rule: a user's file is replaced only when asked."""
     thesis = tmp_path / "thesis.npz"
     thesis.write_text("my thesis")
-    with pytest.raises(ResultFileError, match="exists and is not a safecbf result; not "
-                                              "overwriting it"):
+    with pytest.raises(ResultFileError, match=r"^path .*thesis\.npz exists and is not a result "
+                                              r"safecbf wrote; nothing was touched: choose "
+                                              r"another name, or overwrite=True to replace it$"):
         short.save(thesis)
     assert thesis.read_text() == "my thesis"
+    for bad in ("yes", 1, None):
+        with pytest.raises(ResultFileError, match=rf"^overwrite = {bad!r}, expected True or "):
+            short.save(thesis, overwrite=bad)
+    assert thesis.read_text() == "my thesis"
+    assert short.save(thesis, overwrite=True) == thesis  # told to: replaced
+    assert SimulationResult.load(thesis).steps_completed == short.steps_completed
+    assert short.save(thesis) == thesis  # a result safecbf wrote is replaced
     (tmp_path / "d.npz").mkdir()
     with pytest.raises(ResultFileError, match="is a directory"):
         short.save(tmp_path / "d.npz")
+    with pytest.raises(ResultFileError, match=r"notes/r\.npz: .*notes is a file, not a folder$"):
+        (tmp_path / "notes").write_text("")
+        short.save(tmp_path / "notes" / "r")
+    for blank in ("", "  ", "runs/ "):
+        with pytest.raises(ResultFileError, match="names no file, expected a file name"):
+            short.save(blank)
 
 
 def test_saved_file_has_the_usual_permissions(tmp_path, short):
@@ -401,14 +416,52 @@ def test_cli_checks_out_before_the_run(tmp_path):
     r = _cli("simulate", "fig3", "--out", str(tmp_path / "afile" / "x"))
     assert r.returncode == 2 and r.stdout == ""  # nothing was simulated
     assert r.stderr.strip().splitlines() == [
-        f"error: cannot write {tmp_path / 'afile' / 'x.npz'}: {tmp_path / 'afile'} is not a "
-        "directory"]
+        f"error: --out {tmp_path / 'afile' / 'x.npz'}: {tmp_path / 'afile'} is a file, not a "
+        "folder"]
     notes = tmp_path / "notes.npz"
     notes.write_text("keep me")
     r = _cli("simulate", "fig3", "--out", str(notes))
-    assert r.returncode == 2 and "not overwriting it" in r.stderr and r.stdout == ""
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.strip().splitlines() == [
+        f"error: --out {notes} exists and is not a result safecbf wrote; nothing was touched: "
+        "choose another name, or --force to replace it"]
     assert notes.read_text() == "keep me"
+    for blank in ("", " "):  # an empty --out is refused, not ignored (it saved nothing)
+        r = _cli("simulate", "fig3", "--out", blank)
+        assert r.returncode == 2 and r.stdout == "", r
+        assert r.stderr.strip().splitlines() == [
+            f"error: --out {blank!r}: expected a file or directory name"]
+    r = _cli("simulate", "fig3", "--T", "0.01", "--out", str(notes), "--force")  # told to
+    assert r.returncode == 0 and f"wrote {notes}" in r.stdout, r.stderr
+    assert SimulationResult.load(notes).steps_completed == 10
     assert time.monotonic() - start < 60  # a generous bound: no 50 000-step run happened
+
+
+def test_cli_keeps_a_finished_run_it_could_not_save_where_asked(tmp_path, monkeypatch, capsys):
+    """The disk fills during the final save: the run goes to the working directory instead."""
+    import errno
+
+    from safecbf.__main__ import main
+
+    real, calls = RF._write_array, []
+
+    def full_once(zf, member, arr):
+        calls.append(member)
+        if len(calls) == 1:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(zf, member, arr)
+
+    monkeypatch.setattr(RF, "_write_array", full_once)
+    here = tmp_path / "cwd"
+    here.mkdir()
+    monkeypatch.chdir(here)
+    out = tmp_path / "runs" / "r.npz"
+    assert main(["simulate", "fig3", "--T", "0.01", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and not out.exists()
+    assert f"cannot write {out}: No space left on device; nothing written; the result is in " \
+        f"{here / 'r.npz'}" in err
+    assert SimulationResult.load(here / "r.npz").steps_completed == 10
 
 
 @pytest.mark.slow

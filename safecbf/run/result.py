@@ -557,7 +557,7 @@ class SimulationResult:
         }
 
     # ----------------------------------------------------------------- persistence
-    def save(self, path) -> Path:
+    def save(self, path, overwrite: bool = False) -> Path:
         """Write the result to one self-describing ``.npz`` file, atomically.
 
         The file is a zip archive: ``safecbf.json`` (the format, its version, the checksum,
@@ -574,6 +574,9 @@ class SimulationResult:
             Target file. ``"x"`` and ``"x.npz"`` both write ``x.npz``; any other suffix gets
             ``.npz`` appended, except ``.json``, which is refused (the metadata lives inside
             the ``.npz``). Missing parent directories are created.
+        overwrite : bool
+            Replace an existing file even if it is not a safecbf result (by default such a
+            file is never replaced; a result is).
 
         Returns
         -------
@@ -583,11 +586,11 @@ class SimulationResult:
         Raises
         ------
         ResultFileError
-            If the target is a directory, an existing file that is not a safecbf result (it
-            is never overwritten), cannot be written, or the metadata holds something JSON
-            cannot store (checked before anything is written).
+            If the target is a directory, an existing file that is not a safecbf result
+            (never overwritten unless ``overwrite``), cannot be written, or the metadata
+            holds something JSON cannot store (checked before anything is written).
         """
-        return result_file.save(self, path)
+        return result_file.save(self, path, overwrite)
 
     @classmethod
     def load(cls, path) -> SimulationResult:

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ResultFileError
-from ..files import fsync_directory
+from ..errors import DestinationError, ResultFileError
+from ..files import check_destination, fsync_directory
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "arrays_checksum", "check_writable", "is_result_file",
            "load", "result_path", "save", "versions"]
@@ -145,7 +145,7 @@ def result_path(path) -> Path:
     if not isinstance(path, str | os.PathLike):
         raise ResultFileError(f"path = {path!r}, expected a file name (str or Path)", path)
     p = Path(path)
-    if p.name in ("", ".", ".."):
+    if not p.name.strip() or p.name in (".", ".."):
         raise ResultFileError(f"{str(path)!r} names no file, expected a file name such as "
                               "run.npz", path)
     if p.suffix.lower() == ".json":
@@ -195,25 +195,23 @@ def is_result_file(path) -> bool:
     return legacy <= names and Path(path).with_suffix(".json").is_file()
 
 
-def _check_replaceable(path: Path) -> None:
-    if path.is_dir():
-        raise ResultFileError(f"{path} is a directory; give a file name such as "
-                              f"{path / 'run.npz'}", path)
-    if path.exists() and not is_result_file(path):
-        raise ResultFileError(
-            f"{path} exists and is not a safecbf result; not overwriting it: choose another "
-            "name or move that file away", path)
-
-
-def check_writable(path) -> Path:
+def check_writable(path, overwrite: bool = False, option: str = "path",
+                   force_option: str = "overwrite=True") -> Path:
     """Check, before a run, that :meth:`SimulationResult.save` can write ``path``.
 
-    Creates nothing but a probe file, removed at once, in the nearest existing directory.
+    The rule of every file safecbf writes (:func:`safecbf.files.check_destination`): a
+    file that is not a safecbf result is never replaced unless ``overwrite``; a directory,
+    a path under a file or a folder that cannot be written is refused. Creates nothing.
 
     Parameters
     ----------
     path : str or Path
         Where the result will be saved (as for :meth:`SimulationResult.save`).
+    overwrite : bool
+        Whether an existing file that is not a safecbf result may be replaced.
+    option, force_option : str
+        How the caller names the destination and the permission to replace, for the
+        message (``"--out"`` and ``"--force"`` on the command line).
 
     Returns
     -------
@@ -223,32 +221,22 @@ def check_writable(path) -> Path:
     Raises
     ------
     ResultFileError
-        If the name is refused, names a directory or a file that is not a safecbf result,
-        or no file can be created there.
+        If the name is refused, names a directory or a file that is not a safecbf result
+        (unless ``overwrite``), lies under a file, or its folder cannot be written.
     """
+    if not isinstance(overwrite, bool):
+        raise ResultFileError(f"overwrite = {overwrite!r}, expected True or False", path)
     p = result_path(path)
-    _check_replaceable(p)
-    ancestor = p.parent
-    while not ancestor.exists() and ancestor != ancestor.parent:
-        ancestor = ancestor.parent
-    if not ancestor.is_dir():
-        raise ResultFileError(f"cannot write {p}: {ancestor} is not a directory", p)
-    probe = ancestor / f".safecbf-probe-{os.getpid()}-{secrets.token_hex(4)}"
     try:
-        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
-        os.unlink(probe)
-    except OSError as exc:
-        raise ResultFileError(f"cannot write {p}: {exc.strerror or exc} in {ancestor}",
-                              p) from None
-    return p
+        return check_destination(p, is_result_file, "result", force=overwrite,
+                                 option=option, force_option=force_option)
+    except DestinationError as exc:  # a result file's error, as every other of save's
+        raise ResultFileError(str(exc), p) from None
 
 
-
-
-def save(result, path) -> Path:
+def save(result, path, overwrite: bool = False) -> Path:
     """Write ``result`` to ``path`` (see :meth:`safecbf.run.result.SimulationResult.save`)."""
-    path = result_path(path)
-    _check_replaceable(path)
+    path = check_writable(path, overwrite)
     arrays = _file_arrays(result)
     header = _header(result, arrays, path)
     try:
