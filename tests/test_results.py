@@ -230,12 +230,36 @@ def _make_bad(kind, tmp_path, short):
     if kind == "missing array":
         _rewrite(path, drop="x1.npy")
         return path, "is incomplete: the array 'x1' is missing"
+    if kind in HEADER_EDITS:  # a header edited by hand: each field's type and range
+        key, value, match = HEADER_EDITS[kind]
+        _rewrite(path, header_change=lambda h: h.update({key: value}))
+        return path, match
     raise AssertionError(kind)
+
+
+#: Edits of one header field -> the message naming the field, the value and what is expected.
+HEADER_EDITS = {
+    "record_every str": ("record_every", "x", r"record_every = 'x' in safecbf\.json, expected "
+                                              r"a whole number >= 1 \(the header was edited"),
+    "record_every 0": ("record_every", 0, r"record_every = 0 in .*expected a whole number"),
+    "record_every bool": ("record_every", True, r"record_every = True in .*whole number"),
+    "record unknown": ("record", "some", r"record = 'some' in .*expected one of \['states', "),
+    "row_names int": ("row_names", 5, r"row_names = 5 in safecbf\.json, expected a list of str"),
+    "row_names of int": ("row_names", [1, 2], r"row_names = \[1, 2\] in .*a list of str"),
+    "metadata str": ("metadata", "x", r"metadata = 'x' in .*expected a mapping"),
+    "controller int": ("controller", 5, r"controller = 5 in .*expected a controller's name"),
+    "controller empty": ("controller", "", r"controller = '' in .*a controller's name"),
+    "solver unknown": ("solver", "fast", r"solver = 'fast' in .*one of \['exact', 'clarabel'\]"),
+    "on_infeasible list": ("on_infeasible", ["midpoint"], r"on_infeasible = \['midpoint'\] in "),
+    "checksum int": ("checksum", 7, r"checksum = 7 in .*expected 'sha256:' and a hex digest"),
+    "arrays entry": ("arrays", {"x1": 3}, r"arrays\['x1'\] = 3 in .*expected \{'dtype'"),
+    "arrays shape": ("arrays", {"x1": {"dtype": "<f8", "shape": "5"}}, r"arrays\['x1'\] = "),
+}
 
 
 @pytest.mark.parametrize("kind", ["missing", "directory", "text", "foreign npz",
                                   "foreign header", "truncated", "bad crc", "checksum",
-                                  "newer", "missing key", "missing array"])
+                                  "newer", "missing key", "missing array", *HEADER_EDITS])
 def test_every_bad_file_gives_one_clear_error(tmp_path, short, kind):
     path, match = _make_bad(kind, tmp_path, short)
     with pytest.raises(ResultFileError, match=match) as e:

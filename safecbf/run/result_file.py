@@ -377,6 +377,42 @@ def _check_header(path: Path, header) -> None:
         raise ResultFileError(f"{path} is incomplete: {HEADER} lacks {missing}", path)
     if not isinstance(header["arrays"], dict):
         raise ResultFileError(f"{path}: 'arrays' in {HEADER} is not a mapping", path)
+    from ..control.policies import POLICIES
+    from ..control.step import SOLVERS
+    from ..model.scenario import _show
+    from .result import RECORDS
+
+    def whole(x):
+        return isinstance(x, int) and not isinstance(x, bool) and x >= 1
+
+    def entry(x):
+        return (isinstance(x, dict) and isinstance(x.get("dtype"), str)
+                and isinstance(x.get("shape"), list)
+                and all(isinstance(k, int) and not isinstance(k, bool) and k >= 0
+                        for k in x["shape"]))
+
+    rules = [  # field, whether the value is acceptable, what is expected
+        ("record", lambda x: x in RECORDS, f"one of {list(RECORDS)}"),
+        ("record_every", whole, "a whole number >= 1"),
+        ("checksum", lambda x: isinstance(x, str) and x.startswith("sha256:"),
+         "'sha256:' and a hex digest"),
+        ("controller", lambda x: isinstance(x, str) and x != "", "a controller's name"),
+        ("solver", lambda x: x in SOLVERS, f"one of {list(SOLVERS)}"),
+        ("on_infeasible", lambda x: x in POLICIES, f"one of {list(POLICIES)}"),
+        ("row_names", lambda x: isinstance(x, list) and all(isinstance(r, str) for r in x),
+         "a list of str"),
+        ("metadata", lambda x: isinstance(x, dict), "a mapping (JSON object)"),
+    ]
+    for key, ok, expected in rules:
+        if key in header and not ok(header[key]):
+            raise ResultFileError(f"{path}: {key} = {_show(header[key])} in {HEADER}, "
+                                  f"expected {expected} (the header was edited or damaged)",
+                                  path)
+    for name, value in header["arrays"].items():
+        if not entry(value):
+            raise ResultFileError(f"{path}: arrays[{name!r}] = {_show(value)} in {HEADER}, "
+                                  "expected {'dtype': str, 'shape': [whole numbers >= 0]} "
+                                  "(the header was edited or damaged)", path)
 
 def _load_legacy(cls, path: Path, zf: zipfile.ZipFile, names: set):
     """Read the first format: arrays in the ``.npz``, metadata in a ``.json`` beside it."""
