@@ -19,7 +19,7 @@ from safecbf import (
     simulate,
     solve_step,
 )
-from safecbf.model.scenarios import M_HAT, M_TRUE, paper, ring
+from safecbf.model.scenarios import M_HAT, M_TRUE, paper, ring, vary
 
 FIG3 = paper("fig3")
 X1, X2 = FIG3.x1_0, FIG3.x2_0
@@ -209,6 +209,45 @@ CASES = [
      ScenarioError, r"dt = '0\.1' is a str"),
     ("desired dynamics memory", lambda: safecbf.simulate_desired_dynamics(FIG3, dt=1e-12),
      ScenarioError, r"integrating the desired dynamics .* needs about .* use a larger dt"),
+    # ---------------------------------------------------------------- vary and sweep
+    ("vary reversed range", lambda: vary(FIG3, n=2, seed=1, p=(3.5, 2.0)), ScenarioError,
+     r"^vary: p = \(3\.5, 2\.0\), expected \(low, high\) with low <= high, got low 3\.5 > "
+     r"high 2$"),
+    ("vary str range", lambda: vary(FIG3, n=2, seed=1, p=("a", "b")), ScenarioError,
+     r"^vary: p = \('a', 'b'\), expected \(low, high\): two finite numbers$"),
+    ("vary nan range", lambda: vary(FIG3, n=2, seed=1, p=(float("nan"), 3.0)), ScenarioError,
+     r"^vary: p = \(nan, 3\.0\), expected \(low, high\): two finite numbers$"),
+    ("vary bool range", lambda: vary(FIG3, n=2, seed=1, p=(True, 3.0)), ScenarioError,
+     r"^vary: p = \(True, 3\.0\), expected \(low, high\): two finite numbers$"),
+    ("vary three-number range", lambda: vary(FIG3, n=2, seed=1, p=(1.0, 2.0, 3.0)),
+     ScenarioError, r"^vary: p = \(1\.0, 2\.0, 3\.0\), expected \(low, high\)"),
+    ("vary infinite width", lambda: vary(FIG3, n=2, seed=1, k1=(-1e308, 1e308)),
+     ScenarioError, r"^vary: k1 = .*expected \(low, high\) with a finite width, got high - "
+                    r"low = inf$"),
+    ("vary seed -1", lambda: vary(FIG3, n=2, seed=-1, p=(2.0, 3.0)), ScenarioError,
+     r"^vary: seed = -1, expected a whole number >= 0 or None$"),
+    ("vary seed 1.5", lambda: vary(FIG3, n=2, seed=1.5, p=(2.0, 3.0)), ScenarioError,
+     r"^vary: seed = 1\.5, expected a whole number >= 0 or None$"),
+    ("vary seed str", lambda: vary(FIG3, n=2, seed="x", p=(2.0, 3.0)), ScenarioError,
+     r"^vary: seed = 'x', expected a whole number >= 0 or None$"),
+    ("vary seed bool", lambda: vary(FIG3, n=2, seed=True, p=(2.0, 3.0)), ScenarioError,
+     r"^vary: seed = True, expected a whole number"),
+    ("vary draws beyond memory", lambda: vary(FIG3, n=10**12, seed=1, p=(2.0, 3.0)),
+     ScenarioError, r"^vary: n = 1,000,000,000,000 scenarios of 5 agents and 50,001 samples "
+                    r"\(about \d+ kB each\) needs about .* GB, more than the .* GB of memory "
+                    r"available; expected fewer scenarios \(at most about [\d,]+\)"),
+    ("vary grid beyond memory", lambda: vary(FIG3, p=[3.0] * 10**4, k1=[1.0] * 10**4),
+     ScenarioError, r"^vary: a grid of 100,000,000 scenarios \(10000 p x 10000 k1\) of 5 "
+                    r"agents .* needs about"),
+    ("sweep one scenario", lambda: safecbf.sweep(FIG3), ScenarioError,
+     r"^scenarios is one Scenario \('fig3'\), expected a list of scenarios: "
+     r"sweep\(\[scenario\]\)"),
+    ("sweep a number", lambda: safecbf.sweep(3), ScenarioError,
+     r"^scenarios = 3, expected a list of scenarios"),
+    ("sweep a str", lambda: safecbf.sweep("fig3"), ScenarioError,
+     r"^scenarios = 'fig3', expected a list of scenarios"),
+    ("sweep record", lambda: safecbf.sweep([FIG3], record="zzz", workers=1), ScenarioError,
+     r"^record = 'zzz', expected one of \['states', 'full', 'summary'\]$"),
     # ---------------------------------------------------------------- result files
     ("load not a path", lambda: SimulationResult.load(3), ResultFileError,
      r"path = 3, expected a file name \(str or Path\)"),

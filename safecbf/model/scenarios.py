@@ -14,7 +14,15 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import ScenarioError
-from .scenario import CosineLeader, Scenario, check_memory, graph_components
+from .scenario import (
+    LEADER_CHECK_POINTS,
+    CosineLeader,
+    Scenario,
+    _is_real,
+    _show,
+    check_memory,
+    graph_components,
+)
 
 __all__ = [
     "FIGURES", "PAPER_CONTROLLER", "PROVENANCE", "REASONS", "paper", "path_adjacency",
@@ -376,11 +384,12 @@ def vary(base: Scenario, n: int | None = None, seed: int | None = None,
         Number of random draws. Without it, every range must be a list of values and the
         result is their grid (every combination, the last name varying fastest).
     seed : int, optional
-        Seed of the draws (``numpy.random.default_rng``).
+        Seed of the draws (``numpy.random.default_rng``): a whole number >= 0, a
+        ``numpy.random.SeedSequence`` or ``Generator``, or None (fresh entropy).
     **ranges
-        Scenario field -> values. For draws, a pair ``(low, high)`` draws uniformly in
-        it (the same number for every agent of a per-agent parameter), a list picks one
-        of its values at random.
+        Scenario field -> values. For draws, a pair ``(low, high)`` of finite numbers with
+        ``low <= high`` draws uniformly in it (the same number for every agent of a
+        per-agent parameter), a list picks one of its values at random.
 
     Returns
     -------
@@ -390,9 +399,12 @@ def vary(base: Scenario, n: int | None = None, seed: int | None = None,
     Raises
     ------
     ScenarioError
-        If a name is not a Scenario field, a range is not a list or a (low, high) pair, or
-        ``n`` is not a whole number >= 1; or if the scenario model refuses a combination
-        (the message names the scenario and its values, then the model's reason).
+        If a name is not a Scenario field, a range is not a list or a (low, high) pair of
+        finite numbers with ``low <= high``, ``n`` is not a whole number >= 1 or ``seed``
+        not a whole number >= 0; if the scenarios would not fit in memory (the estimate
+        is in the message; nothing is built); or if the scenario model refuses a
+        combination (the message names the scenario and its values, then the model's
+        reason).
     """
     import dataclasses
     import itertools
@@ -408,27 +420,70 @@ def vary(base: Scenario, n: int | None = None, seed: int | None = None,
         if not isinstance(values, list | tuple) or not values:
             raise ScenarioError(f"vary: {name} = {values!r}, expected a list of values or a "
                                 "(low, high) pair", parameter=name)
+    if not (seed is None or isinstance(seed, np.random.SeedSequence | np.random.Generator)
+            or (isinstance(seed, numbers.Integral) and not isinstance(seed, bool | np.bool_)
+                and seed >= 0)):
+        raise ScenarioError(f"vary: seed = {_show(seed)}, expected a whole number >= 0 or None",
+                            parameter="seed")
     if n is None:
         for name, values in ranges.items():
             if isinstance(values, tuple):
                 raise ScenarioError(f"vary: {name} = {values!r} is a (low, high) range; give "
                                     "n= to draw from it, or a list for a grid", parameter=name)
-        names = list(ranges)
-        combos = [dict(zip(names, combo, strict=True))
-                  for combo in itertools.product(*(ranges[k] for k in names))]
+        count = math.prod(len(values) for values in ranges.values())
     else:
         if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1:
             raise ScenarioError(f"vary: n = {n!r}, expected a whole number of scenarios >= 1",
                                 parameter="n")
+        for name, values in ranges.items():
+            if not isinstance(values, tuple):
+                continue
+            if len(values) != 2 or not all(_is_real(x) and math.isfinite(x) for x in values):
+                raise ScenarioError(f"vary: {name} = {_show(values)}, expected (low, high): two "
+                                    "finite numbers", parameter=name)
+            low, high = float(values[0]), float(values[1])
+            if low > high:
+                raise ScenarioError(f"vary: {name} = {_show(values)}, expected (low, high) with "
+                                    f"low <= high, got low {low:g} > high {high:g}",
+                                    parameter=name)
+            if not math.isfinite(high - low):  # numpy's uniform overflows
+                raise ScenarioError(f"vary: {name} = {_show(values)}, expected (low, high) "
+                                    f"with a finite width, got high - low = {high - low:g}",
+                                    parameter=name)
+        count = int(n)
+    # Each scenario holds its arrays, its time grid (the leader is checked on it) and a few
+    # kilobytes of Python objects; a sweep adds a row of about as much. Refuse before
+    # building anything that cannot fit (a grid of 10^12 combinations, n = 10^12).
+    steps = base.n_steps
+    for field, pick in (("T", max), ("dt", min)):
+        numbers_given = [float(x) for x in ranges.get(field, ())
+                         if _is_real(x) and math.isfinite(x) and x > 0]
+        if numbers_given:
+            T = pick(numbers_given) if field == "T" else base.T
+            dt = pick(numbers_given) if field == "dt" else base.dt
+            steps = max(steps, int(min(T / dt, 2.0**62)))
+    per_scenario = (8 * min(steps + 1, LEADER_CHECK_POINTS) + 8 * 16 * base.n_agents
+                    + 12 * base.adjacency.nnz + 8192)
+    what = (f"n = {count:,} scenarios" if n is not None else
+            f"a grid of {count:,} scenarios ("
+            + " x ".join(f"{len(v)} {k}" for k, v in ranges.items()) + ")")
+    check_memory(float(count) * per_scenario,
+                 f"vary: {what} of {base.n_agents} agents and {steps + 1:,} samples (about "
+                 f"{per_scenario / 1e3:.0f} kB each)",
+                 "expected fewer scenarios (at most about {fit}), fewer samples (a larger dt "
+                 "or a shorter T), or several smaller sweeps",
+                 "n" if n is not None else next(iter(ranges), "n"), unit_bytes=per_scenario)
+    if n is None:
+        names = list(ranges)
+        combos = [dict(zip(names, combo, strict=True))
+                  for combo in itertools.product(*(ranges[k] for k in names))]
+    else:
         rng = np.random.default_rng(seed)
         combos = []
         for _ in range(n):
             combo = {}
             for name, values in ranges.items():
                 if isinstance(values, tuple):
-                    if len(values) != 2:
-                        raise ScenarioError(f"vary: {name} = {values!r}, expected (low, high)",
-                                            parameter=name)
                     combo[name] = float(rng.uniform(float(values[0]), float(values[1])))
                 else:
                     combo[name] = values[int(rng.integers(len(values)))]

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ScenarioError
-from ..model.scenario import Scenario
+from ..model.scenario import Scenario, _show
 
 __all__ = ["COLUMNS", "close_workers", "run_one", "sweep", "task_sizes",
            "varying_parameters"]
@@ -431,7 +431,9 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
     Raises
     ------
     ScenarioError
-        If an item is not a Scenario, ``workers`` or ``chunk_size`` is not a whole number
+        If ``scenarios`` is one Scenario rather than a list of them, an item is not a
+        Scenario, ``controller``, ``solver`` or ``record`` is not one of its names,
+        ``workers`` or ``chunk_size`` is not a whole number
         >= 1, ``after`` is not a finite number >= 0, or a scenario cannot be sent to a worker
         process (a lambda leader), all before anything runs; or if called while a worker
         process imports the main script (a script's sweep not under
@@ -447,8 +449,18 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
     import pandas as pd
 
     from ..control.step import check_arguments
+    from .driver import _check_record
     from .progress import Progress as _Progress
 
+    if isinstance(scenarios, Scenario):
+        raise ScenarioError(f"scenarios is one Scenario ({scenarios.name!r}), expected a list "
+                            "of scenarios: sweep([scenario]) for a one-row table, or "
+                            "safecbf.simulate(scenario) for the run itself",
+                            parameter="scenarios")
+    if isinstance(scenarios, str | bytes) or not isinstance(scenarios, Iterable):
+        raise ScenarioError(f"scenarios = {_show(scenarios)}, expected a list of scenarios "
+                            "(for example safecbf.model.scenarios.vary(...))",
+                            parameter="scenarios")
     items = list(scenarios)
     for i, sc in enumerate(items):
         if not isinstance(sc, Scenario):
@@ -456,6 +468,7 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
                                 parameter="scenarios")
     if items:
         check_arguments(items[0], controller, solver, "midpoint")
+    _check_record(record, 1)  # refused at once, not once per row
     if workers is None:
         workers = os.cpu_count() or 1
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
