@@ -300,8 +300,27 @@ def _simulate(args) -> int:
     return 0
 
 
+#: The keys of a sweep file: what each holds (for the messages).
+SWEEP_KEYS = {
+    "base": "the name of a paper scenario (default fig3)",
+    "overrides": "a table of Scenario fields applied to the base",
+    "ranges": "a table: Scenario field -> list of values (a grid; with n, [low, high] "
+              "draws uniformly, any other list picks one value)",
+    "n": "a whole number of random draws >= 1",
+    "seed": "the draws' seed, a whole number >= 0",
+    "controller": "a controller's name (default: the base figure's)",
+    "solver": "exact or clarabel (default exact)",
+    "workers": "local processes, a whole number >= 1 (default: every core)",
+}
+
+
 def read_sweep_file(path) -> dict:
     """Read a sweep description (TOML or JSON) and build its scenarios.
+
+    The file is a table (TOML) or an object (JSON) whose keys are those of
+    :data:`SWEEP_KEYS`, each optional. Every key's type and range is checked, and the
+    scenarios' memory estimated (:func:`safecbf.model.scenarios.vary`), before anything
+    runs.
 
     Parameters
     ----------
@@ -316,15 +335,19 @@ def read_sweep_file(path) -> dict:
     Raises
     ------
     ScenarioError
-        If the file cannot be read or parsed, or describes invalid scenarios.
+        If the file cannot be read or parsed, a key is unknown or holds a value of the wrong
+        type or range, or it describes invalid scenarios or more than fit in memory; the
+        one-line message starts with ``sweep file PATH:`` and names the key and the value.
     """
     import json
-    from pathlib import Path
+    import numbers
 
     import tomllib
 
+    from .control.step import check_arguments
     from .errors import ScenarioError
-    from .model.scenarios import PAPER_CONTROLLER, paper, vary
+    from .model.scenario import _show
+    from .model.scenarios import FIGURES, PAPER_CONTROLLER, paper, vary
 
     p = Path(path)
     try:
@@ -335,22 +358,68 @@ def read_sweep_file(path) -> dict:
     except (OSError, ValueError) as exc:
         raise ScenarioError(f"sweep file {p}: {type(exc).__name__}: {exc}",
                             parameter="file") from None
-    known = {"base", "overrides", "ranges", "n", "seed", "controller", "solver", "workers"}
-    unknown = sorted(set(spec) - known)
+
+    def refuse(key, value, expected):
+        raise ScenarioError(f"sweep file {p}: {key} = {_show(value)}, expected {expected}",
+                            parameter=key)
+
+    def whole(key, low):
+        value = spec.get(key)
+        if value is not None and (isinstance(value, bool)
+                                  or not isinstance(value, numbers.Integral) or value < low):
+            refuse(key, value, SWEEP_KEYS[key])
+        return value
+
+    if not isinstance(spec, dict):
+        raise ScenarioError(f"sweep file {p} holds {_show(spec)}, expected a table of keys "
+                            f"(TOML) or an object (JSON) with keys among {sorted(SWEEP_KEYS)}",
+                            parameter="file")
+    unknown = sorted(set(spec) - set(SWEEP_KEYS))
     if unknown:
         raise ScenarioError(f"sweep file {p}: unknown key(s) {unknown}; the keys are "
-                            f"{sorted(known)}", parameter=unknown[0])
+                            f"{sorted(SWEEP_KEYS)}", parameter=unknown[0])
     base_name = spec.get("base", "fig3")
-    base = paper(base_name)
-    if spec.get("overrides"):
-        base = base.replace(**spec["overrides"])
-    n = spec.get("n")
-    ranges = {k: (tuple(v) if n is not None and isinstance(v, list) and len(v) == 2
-                  and all(isinstance(x, int | float) for x in v) else v)
-              for k, v in (spec.get("ranges") or {}).items()}
-    return {"scenarios": vary(base, n=n, seed=spec.get("seed"), **ranges),
-            "controller": spec.get("controller", PAPER_CONTROLLER.get(base_name, "qp2")),
-            "solver": spec.get("solver", "exact"), "workers": spec.get("workers")}
+    if not isinstance(base_name, str) or base_name not in FIGURES:
+        refuse("base", base_name, f"one of {list(FIGURES)}")
+    overrides = spec.get("overrides") or {}
+    if not isinstance(overrides, dict):
+        refuse("overrides", overrides, SWEEP_KEYS["overrides"])
+    ranges = spec.get("ranges") or {}
+    if not isinstance(ranges, dict):
+        refuse("ranges", ranges, SWEEP_KEYS["ranges"])
+    for key, values in ranges.items():
+        if not isinstance(values, list) or not values:
+            refuse(f"ranges.{key}", values, "a non-empty list of values")
+    n, seed, workers = whole("n", 1), whole("seed", 0), whole("workers", 1)
+    for key in ("controller", "solver"):
+        if key in spec and not isinstance(spec[key], str):
+            refuse(key, spec[key], SWEEP_KEYS[key])
+    controller = spec.get("controller", PAPER_CONTROLLER.get(base_name, "qp2"))
+    solver = spec.get("solver", "exact")
+    try:
+        base = paper(base_name)
+        check_arguments(base, controller, solver, "midpoint")
+        try:
+            base = base.replace(**overrides)
+        except ScenarioError as exc:
+            raise ScenarioError(f"overrides: {exc}", parameter=exc.parameter,
+                                agent=exc.agent) from None
+        pairs = {k: (tuple(v) if n is not None and len(v) == 2
+                     and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
+                     else v)
+                 for k, v in ranges.items()}
+        scenarios = vary(base, n=n, seed=seed, **pairs)
+    except ScenarioError as exc:
+        message = str(exc)
+        if message.startswith(f"sweep file {p}: "):
+            raise
+        message = message.removeprefix("vary: ")
+        if exc.parameter in ranges and message.startswith(f"{exc.parameter} = "):
+            message = f"ranges.{message}"  # the key as the file spells it
+        raise ScenarioError(f"sweep file {p}: {message}", parameter=exc.parameter,
+                            agent=exc.agent) from None
+    return {"scenarios": scenarios, "controller": controller, "solver": solver,
+            "workers": workers}
 
 
 def _check_table_name(out: str) -> str | None:

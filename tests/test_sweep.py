@@ -4,6 +4,7 @@ import ast
 import doctest
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -402,6 +403,83 @@ def test_a_parameter_equal_for_some_scenarios_and_per_agent_for_others_is_text(t
     assert table["p"].tolist() == ["4.0", "[4.0, 4.5, 5.0, 5.5, 6.0]"]  # one type per column
     _write_table(table, str(tmp_path / "t.parquet"))
     assert pd.read_parquet(tmp_path / "t.parquet")["p"].tolist() == table["p"].tolist()
+
+
+# --------------------------------------------------------------------------- sweep files
+#: A sweep file's text (TOML, lines ending in a newline; else JSON, on one line) -> the one
+#: line its error must match after "sweep file PATH" (each key's type and range, and sizes).
+BAD_SWEEP_FILES = {
+    "nan in a range": ('n = 3\nseed = 1\n[ranges]\np = [nan, 3.0]\n',
+                       r": ranges\.p = \(nan, 3\.0\), expected \(low, high\): two finite "
+                       r"numbers$"),
+    "reversed range": ('n = 3\n[ranges]\np = [3.5, 2.0]\n',
+                       r": ranges\.p = \(3\.5, 2\.0\), expected \(low, high\) with low <= "),
+    "nan in a grid": ('[ranges]\np = [nan, 3.0]\n',
+                      r": scenario fig3-0 \(p = nan\): p\[0\] \(agent 1 \(index 0\)\) is "
+                      r"nan, expected a finite number$"),
+    "seed str": ('n = 3\nseed = "x"\n[ranges]\np = [2.0, 3.0]\n',
+                 r": seed = 'x', expected the draws' seed, a whole number >= 0$"),
+    "seed negative": ('n = 3\nseed = -1\n', r": seed = -1, expected the draws' seed"),
+    "seed float": ('n = 3\nseed = 1.5\n', r": seed = 1\.5, expected the draws' seed"),
+    "n zero": ('n = 0\n', r": n = 0, expected a whole number of random draws >= 1$"),
+    "n bool": ('n = true\n', r": n = True, expected a whole number of random draws"),
+    "n str": ('{"n": "3"}', r": n = '3', expected a whole number of random draws"),
+    "n too many": ('n = 1000000000000\nseed = 1\n[ranges]\np = [2.0, 3.0]\n',
+                   r": n = 1,000,000,000,000 scenarios of 5 agents and 50,001 samples \(about "
+                   r"\d+ kB each\) needs about .* GB, more than the .* GB of memory available"),
+    "grid too large": ('{"ranges": {"p": ' + str([3.0] * 10**4) + ', "k1": '
+                       + str([1.0] * 10**4) + '}}',
+                       r": a grid of 100,000,000 scenarios \(10000 p x 10000 k1\) .* needs "),
+    "workers zero": ('workers = 0\n', r": workers = 0, expected local processes, a whole "),
+    "overrides list": ('{"overrides": [1, 2]}',
+                       r": overrides = \[1, 2\], expected a table of Scenario fields"),
+    "overrides bad value": ('[overrides]\nT = "long"\n',
+                            r": overrides: T = 'long' is a str, expected a real number$"),
+    "overrides unknown field": ('[overrides]\nTT = 1.0\n',
+                                r": overrides: unknown Scenario field\(s\): \['TT'\]"),
+    "ranges list": ('{"ranges": [1, 2]}', r": ranges = \[1, 2\], expected a table"),
+    "range not a list": ('[ranges]\np = 3.0\n',
+                         r": ranges\.p = 3\.0, expected a non-empty list of values$"),
+    "range empty": ('[ranges]\np = []\n', r": ranges\.p = \[\], expected a non-empty list"),
+    "range unknown field": ('[ranges]\npp = [1.0]\n', r": 'pp' is not a Scenario field"),
+    "base unknown": ('base = "fig9"\n', r": base = 'fig9', expected one of \['fig1', "),
+    "base int": ('{"base": 3}', r": base = 3, expected one of \['fig1', "),
+    "controller int": ('{"controller": 5}', r": controller = 5, expected a controller's name"),
+    "controller unknown": ('controller = "zzz"\n', r": controller = 'zzz', expected one of "),
+    "solver unknown": ('solver = "fast"\n', r": solver = 'fast', expected one of "),
+    "a str": ('"hello"', r" holds 'hello', expected a table of keys \(TOML\) or an object "
+                         r"\(JSON\) with keys among \['base', "),
+    "a list": ('[1, 2]', r" holds \[1, 2\], expected a table of keys"),
+    "unknown key": ('nn = 3\n', r": unknown key\(s\) \['nn'\]; the keys are \['base', "),
+    "not TOML": ('n = = 3\n', r": TOMLDecodeError: "),
+    "not JSON": ('{"n": }', r": JSONDecodeError: "),
+}
+
+
+@pytest.mark.parametrize("kind", BAD_SWEEP_FILES)
+def test_every_bad_sweep_file_gets_one_line_naming_the_key_and_the_value(tmp_path, kind):
+    from safecbf import SafeCBFError
+    from safecbf.__main__ import read_sweep_file
+
+    text, match = BAD_SWEEP_FILES[kind]
+    path = tmp_path / ("s.toml" if text.endswith("\n") else "s.json")
+    path.write_text(text)
+    with pytest.raises(ScenarioError, match="^sweep file " + re.escape(str(path)) + match) as e:
+        read_sweep_file(path)
+    assert isinstance(e.value, SafeCBFError) and isinstance(e.value, ValueError)
+    assert "\n" not in str(e.value)
+
+
+def test_a_bad_sweep_file_is_one_line_on_the_command_line_before_anything_runs(tmp_path,
+                                                                               capsys):
+    from safecbf.__main__ import main
+
+    spec = tmp_path / "s.toml"
+    spec.write_text('n = 1000000000000\nseed = 1\n[ranges]\np = [2.0, 3.0]\n')
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "t.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: sweep file {spec}: n = 1,000,000,000,000 scenarios")
+    assert err.count("\n") == 1 and not (tmp_path / "t.csv").exists()
 
 
 # --------------------------------------------------------------------------- destinations
