@@ -337,6 +337,29 @@ def test_sweep_on_a_dask_local_cluster(scenarios):
 
 
 @pytest.mark.slow
+def test_a_scenario_that_kills_its_dask_worker_becomes_a_row(scenarios):
+    """As on local workers: the task is retried alone, then the scenario is an error row."""
+    dask = pytest.importorskip("dask")
+    distributed = pytest.importorskip("distributed")
+    dying = scenarios[1].replace(leader=DyingLeader(), name="dies")
+    items = [scenarios[0], dying, *scenarios[2:]]
+    # allowed-failures 0: the first death fails the task (and any other task on that worker);
+    # the default, 3, kills three more workers first, to the same end
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}), \
+            distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                     dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        table = sweep(items, client=client, chunk_size=2)  # the dying one has a partner
+    assert list(table["name"]) == [sc.name for sc in items] and table.attrs["complete"]
+    error = table.loc[1, "error"]
+    assert error.startswith("WorkerDied: the Dask workers running this scenario died, in the "
+                            "sweep and again when it was run alone (KilledWorker after 1 ")
+    assert "out-of-memory" in error and "\n" not in error
+    assert table.loc[1, [c for c in COLUMNS if c != "error"]].isna().all()
+    check_rows(table.drop(index=1), [sc for sc in items if sc is not dying])
+
+
+@pytest.mark.slow
 def test_cli_sweep_writes_a_table(tmp_path):
     spec = tmp_path / "sweep.toml"
     spec.write_text('base = "fig3"\nn = 3\nseed = 2\nworkers = 1\n[overrides]\nT = 1.0\n'

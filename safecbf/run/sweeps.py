@@ -157,6 +157,13 @@ def _run_chunk(items, controller, solver, record, after=None, marks=None):
     return out
 
 
+def _error_row(error: str) -> dict:
+    """Return the row of a scenario that has no metrics, only ``error``."""
+    row = {k: math.nan for k in COLUMNS}
+    row["error"] = error
+    return row
+
+
 def _died_row(code) -> dict:
     """Return the row of a scenario whose worker process died while running it."""
     how = f"exit code {code}"
@@ -165,10 +172,19 @@ def _died_row(code) -> dict:
             how += f", {signal.Signals(-code).name}"
         if code == -signal.SIGKILL:
             how += ": killed, for example by the out-of-memory killer"
-    row = {k: math.nan for k in COLUMNS}
-    row["error"] = (f"WorkerDied: the worker process running this scenario ended ({how}); "
-                    "the rest of the sweep ran on new workers")
-    return row
+    return _error_row(f"WorkerDied: the worker process running this scenario ended ({how}); "
+                      "the rest of the sweep ran on new workers")
+
+
+def _dask_died_row(exc) -> dict:
+    """Return the row of a scenario whose Dask workers died running it (``KilledWorker``)."""
+    tries = getattr(exc, "allowed_failures", None)
+    last = getattr(getattr(exc, "last_worker", None), "address", None)
+    how = f"KilledWorker after {tries + 1} worker(s)" if isinstance(tries, int) else "KilledWorker"
+    return _error_row(
+        "WorkerDied: the Dask workers running this scenario died, in the sweep and again when "
+        f"it was run alone ({how}, the last {last}): killed, for example by the out-of-memory "
+        "killer, or a crash in compiled code; the rest of the sweep ran on the other workers")
 
 
 def _describe(value):
@@ -424,9 +440,10 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
         One row per scenario, in the given order: ``name``, the parameters that vary
         (:func:`varying_parameters`), then :data:`COLUMNS`. Every row equals what
         :func:`safecbf.simulate` gives for that scenario alone. A scenario that fails is a
-        row with its ``error``; so is one whose local worker process died running it (killed,
-        out of memory: it is run once more alone first), while the other scenarios go on on
-        new workers. ``attrs``: ``wall_s``, ``workers``, ``complete`` (True).
+        row with its ``error``; so is one whose worker process died running it (killed,
+        out of memory: it is run once more alone first), local or on a Dask cluster, while
+        the other scenarios go on on new workers. ``attrs``: ``wall_s``, ``workers``,
+        ``complete`` (True).
 
     Raises
     ------
@@ -522,18 +539,7 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
     args = (controller, solver, record, after)
     try:
         if client is not None:
-            from distributed import as_completed
-
-            futures = [client.submit(_run_chunk, chunk, *args, pure=False,
-                                     priority=len(chunks) - k)  # the large tasks first
-                       for k, chunk in enumerate(chunks)]
-            try:
-                for future in as_completed(futures):
-                    take(future.result())
-            except BaseException:  # leave no task of this sweep on the cluster
-                with contextlib.suppress(Exception):
-                    client.cancel(futures)
-                raise
+            _run_on_dask(client, chunks, args, take)
         elif local_workers:
             _run_on_workers(indexed, chunk_size, workers, args, take)
         else:
@@ -546,6 +552,46 @@ def sweep(scenarios: Iterable[Scenario], controller: str = "qp2", solver: str = 
         raise
     bar.close()
     return table(complete=True)
+
+
+def _run_on_dask(client, chunks: list, args, take) -> None:
+    """Run ``chunks`` (lists of (index, scenario)) as tasks on a Dask cluster.
+
+    The rows of each finished task go to ``take``, as they come. A worker that dies (killed,
+    out of memory, a crash in compiled code) takes its tasks with it: the scheduler gives
+    each of them to another worker, up to its ``distributed.scheduler.allowed-failures``
+    (3 by default), then fails it with ``KilledWorker``. As on local workers
+    (:func:`_run_on_workers`), each scenario of such a task is then run again alone, one
+    at a time after the rest of the sweep, and becomes a row saying its worker died if
+    that run's worker dies too: the scenarios that only shared a task or a worker with it
+    keep their rows.
+    """
+    from distributed import KilledWorker, as_completed
+
+    futures = [client.submit(_run_chunk, chunk, *args, pure=False,
+                             priority=len(chunks) - k)  # the large tasks first
+               for k, chunk in enumerate(chunks)]
+    task_of = {future.key: chunk for future, chunk in zip(futures, chunks, strict=True)}
+    suspects = []
+    try:
+        for future in as_completed(futures):
+            try:
+                pairs = future.result()
+            except KilledWorker:
+                suspects.extend(task_of[future.key])
+                continue
+            take(pairs)
+        for item in suspects:
+            future = client.submit(_run_chunk, [item], *args, pure=False)
+            futures.append(future)
+            try:
+                take(future.result())
+            except KilledWorker as exc:
+                take([(item[0], _dask_died_row(exc))])
+    except BaseException:  # leave no task of this sweep on the cluster
+        with contextlib.suppress(Exception):
+            client.cancel(futures)
+        raise
 
 
 def _discard(pool, kept: bool) -> None:
