@@ -28,7 +28,7 @@ __all__ = ["RECORDS", "SimulationResult", "recording_bytes"]
 
 
 
-RECORDS = ("states", "full", "summary")
+RECORDS = result_file.RECORDS
 
 
 class _Recorded:

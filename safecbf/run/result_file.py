@@ -52,9 +52,12 @@ def _versions() -> dict:
             out[pkg] = "not installed"
     return out
 
+
 #: Every array a result can hold (:class:`~safecbf.run.result.SimulationResult`'s fields).
 ARRAYS = ("t", "x1", "x2", "leader", "leader_velocity", "w", "u", "delta", "status",
-               "rows_a", "rows_b", "lower", "upper", "step_time", "qp_time", "p", "v", "q", "gamma")
+          "rows_a", "rows_b", "lower", "upper", "step_time", "qp_time", "p", "v", "q", "gamma")
+#: What a result records (``record=``): the states and inputs, every array, or the metrics.
+RECORDS = ("states", "full", "summary")
 #: The ``format`` a result file's header declares, and the newest version this code reads.
 FORMAT = "safecbf.SimulationResult"
 FORMAT_VERSION = 2
@@ -380,7 +383,6 @@ def _check_header(path: Path, header) -> None:
     from ..control.policies import POLICIES
     from ..control.step import SOLVERS
     from ..model.scenario import _show
-    from .result import RECORDS
 
     def whole(x):
         return isinstance(x, int) and not isinstance(x, bool) and x >= 1
