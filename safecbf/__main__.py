@@ -260,8 +260,16 @@ def _simulate(args) -> int:
     if target and (Path(target).is_dir() or target.endswith(("/", os.sep))):  # a directory:
         # the run's own name inside it (created if missing, as any parent of FILE)
         target = Path(target) / f"{args.scenario}_{controller}.npz"
-    out = (check_writable(target, args.force, option="--out", force_option="--force")
-           if target is not None else None)
+    if target is not None:  # the states record of the run, uncompressed: about the file
+        from .control.rows import row_names
+        from .run.result import recording_bytes
+
+        need = recording_bytes(sc.n_agents, args.steps or sc.n_steps,
+                               len(row_names(controller)), "states", 1, args.solver)
+        out = check_writable(target, args.force, option="--out", force_option="--force",
+                             need_bytes=need)
+    else:
+        out = None
     try:
         result = simulate(sc, controller, solver=args.solver,
                           on_infeasible=args.on_infeasible, steps=args.steps,
@@ -301,6 +309,11 @@ def _simulate(args) -> int:
 
 
 #: The keys of a sweep file: what each holds (for the messages).
+#: Bytes a sweep or robustness table takes per scenario, for the free-space check before a
+#: sweep starts (a CSV row of a paper-size sweep measured 235 bytes; twice that, for wider
+#: numbers and longer error messages).
+TABLE_ROW_BYTES = 500
+
 SWEEP_KEYS = {
     "base": "the name of a paper scenario (default fig3)",
     "overrides": "a table of Scenario fields applied to the base",
@@ -484,8 +497,9 @@ def _sweep(args) -> int:
     if problem:
         print(f"error: {problem}", file=sys.stderr)
         return 2
-    check_destination(out, _is_table, "sweep table", args.force)
     spec = read_sweep_file(args.file)
+    check_destination(out, _is_table, "sweep table", args.force,
+                      need_bytes=TABLE_ROW_BYTES * len(spec["scenarios"]))
     workers = args.workers or spec["workers"]
     try:
         table = sweep(spec["scenarios"], spec["controller"], spec["solver"], workers=workers,
@@ -523,7 +537,8 @@ def _robustness(args) -> int:
     if problem:
         print(f"error: {problem}", file=sys.stderr)
         return 2
-    check_destination(args.out, _is_table, "robustness table", args.force)
+    check_destination(args.out, _is_table, "robustness table", args.force,
+                      need_bytes=TABLE_ROW_BYTES * args.draws)
     table = robustness.study(args.draws, seed=args.seed, workers=args.workers,
                              progress=args.progress, T=args.T, after=args.after)
     summary = robustness.summarize(table, robustness.verdicts_of(table))

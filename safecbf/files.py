@@ -29,7 +29,7 @@ __all__ = ["check_destination", "fsync_directory", "private_directory", "process
 
 def check_destination(path, is_ours: Callable[[Path], bool], what: str,
                       force: bool = False, option: str = "--out",
-                      force_option: str = "--force") -> Path:
+                      force_option: str = "--force", need_bytes: int = 0) -> Path:
     """Check, before any work, that ``path`` may be written; return it.
 
     Parameters
@@ -46,6 +46,9 @@ def check_destination(path, is_ours: Callable[[Path], bool], what: str,
         How the caller names the destination and the permission to replace, for the
         message: ``"--out"`` and ``"--force"`` on the command line, ``"path"`` and
         ``"overwrite=True"`` in the library.
+    need_bytes : int
+        The estimated size of what will be written: refused if the filesystem of the nearest
+        existing folder has less free space (0: not checked).
 
     Returns
     -------
@@ -55,7 +58,8 @@ def check_destination(path, is_ours: Callable[[Path], bool], what: str,
     ------
     DestinationError
         If ``path`` is a directory, an existing file safecbf did not write (unless
-        ``force``), or under a file, or the nearest existing folder cannot be written.
+        ``force``), or under a file, or the nearest existing folder cannot be written or
+        has less than ``need_bytes`` free.
     """
     path = Path(path)
     if not str(path).strip() or not path.name.strip() or path.name in (".", ".."):
@@ -72,8 +76,21 @@ def check_destination(path, is_ours: Callable[[Path], bool], what: str,
                 raise DestinationError(f"{option} {path}: {folder} is a file, not a folder")
             if not os.access(folder, os.W_OK | os.X_OK):
                 raise DestinationError(f"{option} {path}: cannot write in {folder}")
+            free = shutil.disk_usage(folder).free
+            if need_bytes > free:
+                raise DestinationError(f"{option} {path}: the {what} needs about "
+                                       f"{_size(need_bytes)} and {folder} has {_size(free)} "
+                                       "free; nothing was written")
             break
     return path
+
+
+def _size(n: int) -> str:
+    """``n`` bytes, readably: ``'1.2 MB'``."""
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.3g} {unit}"
+    return f"{n} B"
 
 
 def rescue_path(name: str) -> Path:

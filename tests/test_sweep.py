@@ -551,6 +551,41 @@ def test_cli_sweep_never_replaces_a_users_file_and_checks_the_place_first(tmp_pa
     assert "max_position_excess" in mine.read_text().splitlines()[0]
 
 
+def test_a_destination_without_room_is_refused_before_anything_runs(tmp_path, capsys,
+                                                                   monkeypatch):
+    """A full filesystem (free space reported as 300 bytes): the sweep, the simulation and the
+    save are each refused at once, with the estimate and the space free, and nothing runs."""
+    import shutil
+    from collections import namedtuple
+
+    import safecbf.run.driver as driver
+    import safecbf.run.sweeps as sweeps_module
+    from safecbf import SafeCBFError
+    from safecbf.__main__ import main
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**9, 10**9 - 300, 300))
+    ran = []
+    monkeypatch.setattr(sweeps_module, "sweep", lambda *a, **k: ran.append("sweep"))
+    monkeypatch.setattr(driver, "simulate", lambda *a, **k: ran.append("simulate"))
+    spec = _spec(tmp_path)  # two scenarios: 1 kB of table
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "t.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "the sweep table needs about 1 kB" in err and "has 300 B free" in err, err
+    assert err.count("\n") == 1
+    assert main(["simulate", "fig3", "--out", str(tmp_path / "r.npz")]) == 2
+    err = capsys.readouterr().err  # fig3's states: 5 agents x 50 000 steps (8.5 MB saved)
+    assert re.search(r"the result needs about 1\d\.\d MB", err) and err.count("\n") == 1, err
+    assert ran == [] and not list(tmp_path.glob("*.csv")) and not list(tmp_path.glob("*.npz"))
+    monkeypatch.undo()  # the real simulate and disk, for a result to save
+    result = simulate(paper("fig3").replace(T=0.1), "qp2")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**9, 10**9 - 300, 300))
+    with pytest.raises(SafeCBFError, match=r"path .*r\.npz: the result needs about .* kB "
+                                           r"and .* has 300 B free; nothing was written"):
+        result.save(tmp_path / "r.npz")
+    assert not list(tmp_path.glob("*r.npz*"))
+
+
 def test_interrupted_rows_never_go_over_a_users_file_and_a_failed_write_is_rescued(
         tmp_path, monkeypatch, capsys):
     import pandas as pd

@@ -199,7 +199,7 @@ def is_result_file(path) -> bool:
 
 
 def check_writable(path, overwrite: bool = False, option: str = "path",
-                   force_option: str = "overwrite=True") -> Path:
+                   force_option: str = "overwrite=True", need_bytes: int = 0) -> Path:
     """Check, before a run, that :meth:`SimulationResult.save` can write ``path``.
 
     The rule of every file safecbf writes (:func:`safecbf.files.check_destination`): a
@@ -215,6 +215,8 @@ def check_writable(path, overwrite: bool = False, option: str = "path",
     option, force_option : str
         How the caller names the destination and the permission to replace, for the
         message (``"--out"`` and ``"--force"`` on the command line).
+    need_bytes : int
+        The result's estimated size: refused if its filesystem has less free space.
 
     Returns
     -------
@@ -232,15 +234,16 @@ def check_writable(path, overwrite: bool = False, option: str = "path",
     p = result_path(path)
     try:
         return check_destination(p, is_result_file, "result", force=overwrite,
-                                 option=option, force_option=force_option)
+                                 option=option, force_option=force_option,
+                                 need_bytes=need_bytes)
     except DestinationError as exc:  # a result file's error, as every other of save's
         raise ResultFileError(str(exc), p) from None
 
 
 def save(result, path, overwrite: bool = False) -> Path:
     """Write ``result`` to ``path`` (see :meth:`safecbf.run.result.SimulationResult.save`)."""
-    path = check_writable(path, overwrite)
     arrays = _file_arrays(result)
+    path = check_writable(path, overwrite, need_bytes=sum(a.nbytes for a in arrays.values()))
     header = _header(result, arrays, path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
