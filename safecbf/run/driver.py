@@ -44,7 +44,10 @@ __all__ = ["check_initial_state", "check_sampling_period", "simulate"]
 #: environment says otherwise (read once, when the first threaded run loads OpenMP). Spinning
 #: threads take the cores a busy machine's other processes need, and each other's: measured
 #: on 2 cores at load 6.4, a ring of 10^4 agents on two threads took 1365 ns per agent-step
-#: spinning against 177 sleeping (103 and 68 on one thread in the same two processes).
+#: spinning against 177 sleeping (103 and 68 on one thread in the same two processes). At
+#: load 1.1 they were as fast (23.6 and 25.4 ns against 36 on one thread), but spinning
+#: threads also kept the other core busy through later one-thread runs (71 ns of CPU per
+#: agent-step for 36 of wall time, against 35.5 for 35.5 sleeping).
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 CHUNK_SECONDS = 0.25
