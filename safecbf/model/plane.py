@@ -31,7 +31,6 @@ from .scenario import (
     MAX_STEPS,
     Scenario,
     _json_data,
-    _positive_scalar,
     _real_array,
     _real_scalar,
     _show,
@@ -168,6 +167,21 @@ def _per_axis(name: str, value, n: int, m: int) -> np.ndarray:
                             f"({n}, {m}) for N = {n} agents in R^{m}", parameter=name)
     _finite(name, arr, True)
     return _frozen(arr)
+
+
+def _scalar(name: str, value, allow_zero: bool = False) -> float:
+    """Read one finite real number > 0 (or >= 0), refusing anything else in one line."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value[()]
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | float | np.integer
+                                                            | np.floating):
+        raise ScenarioError(f"{name}: got {_show(value)} ({type(value).__name__}), expected a "
+                            "real number", parameter=name)
+    x = float(value)
+    if not math.isfinite(x) or x < 0 or (x == 0 and not allow_zero):
+        raise ScenarioError(f"{name}: got {_show(value)}, expected a finite number "
+                            f"{'>= 0' if allow_zero else '> 0'}", parameter=name)
+    return x
 
 
 def _require(name: str, arr: np.ndarray, ok: np.ndarray, expected: str) -> None:
@@ -318,12 +332,12 @@ class PlaneScenario:
         _require("q", self.q, room > 0, "q g > alpha + beta on every axis (Theorem 2: the "
                  "usable deceleration must be positive)")
         for name in ("k1", "k2", "slack_weight", "T", "dt"):
-            set_(self, name, _positive_scalar(name, getattr(self, name)))
-        set_(self, "eps", check_eps(self.eps))
-        set_(self, "lam", _positive_scalar("lam", self.lam, allow_zero=True))
+            set_(self, name, _scalar(name, getattr(self, name)))
+        set_(self, "eps", check_eps(_scalar("eps", self.eps)))
+        set_(self, "lam", _scalar("lam", self.lam, allow_zero=True))
         set_(self, "rho", Scenario._read_rho(self.rho))
         for name in ("D_s", "sensing_radius"):
-            set_(self, name, _positive_scalar(name, getattr(self, name), allow_zero=True))
+            set_(self, name, _scalar(name, getattr(self, name), allow_zero=True))
         if self.sensing_radius > 0 and not self.sensing_radius > self.D_s:
             raise ScenarioError(f"sensing_radius: got {self.sensing_radius:g}, expected 0 (no "
                                 f"distance rows) or more than D_s = {self.D_s:g}",

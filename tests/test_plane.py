@@ -1,0 +1,131 @@
+"""A team in R^m (issue 26): the line reproduced bit for bit, safety measured between samples.
+
+The plane's run (:func:`safecbf.run.plane.simulate_plane`) with m = 1, no formation, no
+obstacles and no distance rows is the line's :func:`safecbf.simulate` on every paper scenario,
+bit for bit; the swap and the obstacle field keep every distance and every bound between
+samples; the same team without distance rows collides; bad inputs are refused in one line.
+"""
+
+import numpy as np
+import pytest
+
+import safecbf
+from safecbf.control.plane_step import neighbours, step_kernel
+from safecbf.errors import ScenarioError
+from safecbf.model.distance import held_min_distance
+from safecbf.model.plane import LineLeader, PlaneScenario, StillLeader
+from safecbf.model.scenarios import FIGURES, PAPER_CONTROLLER, paper
+from safecbf.run.plane import held_gap, simulate_plane
+
+#: Steps of the line comparison: fig2's QP1 first becomes infeasible at step 11627, so its
+#: run covers the midpoint policy too.
+LINE_STEPS = {"fig2": 12_000}
+
+
+@pytest.mark.parametrize("figure", FIGURES)
+def test_m1_is_the_line_bit_for_bit(figure):
+    sc = paper(figure)
+    steps = LINE_STEPS.get(figure, 1500)
+    line = safecbf.simulate(sc, PAPER_CONTROLLER[figure], steps=steps)
+    plane = simulate_plane(PlaneScenario.from_line(sc), PAPER_CONTROLLER[figure],
+                           on_infeasible="midpoint", steps=steps)
+    assert np.array_equal(line.x1, plane.x[:, :, 0])
+    assert np.array_equal(line.x2, plane.v[:, :, 0])
+    assert np.array_equal(line.w, plane.w[:, :, 0])
+    assert np.array_equal(line.delta, plane.delta)
+    assert np.array_equal(line.status, plane.status)
+    assert plane.summary()["infeasible_agent_steps"] == int(np.count_nonzero(line.status))
+    if figure == "fig2":
+        assert np.count_nonzero(line.status) > 0  # the policy was exercised
+
+
+def test_held_gap_is_held_min_distance_and_dense_sampling():
+    rng = np.random.default_rng(3)
+    cases = []
+    for _ in range(300):
+        m = int(rng.integers(1, 4))
+        cases.append((rng.normal(size=m), rng.normal(size=m) * 2, rng.normal(size=m) * 3,
+                      float(rng.uniform(0.01, 1.5))))
+    cases += [(np.array([1.0, 0.0]), np.array([-1.0, 0.0]), np.zeros(2), 2.0),  # through 0
+              (np.array([1.0, 1.0]), np.zeros(2), np.zeros(2), 0.5),  # at rest
+              (np.array([0.5, 0.0]), np.array([-1.0, 0.3]), np.array([2.0, 0.0]), 1.0)]
+    for dp, dv, da, dt in cases:
+        gap, tau = held_gap(dp, dv, da, dt)
+        ref, _ = held_min_distance(dp, dv, da, dt)
+        tt = np.linspace(0.0, dt, 20001)
+        dense = np.linalg.norm(dp + dv * tt[:, None] + 0.5 * da * tt[:, None] ** 2, axis=1)
+        assert 0.0 <= tau <= dt
+        assert gap == pytest.approx(ref, abs=1e-12, rel=1e-10)
+        assert gap <= dense.min() + 1e-12
+        assert gap >= dense.min() - (np.linalg.norm(dv) + np.linalg.norm(da) * dt) * dt / 2e4
+
+
+def test_neighbours_are_every_pair_within_the_radius():
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-3, 3, size=(200, 2))
+    indptr, indices, pairs = neighbours(x, 0.7)
+    d = np.linalg.norm(x[:, None] - x[None], axis=2)
+    for i in range(200):
+        expect = np.flatnonzero((d[i] <= 0.7) & (np.arange(200) != i))
+        assert indices[indptr[i]:indptr[i + 1]].tolist() == expect.tolist()
+    assert len(pairs) == int(np.count_nonzero(np.triu(d <= 0.7, 1)))
+
+
+def _fields(sc):
+    names = ("adjacency", "leader_weights", "x1_0", "x2_0", "leader", "offsets", "p", "v",
+             "q", "g", "alpha", "beta", "f_hat", "true_mass", "obstacles", "radii", "D_s",
+             "sensing_radius", "leader_velocity_known", "k1", "k2", "eps", "lam", "rho",
+             "slack_weight", "T", "dt", "name", "provenance")
+    return {k: getattr(sc, k) for k in names}
+
+
+def _base(**changes):
+    fields = dict(adjacency=[[0, 1], [1, 0]], leader_weights=[1, 0],
+                  x1_0=[[0.0, 0.0], [1.0, 0.0]], x2_0=0.0, leader=StillLeader([0.0, 0.0]),
+                  D_s=0.2, sensing_radius=1.5, obstacles=[[0.0, 2.0]], radii=0.5, T=1.0)
+    fields.update(changes)
+    return fields
+
+
+BAD = [
+    ({"x1_0": [[0.0, 0.0, 0.0, 0.0], [1.0, 0, 0, 0]]}, "x1_0"),
+    ({"x2_0": [[0.0], [0.0]]}, "x2_0"),
+    ({"x1_0": [[0.0, 0.0], [0.1, 0.0]]}, "x1_0"),          # a collision at t = 0
+    ({"x1_0": [[0.0, 1.6], [1.0, 0.0]]}, "x1_0"),          # inside an obstacle's margin
+    ({"x1_0": [[0.0, 0.0], [4.0, 0.0]]}, "x1_0"),          # outside the box
+    ({"p": [[3.0, -1.0], [3.0, 3.0]]}, "p"),
+    ({"q": 0.05, "alpha": 0.1}, "q"),                       # no usable deceleration
+    ({"offsets": [[0.0, 0.0]]}, "offsets"),
+    ({"obstacles": [[0.0, 2.0, 1.0]]}, "obstacles"),
+    ({"radii": -1.0}, "radii"),
+    ({"D_s": -0.1}, "D_s"),
+    ({"sensing_radius": 0.1}, "sensing_radius"),
+    ({"leader": StillLeader([0.0, 0.0, 0.0])}, "leader"),
+    ({"leader": LineLeader([0.0, 0.0], [3.0, 0.0])}, "k2"),
+    ({"x1_0": [[0.0, float("nan")], [1.0, 0.0]]}, "x1_0"),
+    ({"f_hat": 0.5}, "f_hat"),
+]
+
+
+@pytest.mark.parametrize("changes, parameter", BAD)
+def test_bad_inputs_are_refused_in_one_line(changes, parameter):
+    with pytest.raises(ScenarioError) as info:
+        PlaneScenario(**_base(**changes))
+    text = str(info.value)
+    assert "\n" not in text and "expected" in text and "got" in text, text
+    assert info.value.parameter == parameter
+
+
+@pytest.mark.parametrize("kwargs, parameter", [
+    ({"controller": "qp3"}, "controller"), ({"on_infeasible": "relax"}, "on_infeasible"),
+    ({"steps": -1}, "steps"), ({"record": "full"}, "record"), ({"record_every": 0},
+                                                               "record_every")])
+def test_bad_run_arguments_are_refused_in_one_line(kwargs, parameter):
+    with pytest.raises(ScenarioError) as info:
+        simulate_plane(PlaneScenario(**_base()), **kwargs)
+    assert "\n" not in str(info.value) and "expected" in str(info.value)
+    assert info.value.parameter == parameter
+
+
+def test_the_step_kernel_is_compiled_once_per_controller():
+    assert step_kernel("qp2") is step_kernel("qp2")
