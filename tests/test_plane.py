@@ -6,14 +6,18 @@ bit for bit; the swap and the obstacle field keep every distance and every bound
 samples; the same team without distance rows collides; bad inputs are refused in one line.
 """
 
+
+import math
+
 import numpy as np
 import pytest
 
 import safecbf
 from safecbf.control.plane_step import neighbours, step_kernel
-from safecbf.errors import ScenarioError
+from safecbf.errors import InfeasibleStepError, ScenarioError
 from safecbf.model.distance import held_min_distance
 from safecbf.model.plane import LineLeader, PlaneScenario, StillLeader
+from safecbf.model.plane_scenarios import antipodal_swap, obstacle_field
 from safecbf.model.scenarios import FIGURES, PAPER_CONTROLLER, paper
 from safecbf.run.plane import held_gap, simulate_plane
 
@@ -69,6 +73,78 @@ def test_neighbours_are_every_pair_within_the_radius():
         expect = np.flatnonzero((d[i] <= 0.7) & (np.arange(200) != i))
         assert indices[indptr[i]:indptr[i + 1]].tolist() == expect.tolist()
     assert len(pairs) == int(np.count_nonzero(np.triu(d <= 0.7, 1)))
+
+
+def _safe(summary):
+    assert summary["collisions"] == 0
+    assert summary["obstacle_hits"] == 0
+    assert summary["min_pair_distance"] >= summary["D_s"]
+    assert all(v == 0.0 for v in summary["bound_excess"].values()), summary["bound_excess"]
+
+
+@pytest.fixture(scope="module")
+def swap16():
+    return simulate_plane(antipodal_swap(16, dt=1e-2), "qp2")
+
+
+def test_swap_keeps_every_distance_and_bound_between_samples(swap16):
+    s = swap16.summary()
+    print("swap-16 qp2 dt=1e-2:", {k: s[k] for k in ("min_pair_distance",
+                                                      "infeasible_agent_steps",
+                                                      "agents_ever_infeasible",
+                                                      "final_formation_error_max")})
+    _safe(s)
+    assert s["complete"] and s["steps"] == 2500
+    # infeasible agent-steps are counted, each one recorded in the statuses
+    assert s["infeasible_agent_steps"] == int(np.count_nonzero(swap16.status))
+    assert s["infeasible_agent_steps"] == int(swap16.series["infeasible"].sum())
+    assert s["final_formation_error_max"] < 0.5  # the swap is done
+
+
+def test_an_infeasible_step_brakes_on_every_axis(swap16):
+    sc = antipodal_swap(16, dt=1e-2)
+    bad = np.argwhere(swap16.status != 0)
+    assert bad.size  # the swap has some (counted above); the policy is what they apply
+    for k, i in bad[:50]:
+        expect = -sc.w_max[i] * np.sign(swap16.v[k, i])
+        assert np.array_equal(swap16.w[k, i], expect)
+
+
+def test_raise_stops_at_the_first_infeasible_step_with_the_run_so_far(swap16):
+    first = int(np.flatnonzero(swap16.series["infeasible"])[0])
+    with pytest.raises(InfeasibleStepError) as info:
+        simulate_plane(antipodal_swap(16, dt=1e-2), "qp2", on_infeasible="raise")
+    partial = info.value.partial_result
+    assert partial.steps_completed == first
+    assert np.array_equal(partial.x, swap16.x[:first + 1])
+
+
+def test_obstacle_field_in_formation_keeps_every_distance():
+    r = simulate_plane(obstacle_field(32, dt=1e-2), "qp2", record="summary")
+    s = r.summary()
+    print("field-32 qp2 dt=1e-2:", {k: s[k] for k in ("min_pair_distance",
+                                                       "min_obstacle_clearance",
+                                                       "infeasible_agent_steps",
+                                                       "final_formation_error_max")})
+    _safe(s)
+    assert math.isfinite(s["min_obstacle_clearance"])  # the obstacles were met
+    assert s["min_obstacle_clearance"] < 1.0
+    assert s["infeasible_agent_steps"] == int(r.per_agent[4].sum())
+
+
+def test_without_distance_rows_the_swap_collides():
+    sc = antipodal_swap(16, dt=1e-2)
+    wrong = PlaneScenario(**{**_fields(sc), "sensing_radius": 0.0})
+    s = simulate_plane(wrong, "qp2", record="summary").summary()
+    assert s["collisions"] > 0
+    assert s["min_pair_distance"] < sc.D_s
+
+
+def test_qp1_in_the_plane_runs_and_counts():
+    s = simulate_plane(antipodal_swap(16, dt=1e-2), "qp1", record="summary").summary()
+    print("swap-16 qp1 dt=1e-2:", {k: s[k] for k in ("collisions", "min_pair_distance",
+                                                      "infeasible_agent_steps")})
+    assert s["steps"] == 2500 and s["infeasible_agent_steps"] >= 0
 
 
 def _fields(sc):
