@@ -47,6 +47,7 @@ import types as pytypes
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 from numba.core.errors import NumbaError
 
 from ..errors import ScenarioError
@@ -56,7 +57,7 @@ from . import active_set, codegen, exact, policies
 from .rows import CONTROLLERS
 
 __all__ = ["PLANE_CONTROLLERS", "PLANE_POLICIES", "STEP_TEMPLATE", "adjacency_lists",
-           "check_plane_controller", "module_text", "neighbours",
+           "check_plane_controller", "close_pairs", "module_text", "neighbours",
            "plane_arrays", "step_kernel"]
 
 #: The plane's controllers: each axis's box rows (a key of
@@ -95,6 +96,19 @@ DISTANCE_ROWS = {distance_rows}
 
 #: The step: every agent's rows and QP, the policy where it has none (module text).
 STEP_TEMPLATE = """\
+
+
+@njit(cache=CACHE, error_model="numpy")
+def _keep(a_row, b_row, w_max):
+    # a row that holds for every input of the box |w_k| <= q_k g (the input rows (9), which
+    # every controller keeps) is implied by them: leaving it out changes neither the QP's
+    # minimiser nor its verdict. Kept where not finite (the active set judges it), or where
+    # its least value over the box is below 1e-12 of its terms (rounding decides there).
+    least, scale = b_row, abs(b_row)
+    for k in range(a_row.shape[0]):
+        least -= abs(a_row[k]) * w_max[k]
+        scale += abs(a_row[k]) * w_max[k]
+    return not least > 1e-12 * scale
 
 
 def _step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indices,
@@ -148,11 +162,12 @@ def _step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indi
                 s = D.DistanceInfo(dp, dv, agent_data[2, i], agent_data[2, j],
                                    agent_data[0, i], f_hat_i, d_s, sr2, sr3, sr4)
                 a_row, b_row = DISTANCE_ROW(s)
-                r = N_ROWS * m + n_dist
-                for k in range(m):
-                    A[r, k] = a_row[k]
-                b[r] = b_row
-                n_dist += 1
+                if _keep(a_row, b_row, axis_data[2, i]):
+                    r = N_ROWS * m + n_dist
+                    for k in range(m):
+                        A[r, k] = a_row[k]
+                    b[r] = b_row
+                    n_dist += 1
             for o in range(n_obst):
                 gap = 0.0
                 for k in range(m):
@@ -163,11 +178,12 @@ def _step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indi
                     s = D.DistanceInfo(dp, dv, agent_data[2, i], 0.0, agent_data[0, i],
                                        f_hat_i, radii[o] + d_s, sr2, sr3, sr4)
                     a_row, b_row = DISTANCE_ROW(s)
-                    r = N_ROWS * m + n_dist
-                    for k in range(m):
-                        A[r, k] = a_row[k]
-                    b[r] = b_row
-                    n_dist += 1
+                    if _keep(a_row, b_row, axis_data[2, i]):
+                        r = N_ROWS * m + n_dist
+                        for k in range(m):
+                            A[r, k] = a_row[k]
+                        b[r] = b_row
+                        n_dist += 1
         n_rows[i] = n_dist
         if m == 1 and n_dist == 0:  # the line's QP: the line's closed form, bit for bit
             w0, d0, ok, lo, up, _ = solve_agent_qp(clf_a[0], clf_b, boxa[0], boxb[0], sc)
@@ -257,8 +273,9 @@ def step_kernel(controller: str):
         ``step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indices,
         centres, radii, w, delta, status, n_rows) -> n_infeasible``; the arrays as
         :func:`plane_arrays` makes them, the outputs ``w`` (N, m), ``delta`` (N,),
-        ``status`` (N,) int8 and ``n_rows`` (N,) int64 (each agent's distance rows)
-        written in place.
+        ``status`` (N,) int8 and ``n_rows`` (N,) int64 (each agent's distance rows kept:
+        a row that holds for every input of the input box is implied by the input rows and
+        left out, exactly) written in place.
     """
     box, family = PLANE_CONTROLLERS[check_plane_controller(controller)]
     mod = _LOADED.get(controller)
@@ -333,22 +350,40 @@ def neighbours(x, radius: float):
         Each pair once, ``i < j``.
     """
     n = x.shape[0]
-    if radius <= 0 or n < 2:
-        pairs = np.zeros((0, 2), dtype=np.int64)
-    else:
-        from scipy.spatial import cKDTree
-
-        pairs = cKDTree(x).query_pairs(radius, output_type="ndarray").astype(np.int64)
+    pairs = close_pairs(x, radius)
     indptr, indices = adjacency_lists(pairs, n)
     return indptr, indices, pairs
+
+
+def close_pairs(x, radius: float):
+    """Return every pair of rows of ``x`` within ``radius``, each once (``i < j``), by cKDTree.
+
+    Parameters
+    ----------
+    x : ndarray, shape (N, m)
+    radius : float
+
+    Returns
+    -------
+    ndarray of int64, shape (P, 2)
+    """
+    if radius <= 0 or x.shape[0] < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    from scipy.spatial import cKDTree
+
+    return cKDTree(x).query_pairs(radius, output_type="ndarray").astype(np.int64)
 
 
 def adjacency_lists(pairs, n: int):
     """Return each agent's neighbours, ascending, from a list of pairs (each once).
 
+    A counting sort, compiled: :math:`O(N + P)`.
+
     Parameters
     ----------
     pairs : ndarray of int, shape (P, 2)
+        Sorted by the first, then the second index (as ``query_pairs`` returns them, sorted
+        here otherwise).
     n : int
         Number of agents.
 
@@ -357,10 +392,35 @@ def adjacency_lists(pairs, n: int):
     indptr : ndarray of int64, shape (N + 1,)
     indices : ndarray of int64, shape (2P,)
     """
-    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-    rows = np.concatenate([pairs[:, 0], pairs[:, 1]])
-    cols = np.concatenate([pairs[:, 1], pairs[:, 0]])
-    order = np.lexsort((cols, rows))
+    pairs = np.ascontiguousarray(np.asarray(pairs, dtype=np.int64).reshape(-1, 2))
     indptr = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
-    return indptr, np.ascontiguousarray(cols[order])
+    indices = np.empty(2 * pairs.shape[0], dtype=np.int64)
+    _counting_lists(pairs, indptr, indices)
+    return indptr, indices
+
+
+@njit(cache=True)
+def _counting_lists(pairs, indptr, indices):
+    n = indptr.shape[0] - 1
+    for r in range(pairs.shape[0]):
+        indptr[pairs[r, 0] + 1] += 1
+        indptr[pairs[r, 1] + 1] += 1
+    for i in range(n):
+        indptr[i + 1] += indptr[i]
+    fill = indptr[:n].copy()
+    for r in range(pairs.shape[0]):  # every (i, j) with j > i, by j, then (j, i) ...
+        i, j = pairs[r, 0], pairs[r, 1]
+        indices[fill[i]] = j
+        fill[i] += 1
+    for r in range(pairs.shape[0]):
+        i, j = pairs[r, 0], pairs[r, 1]
+        indices[fill[j]] = i
+        fill[j] += 1
+    for i in range(n):  # ascending within each list (short lists: insertion sort)
+        for a in range(indptr[i] + 1, indptr[i + 1]):
+            v = indices[a]
+            b = a - 1
+            while b >= indptr[i] and indices[b] > v:
+                indices[b + 1] = indices[b]
+                b -= 1
+            indices[b + 1] = v

@@ -46,7 +46,7 @@ from ..control.plane_step import (
     PLANE_POLICIES,
     adjacency_lists,
     check_plane_controller,
-    neighbours,
+    close_pairs,
     plane_arrays,
     step_kernel,
 )
@@ -537,7 +537,7 @@ def simulate_plane(scenario: PlaneScenario, controller: str = "qp2",
     done = 0
     try:
         for k in range(n_total):
-            monitored = neighbours(x, r_mon)[2]  # one tree: the pairs checked and sensed
+            monitored = close_pairs(x, r_mon)  # one tree: the pairs checked and sensed
             if has_rows:
                 gaps = np.linalg.norm(x[monitored[:, 0]] - x[monitored[:, 1]], axis=1)
                 indptr, indices = adjacency_lists(monitored[gaps <= sc.sensing_radius], n)
