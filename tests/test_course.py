@@ -405,13 +405,15 @@ def test_student_notebooks_hold_no_answer(real_course, path):
 
 def test_warm_compiles_every_controller_with_a_line_each(capsys):
     from safecbf.__main__ import main
+    from safecbf.control.plane_step import PLANE_CONTROLLERS
     from safecbf.control.rows import CONTROLLERS
 
     assert main(["warm"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
-    assert lines[0].startswith(f"compiling {len(CONTROLLERS)} controllers into ")
+    names = list(CONTROLLERS) + [f"plane {c}" for c in PLANE_CONTROLLERS]
+    assert lines[0].startswith(f"compiling {len(names)} controllers into ")
     assert [re.sub(r" \(.*", "", x) for x in lines[1:]] == [
-        f"[{k}/{len(CONTROLLERS)}] {name}: ready" for k, name in enumerate(CONTROLLERS, 1)]
+        f"[{k}/{len(names)}] {name}: ready" for k, name in enumerate(names, 1)]
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -1145,7 +1145,8 @@ def warm(controllers=None, progress=print) -> dict:
     Parameters
     ----------
     controllers : list of str, optional
-        Default: every registered controller (``safecbf.control.rows.CONTROLLERS``).
+        Default: every registered controller (``safecbf.control.rows.CONTROLLERS``), then
+        the plane's (``safecbf.control.plane_step.PLANE_CONTROLLERS``, as ``"plane qp2"``).
     progress : callable, optional
         Receives one line per controller.
 
@@ -1155,25 +1156,34 @@ def warm(controllers=None, progress=print) -> dict:
         Controller -> seconds it took.
     """
     from ..control.codegen import cache_dir
+    from ..control.plane_step import PLANE_CONTROLLERS
     from ..control.rows import CONTROLLERS
     from ..model.disturbances import outward
+    from ..model.plane_scenarios import obstacle_field
     from ..model.scenarios import paper
     from ..run.driver import simulate
+    from ..run.plane import simulate_plane
 
     names = list(CONTROLLERS) if controllers is None else list(controllers)
+    planes = list(PLANE_CONTROLLERS) if controllers is None else []
     base = paper("fig3")
     windy = base.replace(true_mass=None, dt=1e-2)
     windy = windy.replace(disturbance=outward(windy))
+    field = obstacle_field(4, dt=1e-2)
     seconds = {}
-    progress(f"compiling {len(names)} controllers into {cache_dir()} (20-40 s each the first "
+    total = len(names) + len(planes)
+    progress(f"compiling {total} controllers into {cache_dir()} (20-40 s each the first "
              "time, about a second once cached)")
-    for k, name in enumerate(names, start=1):
+    for k, name in enumerate(names + [f"plane {p}" for p in planes], start=1):
         start = time.perf_counter()
-        res = simulate(base, name, steps=3, progress=False)
-        _ = res.row_margins  # the rows recomputed from the states: compiled too
-        simulate(windy, name, steps=3, progress=False)  # a drift that drives the plant
+        if name.startswith("plane "):  # the team in the plane (notebook 09)
+            simulate_plane(field, name.split()[1], steps=3)
+        else:
+            res = simulate(base, name, steps=3, progress=False)
+            _ = res.row_margins  # the rows recomputed from the states: compiled too
+            simulate(windy, name, steps=3, progress=False)  # a drift that drives the plant
         seconds[name] = time.perf_counter() - start
-        progress(f"[{k}/{len(names)}] {name}: ready ({seconds[name]:.1f} s)")
+        progress(f"[{k}/{total}] {name}: ready ({seconds[name]:.1f} s)")
     return seconds
 
 
