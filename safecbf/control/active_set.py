@@ -284,14 +284,15 @@ def _dual(clf_a, clf_b, A, b, isc, relax, lam, work, act):
     m = A.shape[1]
     n_rows = A.shape[0]
     n = m + 1
-    Q = work[0:4]
-    M = work[4:8]
-    y = work[8]
-    d = work[9]
-    z = work[10]
-    r = work[11]
-    u = work[12]
-    v = work[13]
+    W = work.shape[1]  # the workspace's width: 4 for m <= 3, m + 2 for wider problems
+    Q = work[0:W]
+    M = work[W:2 * W]
+    y = work[2 * W]
+    d = work[2 * W + 1]
+    z = work[2 * W + 2]
+    r = work[2 * W + 3]
+    u = work[2 * W + 4]
+    v = work[2 * W + 5]
     for i in range(n):
         y[i] = 0.0
     q = 0
@@ -421,9 +422,10 @@ def solve_agent_into(clf_a, clf_b, A, b, c, w, lam, work, act):
         zero off the active set; where infeasible, a Farkas certificate:
         :math:`\lambda \ge 0`, :math:`\sum_k \lambda_k A_k = 0`,
         :math:`\sum_k \lambda_k b_k < 0`, largest entry 1 (all zero for non-finite data).
-    work : ndarray, shape (14, 4)
-        Scratch space (:func:`workspace`).
-    act : ndarray of int64, shape (4,)
+    work : ndarray, shape (2W + 6, W)
+        Scratch space (:func:`workspace`: W = 4, enough for ``m <= 3``; a wider ``W >= m + 1``
+        serves a problem of more variables, as the plane's least-violation policy's).
+    act : ndarray of int64, shape (W,)
         Output: the active rows in ``act[:n_active]`` (index ``R`` is the CLF row).
 
     Returns
@@ -471,8 +473,9 @@ def solve_agent_into(clf_a, clf_b, A, b, c, w, lam, work, act):
         status, q = _dual(clf_a, clf_b, A, b, isc, True, lam, work, act)
     if status != _OPTIMAL:
         return 0.0, 0.0, status, q
-    y = work[8]
-    u = work[12]
+    W = work.shape[1]
+    y = work[2 * W]
+    u = work[2 * W + 4]
     for k in range(n_rows):
         lam[k] = 0.0
     lam_clf = 0.0
