@@ -131,6 +131,31 @@ def test_exponential_distance_row_is_its_formula(m, obstacle):
     assert 100 < closing < 300
 
 
+@pytest.mark.parametrize("m", [1, 2, 3])
+def test_the_overlap_row_is_its_formula_and_pushing_away_meets_it(m):
+    rng = np.random.default_rng(200 + m)
+    got, terms = [], []
+    for k in range(400):
+        st = random_pair(rng, m, obstacle=k % 2 == 1)
+        st["dp"] = st["dp"] * rng.uniform(0.05, 1.0) * st["reach"] / np.linalg.norm(st["dp"])
+        s = D.DistanceInfo(**st)  # inside the safety distance: the barrier's row is not real
+        with np.errstate(invalid="ignore"):
+            assert not np.isfinite(D.braking_distance_row(s)[1])
+        a, b = D.overlap_row(s)
+        n = st["dp"] / np.linalg.norm(st["dp"])
+        np.testing.assert_allclose(a, n, rtol=1e-15)
+        w = rng.uniform(-2, 2, m)
+        got.append(a @ w + b)
+        terms.append([dot(n, w), dot(n, st["f_hat"]), -st["alpha"] * sum(abs(x) for x in n),
+                      -st["gamma"]])
+        # alone, it is met by full authority away from the other (Proposition 10.1's input)
+        # whenever the drift is within its band: q g = gamma + alpha + beta
+        beta = float(np.max(np.abs(st["f_hat"])))
+        push = D.push_away_input(a[None, :], st["gamma"] + st["alpha"] + beta)
+        assert a @ push + b >= -1e-12
+    check_terms(got, np.array(terms).T)
+
+
 def test_the_obstacle_row_is_the_pair_row_of_a_neighbour_that_does_not_brake():
     s = D.obstacle_info(2, 4, [1.0, 2.0], [0.4, -1.1], [-0.5, 0.3], 0.7, 0.9, 0.3, [0.1, -0.2],
                         0.25, RHO2, RHO3, RHO4)

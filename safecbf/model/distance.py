@@ -24,6 +24,7 @@ function                              condition
 ====================================  ==============================================
 :func:`braking_distance_row`          :math:`\dot h_{ij} + \rho_4 h_{ij} \ge 0`, agent i's share
 :func:`exponential_distance_row`      :math:`\dot\psi_1 + \rho_3\psi_1 \ge 0`, agent i's share
+:func:`overlap_row`                   inside the safety distance: push apart at :math:`\gamma_i`
 ====================================  ==============================================
 
 A neighbour and an obstacle are one barrier: an obstacle is a neighbour that never brakes
@@ -68,6 +69,7 @@ __all__ = [
     "inner",
     "norm1",
     "obstacle_info",
+    "overlap_row",
     "pair_info",
     "push_away_input",
     "responsibility",
@@ -368,6 +370,38 @@ def exponential_distance_row(s: DistanceInfo):
                + s.rho2 * s.rho3 * exponential_distance_barrier(s))
     return (2.0 * s.dp, 2.0 * inner(s.dp, s.f_hat) - 2.0 * s.alpha * norm1(s.dp)
             + responsibility(s) * bracket)
+
+
+@jittable
+def overlap_row(s: DistanceInfo):
+    r"""Return the row the least-violation policy keeps for a pair inside its safety distance.
+
+    Inside :math:`\|\Delta p\| \le r + D_s` the braking-distance barrier is not defined (its
+    square root is not real), so :func:`braking_distance_row` is not finite and the step is
+    infeasible. What the least-violation policy (mathematics §11) asks for instead is the
+    largest demand (D2) makes at :math:`h_{ij} = 0`, the agent's whole usable deceleration
+    away from the other:
+
+    .. math::
+
+        \hat n^\top w_i + \hat n^\top\hat f_i - \alpha_i\|\hat n\|_1 - \gamma_i \ge 0
+
+    One such row alone is met by :func:`push_away_input` (Proposition 10.1's argument, with
+    :math:`\|\hat n\|_1 \ge 1`); it is never part of a feasible QP, only of the policy's
+    problem.
+
+    Parameters
+    ----------
+    s : DistanceInfo
+        ``dp`` not zero (a direction is needed).
+
+    Returns
+    -------
+    a : ndarray, shape (m,) or (K, m)
+    b : float or ndarray, shape (K,)
+    """
+    n = times(1.0 / np.sqrt(inner(s.dp, s.dp)), s.dp)
+    return n, inner(n, s.f_hat) - s.alpha * norm1(n) - s.gamma
 
 
 # --------------------------------------------------------------------------- information
