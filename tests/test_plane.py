@@ -3,7 +3,10 @@
 The plane's run (:func:`safecbf.run.plane.simulate_plane`) with m = 1, no formation, no
 obstacles and no distance rows is the line's :func:`safecbf.simulate` on every paper scenario,
 bit for bit; the swap and the obstacle field keep every distance and every bound between
-samples; the same team without distance rows collides; bad inputs are refused in one line.
+samples; the same team without distance rows collides; an infeasible step's least-violation
+input is the one of the box that violates the distance rows least (checked against an LP and
+against braking), and it keeps the dense 64-agent swap's distances where full braking collides;
+bad inputs are refused in one line.
 """
 
 
@@ -15,6 +18,7 @@ import pytest
 import safecbf
 from safecbf.control.plane_step import neighbours, step_kernel
 from safecbf.errors import InfeasibleStepError, ScenarioError
+from safecbf.model import distance as D
 from safecbf.model.distance import held_min_distance
 from safecbf.model.plane import LineLeader, PlaneScenario, StillLeader
 from safecbf.model.plane_scenarios import antipodal_swap, obstacle_field
@@ -84,7 +88,12 @@ def _safe(summary):
 
 @pytest.fixture(scope="module")
 def swap16():
-    return simulate_plane(antipodal_swap(16, dt=1e-2), "qp2")
+    return simulate_plane(antipodal_swap(16, dt=1e-2), "qp2")  # least_violation, the default
+
+
+@pytest.fixture(scope="module")
+def swap16_brake():
+    return simulate_plane(antipodal_swap(16, dt=1e-2), "qp2", on_infeasible="brake")
 
 
 def test_swap_keeps_every_distance_and_bound_between_samples(swap16):
@@ -101,13 +110,58 @@ def test_swap_keeps_every_distance_and_bound_between_samples(swap16):
     assert s["final_formation_error_max"] < 0.5  # the swap is done
 
 
-def test_an_infeasible_step_brakes_on_every_axis(swap16):
+def test_the_brake_policy_brakes_on_every_axis(swap16_brake):
     sc = antipodal_swap(16, dt=1e-2)
-    bad = np.argwhere(swap16.status != 0)
-    assert bad.size  # the swap has some (counted above); the policy is what they apply
+    bad = np.argwhere(swap16_brake.status != 0)
+    assert bad.size  # the swap has some; the policy is what they apply
     for k, i in bad[:50]:
-        expect = -sc.w_max[i] * np.sign(swap16.v[k, i])
-        assert np.array_equal(swap16.w[k, i], expect)
+        expect = -sc.w_max[i] * np.sign(swap16_brake.v[k, i])
+        assert np.array_equal(swap16_brake.w[k, i], expect)
+    assert not np.any(swap16_brake.violation)  # only least_violation records a shortfall
+
+
+def _distance_rows(sc, r, k, i):
+    """Agent i's distance rows at step k, from distance.py, less the shortfalls carried from
+    step k - 1 (each neighbour's recorded violation): (A, b)."""
+    x, v = r.x[k], r.v[k]
+    d = np.linalg.norm(x - x[i], axis=1)
+    nb = np.flatnonzero((d <= sc.sensing_radius) & (np.arange(sc.n_agents) != i))
+    s = D.DistanceInfo(x[i] - x[nb], v[i] - v[nb], sc.gamma_distance[i], sc.gamma_distance[nb],
+                       sc.alpha[i], np.broadcast_to(sc.f_hat[i], (len(nb), sc.n_axes)),
+                       sc.D_s, *sc.rho[1:])
+    a, b = D.braking_distance_row(s)
+    carried = r.violation[k - 1, nb] if k else np.zeros(len(nb))
+    return a, b - np.where(np.isfinite(carried), carried, 0.0)
+
+
+def test_least_violation_applies_the_input_of_the_box_that_violates_the_rows_least(swap16):
+    """At every infeasible agent-step the input applied keeps the input box, its largest
+    violation of a distance row is the one recorded, it is never above the brake input's and
+    no input of the box does better by more than the policy's weighting allows (an LP over
+    the input box alone, a relaxation: the policy keeps the axes' rows too)."""
+    from scipy.optimize import linprog
+
+    sc = antipodal_swap(16, dt=1e-2)
+    r = swap16
+    bad = np.argwhere(r.status != 0)
+    assert len(bad) == r.summary()["infeasible_agent_steps"] > 0
+    assert np.all(r.violation[r.status == 0] == 0.0)
+    differs = 0
+    for k, i in bad[:: max(1, len(bad) // 150)]:
+        a, b = _distance_rows(sc, r, k, i)
+        w = r.w[k, i]
+        t = r.violation[k, i]
+        assert np.all(np.abs(w) <= sc.w_max[i] * (1 + 1e-12))
+        assert t > 0 and np.max(-(a @ w + b)) == pytest.approx(t, abs=1e-9)
+        m = sc.n_axes  # min t over |w_k| <= q g, a w + b + t >= 0
+        lp = linprog(np.r_[np.zeros(m), 1.0], A_ub=-np.c_[a, np.ones(len(b))], b_ub=b,
+                     bounds=[(-q, q) for q in sc.w_max[i]] + [(None, None)])
+        assert lp.status == 0 and lp.fun > 0  # the rows are empty indeed
+        assert t >= lp.fun - 1e-9
+        brake = -sc.w_max[i] * np.sign(r.v[k, i])
+        assert t <= np.max(-(a @ brake + b)) + 1e-9
+        differs += not np.array_equal(w, brake)
+    assert differs > 0
 
 
 def test_raise_stops_at_the_first_infeasible_step_with_the_run_so_far(swap16):
@@ -117,6 +171,35 @@ def test_raise_stops_at_the_first_infeasible_step_with_the_run_so_far(swap16):
     partial = info.value.partial_result
     assert partial.steps_completed == first
     assert np.array_equal(partial.x, swap16.x[:first + 1])
+
+
+def _shown(name, s):
+    print(name, {k: s[k] for k in ("collisions", "min_pair_distance", "infeasible_agent_steps",
+                                   "final_formation_error_max")})
+
+
+def test_the_dense_swap_keeps_its_distances_where_braking_collides():
+    """The 64-agent swap's first 700 periods at 10 ms (full braking collides from period 511):
+    the least-violation policy, its shortfalls taken on by the neighbours, keeps every
+    distance; the infeasible agent-steps are counted and shown."""
+    sc = antipodal_swap(64, dt=1e-2)
+    brake = simulate_plane(sc, "qp2", on_infeasible="brake", steps=700,
+                           record="summary").summary()
+    least = simulate_plane(sc, "qp2", steps=700, record="summary").summary()
+    _shown("swap-64 brake, 700 steps:", brake)
+    _shown("swap-64 least_violation, 700 steps:", least)
+    assert brake["collisions"] > 0 and brake["min_pair_distance"] < sc.D_s
+    _safe(least)
+    assert 0 < least["infeasible_agent_steps"] < brake["infeasible_agent_steps"]
+
+
+@pytest.mark.slow
+def test_the_whole_dense_swap_at_10_ms_keeps_every_distance():
+    r = simulate_plane(antipodal_swap(64, dt=1e-2), "qp2", record="summary")
+    s = r.summary()
+    _shown("swap-64 least_violation dt=1e-2:", s)
+    _safe(s)
+    assert s["complete"] and s["infeasible_agent_steps"] == int(r.series["infeasible"].sum())
 
 
 def test_obstacle_field_in_formation_keeps_every_distance():

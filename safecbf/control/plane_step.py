@@ -28,8 +28,15 @@ line's bit for bit; otherwise by the exact active set of :mod:`safecbf.control.a
 
 **An infeasible step is never relaxed.** Where the rows leave no input (or a row is not
 finite: two agents inside each other's safety distance), the step's status says so
-(counted per agent-step by the run) and the policy decides what is applied, axis by axis:
-``"brake"`` (the default) :math:`w_{ik} = -q_{ik}g_i\,\mathrm{sgn}(\dot p_{ik})`, full
+(counted per agent-step by the run) and the policy decides what is applied:
+``"least_violation"`` (the default of :func:`~safecbf.run.plane.simulate_plane`) keeps the
+axes' box rows and minimises the largest violation :math:`t` of the distance rows (a row
+that is not finite, a pair inside its safety distance, replaced by
+:func:`~safecbf.model.distance.overlap_row`), by the same active set with one variable
+more, and writes :math:`t` in ``violation``; each neighbour takes the shortfall on at the
+next step (``carried``: its row about the agent asks :math:`t` more); where the box rows
+alone are empty it brakes as ``"brake"`` does (``violation`` inf). The others, axis by axis:
+``"brake"`` :math:`w_{ik} = -q_{ik}g_i\,\mathrm{sgn}(\dot p_{ik})`, full
 braking on every axis; ``"midpoint"`` the line's policy on each axis's box rows (the middle
 of their interval, saturated; what the paper's runs apply, and what ``m = 1`` needs to
 reproduce them); ``"raise"`` stops the run
@@ -67,9 +74,13 @@ PLANE_CONTROLLERS = {
     "qp1": ("qp1", "exponential_distance_row"),
     "qp2": ("qp2", "braking_distance_row"),
 }
-#: What an agent applies where its QP has no solution (same indices as the line's POLICIES).
-PLANE_POLICIES = ("midpoint", "brake", "raise")
-if PLANE_POLICIES != policies.POLICIES:
+#: What an agent applies where its QP has no solution (the first three are the line's
+#: POLICIES, same indices; "least_violation" is the plane's own, mathematics §11).
+PLANE_POLICIES = ("midpoint", "brake", "raise", "least_violation")
+#: The least-violation policy's weight: it minimises |w|^2 + (t / LV_SCALE)^2 over the input
+#: and the violation t of the distance rows, so t is minimised first to a relative LV_SCALE^2.
+LV_SCALE = 1e-3
+if PLANE_POLICIES[:3] != policies.POLICIES:
     raise ImportError("safecbf.control.plane_step: the line's policies changed")
 
 #: Module header: what the generated step calls.
@@ -92,6 +103,7 @@ _SPEC = _codegen.PENDING[__name__]
 ROWS, N_ROWS, CACHE = _SPEC.rows, _SPEC.n_rows, _SPEC.cache
 njit = _codegen.njit
 DISTANCE_ROWS = {distance_rows}
+LV_SCALE = {lv_scale!r}
 """
 
 #: The step: every agent's rows and QP, the policy where it has none (module text).
@@ -111,8 +123,28 @@ def _keep(a_row, b_row, w_max):
     return not least > 1e-12 * scale
 
 
+@njit(cache=True, error_model="numpy")
+def _least_violation(A, b, n_box, m, wi, A2, lam2, work2, act2, clf2):
+    # min |w|^2 + s^2 s.t. the box rows A w + b >= 0 (kept), the distance rows
+    # A w + b + LV_SCALE s >= 0: the violation t = LV_SCALE s of the distance rows is
+    # minimised first (the active set, one variable more); (t, ok): ok False where the box
+    # rows alone are empty (or the solver fails), then nothing is written
+    n_all = A.shape[0]
+    for r in range(n_all):
+        for k in range(m):
+            A2[r, k] = A[r, k]
+        A2[r, m] = 0.0 if r < n_box else LV_SCALE
+    for k in range(m + 1):
+        clf2[k] = 0.0
+    _, _, st, _ = solve_agent_into(clf2, -1.0, A2[:n_all], b, 1.0, wi, lam2[:n_all], work2,
+                                   act2)
+    if st != OPTIMAL:
+        return 0.0, False
+    return LV_SCALE * wi[m], True
+
+
 def _step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indices,
-          centres, radii, w, delta, status, n_rows):
+          centres, radii, w, delta, status, n_rows, violation, carried):
     n, m = x.shape
     sk1, sk2, seps, slam = scalars[0], scalars[1], scalars[2], scalars[3]
     sr1, sr2, sr3, sr4 = scalars[4], scalars[5], scalars[6], scalars[7]
@@ -134,6 +166,12 @@ def _step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indi
     dv = np.empty(m)
     work = np.zeros((14, 4))
     act = np.zeros(4, dtype=np.int64)
+    A2 = np.zeros((r_max, m + 1))
+    lam2 = np.zeros(r_max)
+    wide = np.zeros(m + 2)
+    work2 = np.zeros((2 * (m + 2) + 6, m + 2))
+    act2 = np.zeros(m + 2, dtype=np.int64)
+    clf2 = np.zeros(m + 1)
     infeasible = 0
     for i in range(n):
         clf_b = 0.0
@@ -152,6 +190,8 @@ def _step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indi
                 boxa[k, r] = at_a[r]
                 boxb[k, r] = at0[r]
         n_dist = 0
+        overlap = False  # a pair inside its safety distance: its row is not defined
+        violation[i] = 0.0
         if DISTANCE_ROWS and sense > 0.0:
             f_hat_i = axis_data[3, i]
             for jj in range(indptr[i], indptr[i + 1]):
@@ -162,6 +202,11 @@ def _step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indi
                 s = D.DistanceInfo(dp, dv, agent_data[2, i], agent_data[2, j],
                                    agent_data[0, i], f_hat_i, d_s, sr2, sr3, sr4)
                 a_row, b_row = DISTANCE_ROW(s)
+                if not math.isfinite(b_row) and policy == 3:
+                    overlap = True
+                    a_row, b_row = D.overlap_row(s)
+                if carried[j] > 0.0:  # the neighbour's shortfall last step: take it on
+                    b_row -= carried[j]
                 if _keep(a_row, b_row, axis_data[2, i]):
                     r = N_ROWS * m + n_dist
                     for k in range(m):
@@ -178,6 +223,9 @@ def _step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indi
                     s = D.DistanceInfo(dp, dv, agent_data[2, i], 0.0, agent_data[0, i],
                                        f_hat_i, radii[o] + d_s, sr2, sr3, sr4)
                     a_row, b_row = DISTANCE_ROW(s)
+                    if not math.isfinite(b_row) and policy == 3:
+                        overlap = True
+                        a_row, b_row = D.overlap_row(s)
                     if _keep(a_row, b_row, axis_data[2, i]):
                         r = N_ROWS * m + n_dist
                         for k in range(m):
@@ -191,6 +239,8 @@ def _step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indi
                 w0 = fallback_input(applied, lo, up, v[i, 0], axis_data[2, i, 0])
                 d0 = implied_slack(clf_a[0], clf_b, w0)
             w[i, 0], delta[i] = w0, d0
+            if not ok and policy == 3:  # no distance row to give up: the box rows are empty
+                violation[i] = math.inf
             status[i] = OPTIMAL if ok else INFEASIBLE
             infeasible += 0 if ok else 1
             continue
@@ -202,8 +252,11 @@ def _step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indi
                 A[row, k] = boxa[k, r]
                 b[row] = boxb[k, r]
         n_all = N_ROWS * m + n_dist
-        d0, _, st, _ = solve_agent_into(clf_a, clf_b, A[:n_all], b[:n_all], sc, wi,
-                                        lam[:n_all], work, act)
+        if overlap:  # not a QP whose rows are defined: infeasible, the policy decides
+            d0, st = 0.0, INFEASIBLE
+        else:
+            d0, _, st, _ = solve_agent_into(clf_a, clf_b, A[:n_all], b[:n_all], sc, wi,
+                                            lam[:n_all], work, act)
         status[i] = st
         if st == OPTIMAL:
             for k in range(m):
@@ -211,6 +264,18 @@ def _step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indi
             delta[i] = d0
             continue
         infeasible += 1
+        if policy == 3:  # least violation of the distance rows, the box rows kept
+            t, ok = _least_violation(A[:n_all], b[:n_all], N_ROWS * m, m, wide, A2, lam2,
+                                     work2, act2, clf2)
+            if ok:
+                total = clf_b
+                for k in range(m):
+                    w[i, k] = wide[k]
+                    total += clf_a[k] * wide[k]
+                delta[i] = max(0.0, total)
+                violation[i] = max(t, 0.0)
+                continue
+            violation[i] = math.inf  # the box rows alone are empty: full braking per axis
         total = clf_b
         for k in range(m):  # the policy, axis by axis, on the axis's box rows
             _, _, _, _, lo, up, _ = closed_form(clf_a[k], 0.0, boxa[k], boxb[k], sc)
@@ -242,7 +307,8 @@ def module_text(controller: str) -> str:
     str
     """
     _, family = PLANE_CONTROLLERS[check_plane_controller(controller)]
-    header = HEADER.format(sources=_sources_hash(), distance_rows=family is not None)
+    header = HEADER.format(sources=_sources_hash(), distance_rows=family is not None,
+                           lv_scale=LV_SCALE)
     pick = f"DISTANCE_ROW = D.{family}\n" if family else "DISTANCE_ROW = D.braking_distance_row\n"
     return header + pick + STEP_TEMPLATE
 
@@ -271,9 +337,15 @@ def step_kernel(controller: str):
     -------
     callable
         ``step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indices,
-        centres, radii, w, delta, status, n_rows) -> n_infeasible``; the arrays as
-        :func:`plane_arrays` makes them, the outputs ``w`` (N, m), ``delta`` (N,),
-        ``status`` (N,) int8 and ``n_rows`` (N,) int64 (each agent's distance rows kept:
+        centres, radii, w, delta, status, n_rows, violation, carried) -> n_infeasible``;
+        ``carried`` (N,) is each agent's shortfall of the step before (the run passes the
+        last ``violation``, 0 where not finite), which its neighbours' rows take on; the arrays
+        as :func:`plane_arrays` makes them, the outputs ``w`` (N, m), ``delta`` (N,),
+        ``status`` (N,) int8, ``violation`` (N,) (the least-violation policy's largest
+        violation of a distance row, 0 where the step is feasible, the rows were met after all
+        (within the verdict's allowance) or another policy applied, inf where the box rows
+        alone were empty) and ``n_rows`` (N,) int64 (each agent's
+        distance rows kept:
         a row that holds for every input of the input box is implied by the input rows and
         left out, exactly) written in place.
     """

@@ -28,7 +28,9 @@ velocity's at the samples (monotone over a period) and the input's at every step
 
 A collision is a pair-period whose smallest distance is below :math:`D_s`; an obstacle hit an
 agent-period whose smallest distance to the surface is below :math:`D_s`. Infeasible steps are
-counted per agent-step, never relaxed (:data:`~safecbf.control.plane_step.PLANE_POLICIES`).
+counted per agent-step, never relaxed (:data:`~safecbf.control.plane_step.PLANE_POLICIES`);
+under the default ``"least_violation"`` policy each infeasible agent's shortfall is recorded
+(``PlaneResult.violation``) and its neighbours take it on at the next step.
 """
 
 from __future__ import annotations
@@ -302,6 +304,10 @@ class PlaneResult:
     status : ndarray of int8, shape (n_rec, N)
         0 optimal, 1 infeasible, 2 solver failure.
     leader : ndarray, shape (n_rec + 1, m)
+    violation : ndarray, shape (n_rec, N)
+        Under ``on_infeasible="least_violation"``, each infeasible agent-step's largest
+        violation of a distance row by the input applied (inf where the box rows alone were
+        empty and full braking was applied); 0 elsewhere.
     per_agent : ndarray, shape (len(PER_AGENT_ROWS), N)
         Accumulators over every step (:data:`PER_AGENT_ROWS`): each agent's largest excess
         over its bounds (any axis), infeasible steps, most distance rows in one step, and
@@ -310,7 +316,8 @@ class PlaneResult:
         :meth:`summary` are exact).
     series : dict of ndarray, shape (steps,)
         ``min_pair_distance`` and ``min_obstacle_clearance`` of each period (inf where no
-        pair or obstacle could matter), ``infeasible`` agents of each step.
+        pair or obstacle could matter), ``infeasible`` agents of each step,
+        ``largest_violation`` of each step (see ``violation``).
     metadata : dict
     """
 
@@ -321,6 +328,7 @@ class PlaneResult:
     delta: np.ndarray
     status: np.ndarray
     leader: np.ndarray
+    violation: np.ndarray
     per_agent: np.ndarray
     series: dict
     controller: str
@@ -401,7 +409,7 @@ def _check_choice(name, value, choices):
 
 
 def simulate_plane(scenario: PlaneScenario, controller: str = "qp2",
-                   on_infeasible: str = "brake", steps: int | None = None,
+                   on_infeasible: str = "least_violation", steps: int | None = None,
                    record: str = "states", record_every: int = 1) -> PlaneResult:
     """Simulate a team in R^m on ``[0, T]`` (the sampled-data closed loop, exact held motion).
 
@@ -410,9 +418,11 @@ def simulate_plane(scenario: PlaneScenario, controller: str = "qp2",
     scenario : PlaneScenario
     controller : {"qp2", "qp1", "clf"}
         Box rows per axis and distance rows (:data:`~safecbf.control.plane_step.PLANE_CONTROLLERS`).
-    on_infeasible : {"brake", "midpoint", "raise"}
-        What an agent applies where its QP has no solution (default: full braking on every
-        axis); the step is counted as infeasible whatever the policy.
+    on_infeasible : {"least_violation", "brake", "midpoint", "raise"}
+        What an agent applies where its QP has no solution (default: the input of the box
+        rows that violates the distance rows least, its shortfall taken on by the neighbours
+        at the next step; mathematics §11); the step is counted as infeasible whatever the
+        policy.
     steps : int, optional
         Only the first ``steps`` periods.
     record : {"states", "summary"}
@@ -481,18 +491,22 @@ def simulate_plane(scenario: PlaneScenario, controller: str = "qp2",
     rec_w = np.empty((n_rec, n, m))
     rec_delta = np.empty((n_rec, n))
     rec_status = np.zeros((n_rec, n), dtype=np.int8)
+    rec_violation = np.zeros((n_rec, n))
     per_agent = np.zeros((len(PER_AGENT_ROWS), n))
     per_agent[:4] = -np.inf
     per_agent[5:7] = np.inf
     series = {"min_pair_distance": np.full(n_total, np.inf),
               "min_obstacle_clearance": np.full(n_total, np.inf),
-              "infeasible": np.zeros(n_total, dtype=np.int64)}
+              "infeasible": np.zeros(n_total, dtype=np.int64),
+              "largest_violation": np.zeros(n_total)}
     xi, xi_dot = np.empty((n, m)), np.empty((n, m))
     cols = [np.empty(n) for _ in range(4)]
     w = np.zeros((n, m))
     delta = np.zeros(n)
     status = np.zeros(n, dtype=np.int8)
     n_rows = np.zeros(n, dtype=np.int64)
+    violation = np.zeros(n)
+    carried = np.zeros(n)
     x_old, v_old, acc = np.empty((n, m)), np.empty((n, m)), np.empty((n, m))
     empty_ptr, empty_idx = np.zeros(n + 1, dtype=np.int64), np.zeros(0, dtype=np.int64)
     ax = arrays["axis_data"]
@@ -528,7 +542,7 @@ def simulate_plane(scenario: PlaneScenario, controller: str = "qp2",
         return PlaneResult(
             t=t_grid[: k_done + 1: every].copy() if keep else np.zeros(0),
             x=rec_x[:ms], v=rec_v[:ms], w=rec_w[:mw], delta=rec_delta[:mw],
-            status=rec_status[:mw],
+            status=rec_status[:mw], violation=rec_violation[:mw],
             leader=lead_pos[: k_done + 1: every].copy() if keep else np.zeros((0, m)),
             per_agent=per_agent.copy(), series={k: s[:k_done].copy() for k, s in series.items()},
             controller=controller, on_infeasible=on_infeasible, metadata=md)
@@ -547,7 +561,10 @@ def simulate_plane(scenario: PlaneScenario, controller: str = "qp2",
                               x, v, sc.offsets, lead_pos[k], used_vel[k], xi, xi_dot, *cols)
             bad = kernel(policy, x, v, xi, xi_dot, ax, arrays["agent_data"],
                          arrays["scalars"], indptr, indices, arrays["centres"], arrays["radii"],
-                         w, delta, status, n_rows)
+                         w, delta, status, n_rows, violation, carried)
+            # each agent's shortfall, taken on by its neighbours at the next step
+            # (least_violation only: other policies leave violation at 0; inf is not carried)
+            np.copyto(carried, np.where(np.isfinite(violation), violation, 0.0))
             if bad and policy == 2:
                 agents = np.flatnonzero(status != 0).tolist()
                 raise InfeasibleStepError(
@@ -555,12 +572,14 @@ def simulate_plane(scenario: PlaneScenario, controller: str = "qp2",
                     f"{[i + 1 for i in agents[:10]]} (indices {agents[:10]})",
                     agents=agents, time=float(t_grid[k]))
             series["infeasible"][k] = bad
+            series["largest_violation"][k] = violation.max(initial=0.0)
             per_agent[4] += status != 0
             per_agent[7] = np.maximum(per_agent[7], n_rows)
             state["rows"] += int(n_rows.sum())
             if keep and k % every == 0:
                 j = k // every
                 rec_w[j], rec_delta[j], rec_status[j] = w, delta, status
+                rec_violation[j] = violation
             _advance(x, v, w, gain, drift, dt, half_dt2, p_b, v_b, q_b, g, acc, per_agent,
                      x_old, v_old)
             gap, hits = _pair_gaps(monitored, x_old, v_old, acc, dt, sc.D_s,
