@@ -25,7 +25,11 @@ Prints, row by row as each is measured:
    two threads and with the threads chosen automatically (which fall back to one thread
    where two do not pay), with the machine as it is and with a busy process per core
    started by the bench;
-6. a machine reference, a fixed compiled loop's time per element, at the start and at the
+6. the plane (:func:`plane_runs`): the antipodal swap of 64 agents and the obstacle field of
+   32 at dt = 10 ms (and 1 ms with ``--long``), with their collisions, closest distances and
+   infeasible agent-steps measured between samples, and Fig. 3 as a team in R^1 through the
+   plane's run against the line's run;
+7. a machine reference, a fixed compiled loop's time per element, at the start and at the
    end, and in each run's process just before its warm runs: the column ``x ref`` is the
    run's time over it, comparable between days and between minutes of a shared machine.
 
@@ -37,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import statistics
@@ -80,6 +85,10 @@ FLOOR_RUNS = ((5, 50_000), (10_000, 1000))
 #: :func:`threads_under_load`: the ring, its steps, and the rounds of alternated runs.
 THREADS_RUN = (10_000, 400)
 THREADS_REPEATS = 3
+
+#: :func:`plane_runs`: the plane's scenarios and their sampling periods (``--long`` adds 1 ms),
+#: and the steps of Fig. 3 run as a team in R^1 beside the line's run.
+PLANE_DTS, PLANE_LONG_DTS, PLANE_LINE_STEPS = (1e-2,), (1e-2, 1e-3), 5000
 
 #: Runs of at most this many agent-steps time their warm run three times (the median): one
 #: run of a few seconds on this kind of shared machine can take twice as long as the next.
@@ -585,6 +594,64 @@ def threads_under_load(n: int = THREADS_RUN[0], steps: int = THREADS_RUN[1],
     return rows
 
 
+def plane_runs(dts=PLANE_DTS, line_steps: int = PLANE_LINE_STEPS) -> list[dict]:
+    """Time the plane's scenarios and Fig. 3 through the plane's run against the line's.
+
+    Each scenario of :mod:`safecbf.model.plane_scenarios` (swap of 64, field of 32) runs once
+    per sampling period in ``dts`` (after a short run that compiles or loads the step), with
+    QP2 and the default policy; Fig. 3's first ``line_steps`` steps run through
+    :func:`~safecbf.run.plane.simulate_plane` as a team in R^1 and through
+    :func:`~safecbf.run.driver.simulate`, alternated three times (medians). Returns one dict
+    per row: wall and CPU seconds, ns per agent-step, and the run's safety numbers.
+    """
+    from .model.plane import PlaneScenario
+    from .model.plane_scenarios import antipodal_swap, obstacle_field
+    from .model.scenarios import paper
+    from .run.driver import simulate
+    from .run.plane import simulate_plane
+
+    rows = []
+    for name, make in (("swap 64", lambda dt: antipodal_swap(64, dt=dt)),
+                       ("field 32", lambda dt: obstacle_field(32, dt=dt))):
+        for dt in dts:
+            sc = make(dt)
+            simulate_plane(sc, "qp2", steps=3)  # compile or load before timing
+            w0, c0 = time.perf_counter(), time.process_time()
+            res = simulate_plane(sc, "qp2", record="summary")
+            wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+            s = res.summary()
+            agent_steps = s["steps"] * s["n_agents"]
+            rows.append({"run": f"{name} dt={dt:g}", "wall_s": wall, "cpu_s": cpu,
+                         "ns_per_agent_step": wall / agent_steps * 1e9,
+                         "cpu_ns_per_agent_step": cpu / agent_steps * 1e9,
+                         "agent_steps": agent_steps, "collisions": s["collisions"],
+                         "obstacle_hits": s["obstacle_hits"],
+                         "min_pair_distance": s["min_pair_distance"],
+                         "min_obstacle_clearance": s["min_obstacle_clearance"], "D_s": s["D_s"],
+                         "excess": max(s["bound_excess"].values()),
+                         "infeasible_agent_steps": s["infeasible_agent_steps"],
+                         "load": _load()})
+    fig3 = paper("fig3")
+    team = PlaneScenario.from_line(fig3)
+    simulate_plane(team, "qp2", steps=3)
+    timings = {"plane": [], "line": []}
+    for _ in range(3):
+        for kind in timings:
+            w0, c0 = time.perf_counter(), time.process_time()
+            if kind == "plane":
+                simulate_plane(team, "qp2", steps=line_steps, record="summary")
+            else:
+                simulate(fig3, "qp2", steps=line_steps, record="summary", threads=1)
+            timings[kind].append((time.perf_counter() - w0, time.process_time() - c0))
+    agent_steps = line_steps * fig3.n_agents
+    for kind, v in timings.items():
+        rows.append({"run": f"fig3 in R^1, {kind}'s run", "agent_steps": agent_steps,
+                     "ns_per_agent_step": statistics.median(t[0] for t in v) / agent_steps * 1e9,
+                     "cpu_ns_per_agent_step": statistics.median(t[1] for t in v)
+                     / agent_steps * 1e9, "load": _load()})
+    return rows
+
+
 @njit(cache=False)
 def _reference(x, reps):
     total = 0.0
@@ -743,6 +810,7 @@ def _print_table(args) -> None:
         f"{sw['warm_1000_s']:.0f} s ({sw['speedup_warm_1000']:.2f}x)  "
         "(target <= 60 s and >= 1.7x)")
     _print_threads(out)
+    _print_plane(out, PLANE_LONG_DTS if args.long else PLANE_DTS)
     out(f"machine reference at the end: {machine_reference():.1f} ns per element  "
         f"load {_load()}")
 
@@ -782,6 +850,25 @@ def _print_threads(out) -> None:
                 share = (f" [{r['threaded_share']:.0%}]" if name == "automatic" else "")
                 cells.append(f"{name} {r['wall_ns']:6.1f} ({r['cpu_ns']:5.1f}){share}")
         out(f"{row['load']:>22} | " + " | ".join(cells) + f" | load {row['machine_load']}")
+
+
+def _print_plane(out, dts) -> None:
+    out("\nthe plane: QP2 with braking-distance distance rows, least-violation policy; wall "
+        "(CPU) per agent-step; collisions and the closest distances measured exactly between "
+        "samples (targets: zero collisions and zero excess for swap 64 and field 32 at 1 ms "
+        "and 10 ms; <= 1 us per agent-step; fig3-size in the plane within 3x of the line)")
+    for r in plane_runs(dts):
+        head = (f"{r['run']:>24} | {r['ns_per_agent_step'] / 1e3:7.2f} us "
+                f"({r['cpu_ns_per_agent_step'] / 1e3:6.2f})")
+        if "collisions" in r:
+            clear = r["min_obstacle_clearance"]
+            head += (f" | {r['agent_steps']:>9,} agent-steps in {r['wall_s']:6.1f} s | "
+                     f"collisions {r['collisions']}, obstacle hits {r['obstacle_hits']} | "
+                     f"closest pair {r['min_pair_distance']:.4f}"
+                     + (f", surface {clear:.4f}" if math.isfinite(clear) else "")
+                     + f" (D_s {r['D_s']:g}) | excess {r['excess']:.1e} | infeasible "
+                     f"{r['infeasible_agent_steps']:,}")
+        out(head + f" | load {r['load']}")
 
 
 def _line(label: str, r: dict) -> str:
