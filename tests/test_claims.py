@@ -174,3 +174,58 @@ def test_verdicts_and_format():
 def test_module_examples_run():
     failures, tried = doctest.testmod(claims)
     assert tried >= 2 and failures == 0
+
+
+# --------------------------------------------------------------------------- the plane
+#: Notebook 09's crossing as it records it today (rounded): safe, with infeasible steps.
+PLANE_QP2 = {"scenario": "obstacle-field-16", "controller": "qp2", "on_infeasible": "brake",
+             "n_agents": 16, "dt": 0.01, "steps": 4666, "complete": True, "D_s": 0.2,
+             "collisions": 0, "obstacle_hits": 0, "min_pair_distance": 0.2115,
+             "min_obstacle_clearance": 0.2064,
+             "bound_excess": {"position": 0.0, "position_between_samples": 0.0,
+                              "velocity": 0.0, "input": 0.0},
+             "infeasible_agent_steps": 52, "agents_ever_infeasible": 4,
+             "final_formation_error_max": 2.26, "n_obstacles": 8,
+             "infeasible_without_orthant": 52}
+PLANE_QP1 = dict(PLANE_QP2, controller="qp1", min_pair_distance=0.3955,
+                 min_obstacle_clearance=0.3118, infeasible_agent_steps=942,
+                 agents_ever_infeasible=14, final_formation_error_max=11.84,
+                 infeasible_without_orthant=None)
+
+
+def test_the_plane_claims_are_apart_from_the_papers():
+    assert set(claims.PLANE_CLAIMS) == {"P1", "P2"} and not set(claims.PLANE_CLAIMS) & set(CLAIMS)
+    for c in claims.PLANE_CLAIMS.values():
+        assert c.notebook == "09_plane" and c.criterion and c.measures and c.statement
+
+
+def test_todays_plane_records_are_judged_and_described():
+    assert judge("P1", PLANE_QP2) == "partly"  # safe, but full braking acted 52 times
+    text = claims.PLANE_CLAIMS["P1"].describe(PLANE_QP2)
+    assert "closest pair 0.2115 m" in text and "52 of 74656 agent-steps infeasible" in text
+    assert "52 of them with distance rows in no common closed orthant" in text
+    assert "{" not in text
+    p2 = {"qp1": PLANE_QP1, "qp2": PLANE_QP2}
+    assert judge("P2", p2) == "reproduced"
+    text = claims.PLANE_CLAIMS["P2"].describe(p2)
+    assert "942 of 74656 agent-steps infeasible" in text and "52 at 4 agents" in text
+    assert "11.84 m against QP2's 2.26 m" in text
+
+
+def test_a_plane_record_is_written_as_the_papers_are(tmp_path, monkeypatch):
+    monkeypatch.setenv("SAFECBF_RECORD_DIR", str(tmp_path))
+    rec = record("P1", dict(PLANE_QP2, min_pair_distance=float("inf")))  # no pair ever close
+    written = json.loads((tmp_path / "claim-P1.json").read_text())
+    assert written == json.loads(json.dumps(rec))
+    assert written["criterion"] == claims.PLANE_CLAIMS["P1"].criterion
+    assert written["notebook"] == "09_plane" and written["section"] == "team"
+    assert claims.format_record(rec).startswith("P1: PARTLY")
+
+
+def test_plane_run_takes_the_summarys_keys():
+    summary = dict(PLANE_QP2, wall_time_s=2.0, mean_distance_rows=3.1)
+    del summary["n_obstacles"], summary["infeasible_without_orthant"]
+    run = claims.plane_run(summary, 8, infeasible_without_orthant=52)
+    assert run == PLANE_QP2
+    with pytest.raises(KeyError):
+        claims.plane_run({"collisions": 0}, 8)

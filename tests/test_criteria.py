@@ -204,3 +204,92 @@ def test_the_ledger_says_which_bound_a_run_never_approached():
     text = claims._closest_text({"safety": safety, "bound_use": idle})
     assert "the velocity bound never came within 5 %" in text
     assert claims._closest_text({"safety": safety}) == ""  # a robustness row has none
+
+
+# --------------------------------------------------------------------------- the plane
+def plane(**change):
+    """Notebook 09's crossing, safe and feasible throughout, with ``change`` applied."""
+    run = {"scenario": "obstacle-field-16", "controller": "qp2", "on_infeasible": "brake",
+           "n_agents": 16, "dt": 0.01, "steps": 4666, "complete": True, "D_s": 0.2,
+           "collisions": 0, "obstacle_hits": 0, "min_pair_distance": 0.2115,
+           "min_obstacle_clearance": 0.2064,
+           "bound_excess": dict.fromkeys(claims.PLANE_BOUNDS, 0.0),
+           "infeasible_agent_steps": 0, "agents_ever_infeasible": 0,
+           "final_formation_error_max": 2.26, "n_obstacles": 8, "infeasible_without_orthant": 0}
+    excess = change.pop("excess", {})
+    run.update(change)
+    run["bound_excess"] = {**run["bound_excess"], **excess}
+    return run
+
+
+@pytest.mark.parametrize(("distance", "verdict"), [(0.2, "reproduced"),
+                                                   (0.2 - 1e-12, "not reproduced")])
+@pytest.mark.parametrize("key", ["min_pair_distance", "min_obstacle_clearance"])
+def test_p1_distance_just_at_and_just_below_d_s(key, distance, verdict):
+    assert claims.judge("P1", plane(**{key: distance})) == verdict
+
+
+@pytest.mark.parametrize(("count", "verdict"), [(0, "reproduced"), (1, "not reproduced")])
+@pytest.mark.parametrize("key", ["collisions", "obstacle_hits"])
+def test_p1_one_collision_or_one_obstacle_hit_is_not_reproduced(key, count, verdict):
+    assert claims.judge("P1", plane(**{key: count})) == verdict
+
+
+@pytest.mark.parametrize(("excess", "verdict"), [(0.0, "reproduced"), (1e-15, "not reproduced")])
+@pytest.mark.parametrize("bound", ["position", "position_between_samples", "velocity", "input"])
+def test_p1_any_excess_over_any_per_axis_bound_is_not_reproduced(bound, excess, verdict):
+    """The run's summary already drops rounding (below 1e-12 of the bound): any excess left
+    is an excess."""
+    assert claims.judge("P1", plane(excess={bound: excess})) == verdict
+
+
+@pytest.mark.parametrize(("infeasible", "verdict"), [(0, "reproduced"), (1, "partly"),
+                                                     (52, "partly")])
+def test_p1_infeasible_steps_make_a_safe_crossing_partly(infeasible, verdict):
+    v = plane(infeasible_agent_steps=infeasible, agents_ever_infeasible=min(infeasible, 1))
+    assert claims.judge("P1", v) == verdict
+    # and infeasible steps do not excuse a collision
+    assert claims.judge("P1", dict(v, collisions=3)) == "not reproduced"
+
+
+def test_p1_rejects_deliberately_wrong_records():
+    """A collision the counter missed, an excess, a run cut short, a record of QP1's run."""
+    assert claims.judge("P1", plane(min_pair_distance=0.15)) == "not reproduced"
+    assert claims.judge("P1", plane(excess={"position_between_samples": 0.03})) == \
+        "not reproduced"
+    assert claims.judge("P1", plane(complete=False)) == "not reproduced"
+    with pytest.raises(claims.ClaimError, match="P1 is QP2's; the record's run is qp1's"):
+        claims.judge("P1", plane(controller="qp1"))
+    missing = plane()
+    del missing["bound_excess"]["input"]
+    with pytest.raises(claims.ClaimError, match="P1: the measurement lacks 'input'"):
+        claims.judge("P1", missing)
+
+
+def p2(qp1_infeasible, qp2_infeasible, **qp1_change):
+    return {"qp1": plane(controller="qp1", infeasible_agent_steps=qp1_infeasible,
+                         **qp1_change),
+            "qp2": plane(infeasible_agent_steps=qp2_infeasible)}
+
+
+@pytest.mark.parametrize(("qp1", "qp2", "verdict"), [
+    (53, 52, "reproduced"), (52, 52, "partly"), (51, 52, "partly"),
+    (1, 0, "reproduced"), (0, 0, "not reproduced"), (0, 52, "not reproduced")])
+def test_p2_qp1_just_more_and_just_not_more_infeasible(qp1, qp2, verdict):
+    assert claims.judge("P2", p2(qp1, qp2)) == verdict
+
+
+def test_p2_judges_feasibility_and_shows_qp1s_safety():
+    """QP1's collisions are shown in the sentence, not judged (as C3 shows the fallback's)."""
+    v = p2(942, 52, collisions=4, min_pair_distance=0.1)
+    assert claims.judge("P2", v) == "reproduced"
+    assert "4 pair-periods" in claims.PLANE_CLAIMS["P2"].describe(v)
+
+
+@pytest.mark.parametrize("change", [{"dt": 0.001}, {"steps": 4000}, {"n_agents": 32},
+                                    {"scenario": "swap-16"}, {"controller": "qp2"}])
+def test_p2_refuses_a_record_of_two_different_runs(change):
+    v = p2(942, 52)
+    v["qp1"].update(change)
+    with pytest.raises(claims.ClaimError, match="P2 compares qp1 and qp2 on one run"):
+        claims.judge("P2", v)

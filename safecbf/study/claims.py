@@ -1,4 +1,4 @@
-r"""The paper's claims C1–C9 as data: what is measured, and the criterion that judges it.
+r"""The paper's claims C1–C9 and the plane's P1, P2 as data: measurement and criterion.
 
 A notebook measures; it never decides. It hands its numbers to :func:`record`, which judges
 them by the claim's criterion, written here once as code (the claim's ``judge``) and once as
@@ -8,6 +8,10 @@ of :data:`VERDICTS`; "not reproduced" is a result like the others, recorded and 
 Each criterion compares the measurement with the baseline the claim is about (the
 unconstrained CLF-only run, the best any safe controller can do, the paper's own threshold),
 with the tolerance stated in the sentence.
+
+The plane's claims (:data:`PLANE_CLAIMS`, keys ``P1``, ``P2``) are ours, beyond the paper: a
+team in R^2 with distance rows (``reports/mathematics.md`` §10, §11). They are kept apart from
+the paper's (the report shows them in a section of their own) and judged the same way.
 
 >>> CLAIMS["C3"].judge({"count": 12, "solver_failures": 0, "first_time": 11.6,
 ...                     "first_agent": 1, "agent_steps": 250000, "max_gap": 1e-3,
@@ -29,8 +33,9 @@ from dataclasses import dataclass
 from ..errors import SafeCBFError
 from ..run.metrics import consensus_limits
 
-__all__ = ["CLAIMS", "VERDICTS", "Claim", "ClaimError", "consensus_limits", "format_record",
-           "judge", "record", "rms_inside_box"]
+__all__ = ["CLAIMS", "PLANE_BOUNDS", "PLANE_CLAIMS", "PLANE_RUN_KEYS", "VERDICTS", "Claim",
+           "ClaimError", "consensus_limits", "format_record", "judge", "plane_run", "record",
+           "rms_inside_box"]
 
 REPRODUCED, PARTLY, NOT_REPRODUCED = "reproduced", "partly", "not reproduced"
 #: The three verdicts, best first.
@@ -70,9 +75,9 @@ class Claim:
     Attributes
     ----------
     key : str
-        ``"C1"`` ... ``"C9"``.
+        ``"C1"`` ... ``"C9"`` (the paper's), ``"P1"``, ``"P2"`` (the plane's).
     statement : str
-        What the paper says.
+        What the paper says (for the plane's: what we claim).
     measures : str
         What we measure, in words.
     criterion : str
@@ -419,13 +424,156 @@ CLAIMS = {c.key: c for c in [
 ]}
 
 
+# --------------------------------------------------------------------------- the plane
+#: The per-axis bounds a plane run's ``bound_excess`` reports, every one judged by P1: the
+#: position at the samples and exactly between them, the velocity, the input.
+PLANE_BOUNDS = ("position", "position_between_samples", "velocity", "input")
+#: What a plane claim reads of a run: these keys of
+#: :meth:`~safecbf.run.plane.PlaneResult.summary`, and ``n_obstacles`` (the scenario's).
+PLANE_RUN_KEYS = ("scenario", "controller", "on_infeasible", "n_agents", "dt", "steps",
+                  "complete", "D_s", "collisions", "obstacle_hits", "min_pair_distance",
+                  "min_obstacle_clearance", "bound_excess", "infeasible_agent_steps",
+                  "agents_ever_infeasible", "final_formation_error_max")
+
+
+def plane_run(summary: Mapping, n_obstacles: int, **more) -> dict:
+    """Return what a plane claim reads of a run: :data:`PLANE_RUN_KEYS` of its summary.
+
+    Parameters
+    ----------
+    summary : mapping
+        :meth:`~safecbf.run.plane.PlaneResult.summary` of the run.
+    n_obstacles : int
+        The scenario's obstacles.
+    **more
+        Further measurements of the run (``infeasible_without_orthant``: its infeasible
+        agent-steps whose distance rows share no closed orthant).
+
+    Returns
+    -------
+    dict
+    """
+    return {**{k: summary[k] for k in PLANE_RUN_KEYS}, "n_obstacles": int(n_obstacles), **more}
+
+
+def _plane_kept(r: Mapping) -> bool:
+    """Say whether the run finished with no distance below D_s and no per-axis excess."""
+    excess = r["bound_excess"]
+    return (bool(r["complete"]) and r["collisions"] == 0 and r["obstacle_hits"] == 0
+            and r["min_pair_distance"] >= r["D_s"] and r["min_obstacle_clearance"] >= r["D_s"]
+            and all(excess[k] == 0.0 for k in PLANE_BOUNDS))
+
+
+def _plane_distances(r: Mapping) -> str:
+    return (f"closest pair {r['min_pair_distance']:.4f} m and closest disc surface "
+            f"{r['min_obstacle_clearance']:.4f} m between samples against D_s = "
+            f"{r['D_s']:g} m ({r['collisions']} pair-periods and {r['obstacle_hits']} "
+            f"agent-periods below it)")
+
+
+def _plane_excess(r: Mapping) -> str:
+    excess = r["bound_excess"]
+    if all(excess[k] == 0.0 for k in PLANE_BOUNDS):
+        return "no excess over any per-axis bound, at the samples or between them"
+    return ("largest excess over a per-axis bound: " + ", ".join(
+        f"{k.replace('_', ' ')} {excess[k]:.3g}" for k in PLANE_BOUNDS))
+
+
+def _plane_infeasible(r: Mapping) -> str:
+    total = r["steps"] * r["n_agents"]
+    text = (f"{r['infeasible_agent_steps']} of {total} agent-steps infeasible "
+            f"(full braking applied) at {r['agents_ever_infeasible']} of the agents")
+    if r.get("infeasible_without_orthant") is not None and r["infeasible_agent_steps"]:
+        text += (f", {r['infeasible_without_orthant']} of them with distance rows in no common "
+                 "closed orthant (where §10 proves nothing)")
+    return text
+
+
+def _judge_p1(v):
+    if v["controller"] != "qp2":
+        raise ClaimError(f"claim P1 is QP2's; the record's run is {v['controller']}'s")
+    if not _plane_kept(v):
+        return NOT_REPRODUCED
+    return REPRODUCED if v["infeasible_agent_steps"] == 0 else PARTLY
+
+
+def _describe_p1(v):
+    return (f"{v['n_agents']} agents crossing {v['n_obstacles']} discs in formation, "
+            f"{v['steps']} steps of {v['dt']:g} s"
+            + ("" if v["complete"] else " (the run did not finish)")
+            + f": {_plane_distances(v)}; {_plane_excess(v)}; {_plane_infeasible(v)}; largest "
+            f"formation error at the end {v['final_formation_error_max']:.2f} m (shown, not "
+            "judged)")
+
+
+def _same_run(v: Mapping) -> None:
+    """P2 compares two controllers on one scenario: refuse a record of two different runs."""
+    a, b = v["qp1"], v["qp2"]
+    differ = [k for k in ("scenario", "dt", "steps", "n_agents", "n_obstacles") if a[k] != b[k]]
+    if differ or (a["controller"], b["controller"]) != ("qp1", "qp2"):
+        raise ClaimError(f"claim P2 compares qp1 and qp2 on one run; the record's runs are "
+                         f"{a['controller']} and {b['controller']}, differing in {differ}")
+
+
+def _judge_p2(v):
+    _same_run(v)
+    q1, q2 = v["qp1"]["infeasible_agent_steps"], v["qp2"]["infeasible_agent_steps"]
+    return REPRODUCED if q1 > 0 and q1 > q2 else PARTLY if q1 > 0 else NOT_REPRODUCED
+
+
+def _describe_p2(v):
+    a, b = v["qp1"], v["qp2"]
+    return (f"on the same crossing ({a['n_agents']} agents, {a['n_obstacles']} discs, "
+            f"{a['steps']} steps of {a['dt']:g} s), the exponential rows (D3, QP1): "
+            f"{_plane_infeasible(a)}; the braking-distance rows (D1, QP2): "
+            f"{b['infeasible_agent_steps']} at {b['agents_ever_infeasible']} agents; QP1's run, "
+            f"shown, not judged: {_plane_distances(a)}, {_plane_excess(a)}, largest formation "
+            f"error at the end {a['final_formation_error_max']:.2f} m against QP2's "
+            f"{b['final_formation_error_max']:.2f} m")
+
+
+_PLANE_KEPT_SENTENCE = ("over the whole crossing no two agents come closer than D_s and no "
+                        "agent comes closer than D_s to a disc's surface (both measured exactly "
+                        "on the held motion between samples) and no per-axis position (at the "
+                        "samples and between them), velocity or input bound is exceeded")
+
+#: The plane's claims, beyond the paper (notebook 09 measures them).
+PLANE_CLAIMS = {c.key: c for c in [
+    Claim("P1", "QP2 with braking-distance distance rows (D1) keeps a formation crossing an "
+          "obstacle field free of collisions and inside every per-axis bound, measured exactly "
+          "between samples",
+          "the smallest distance between agents and to the discs' surfaces on the exact held "
+          "motion between samples, the per-axis bound excess, and the infeasible agent-steps "
+          "(and whether their distance rows share a closed orthant) of notebook 09's crossing",
+          f"reproduced when {_PLANE_KEPT_SENTENCE}, and no agent-step is infeasible; "
+          "partly when so kept but with infeasible agent-steps (full braking acted there, not "
+          "the QP: where an agent's neighbours and discs share no closed orthant §10 proves no "
+          "feasible input, so safety there is measured, not guaranteed); not reproduced when a "
+          "distance falls below D_s, a bound is exceeded or the run does not finish",
+          _judge_p1, _describe_p1, "09_plane", "team"),
+    Claim("P2", "As on the line (C3, C4), the exponential distance rows (D3, QP1's family) "
+          "leave a formation's QPs infeasible more often than the braking-distance rows (D1, "
+          "QP2's)",
+          "the infeasible agent-steps of notebook 09's crossing run again with QP1's rows, "
+          "against QP2's on the same crossing; QP1's distances, excess and formation error "
+          "beside",
+          "reproduced when QP1 has at least one infeasible agent-step and more than QP2 on the "
+          "same crossing; partly when QP1 has some but no more than QP2; not reproduced when "
+          "QP1 has none (QP1's safety and tracking are shown, not judged; a record of two "
+          "different runs is refused)",
+          _judge_p2, _describe_p2, "09_plane", "qp1"),
+]}
+#: Every claim, the paper's then the plane's: what :func:`judge` and :func:`record` know.
+_ALL = {**CLAIMS, **PLANE_CLAIMS}
+
+
 def judge(key: str, values: Mapping) -> str:
     """Judge a measurement by claim ``key``'s criterion.
 
     Parameters
     ----------
     key : str
-        ``"C1"`` ... ``"C9"``.
+        ``"C1"`` ... ``"C9"``, ``"P1"``, ``"P2"``.
     values : mapping
         The measurement (the keys the claim's ``judge`` reads).
 
@@ -437,12 +585,13 @@ def judge(key: str, values: Mapping) -> str:
     Raises
     ------
     ClaimError
-        If the claim is unknown or the measurement lacks a value the criterion needs.
+        If the claim is unknown, the measurement lacks a value the criterion needs, or (P2)
+        its two runs are not of one scenario.
     """
-    if key not in CLAIMS:
-        raise ClaimError(f"claim {key!r} does not exist, expected one of {list(CLAIMS)}")
+    if key not in _ALL:
+        raise ClaimError(f"claim {key!r} does not exist, expected one of {list(_ALL)}")
     try:
-        return CLAIMS[key].judge(values)
+        return _ALL[key].judge(values)
     except (KeyError, TypeError) as exc:
         raise ClaimError(f"claim {key}: the measurement lacks {exc}") from None
 
@@ -469,7 +618,7 @@ def record(key: str, values: Mapping) -> dict:
     Parameters
     ----------
     key : str
-        ``"C1"`` ... ``"C9"``.
+        ``"C1"`` ... ``"C9"``, ``"P1"``, ``"P2"``.
     values : mapping
         The measurement.
 
@@ -488,7 +637,7 @@ def record(key: str, values: Mapping) -> dict:
 
     values = _jsonable(values)
     verdict = judge(key, values)
-    c = CLAIMS[key]
+    c = _ALL[key]
     rec = {"claim": key, "statement": c.statement, "measures": c.measures,
            "criterion": c.criterion, "measured": c.describe(values), "verdict": verdict,
            "values": values, "notebook": c.notebook, "section": c.section}
