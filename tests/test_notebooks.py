@@ -8,7 +8,7 @@ import nbformat
 import pytest
 
 from safecbf.pages.execute import NotebookError, run_notebook
-from safecbf.study.claims import CLAIMS, judge
+from safecbf.study.claims import CLAIMS, PLANE_CLAIMS, judge
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
@@ -27,7 +27,7 @@ def test_notebook_executes_cleanly_and_records_its_claims(path, built_report):
     """
     index, executed = built_report
     nb, records = executed[path.stem], index.parent / "records"
-    mine = [c for c in CLAIMS.values() if c.notebook == path.stem]
+    mine = [c for c in (*CLAIMS.values(), *PLANE_CLAIMS.values()) if c.notebook == path.stem]
     for claim in mine:
         rec = json.loads((records / f"claim-{claim.key}.json").read_text())
         assert rec["verdict"] == judge(claim.key, rec["values"])  # judged, not asserted
