@@ -19,7 +19,9 @@ from markupsafe import escape
 from safecbf.pages.execute import RunningKernels, kernel_target
 from safecbf.pages.report import MARKER, ROOT, ReportError, build_report, render_index
 from safecbf.study import claims
-from safecbf.study.claims import CLAIMS
+from safecbf.study.claims import CLAIMS, PLANE_CLAIMS
+
+CLAIMS_ALL = {**CLAIMS, **PLANE_CLAIMS}
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
@@ -630,3 +632,88 @@ def test_a_build_killed_outright_is_cleaned_up_by_the_next(tmp_path):
     assert rebuild.returncode != 0 and "bad notebook" in rebuild.stderr, rebuild.stderr
     assert _stale(scratch) == []
     assert sorted(p.name for p in out.parent.iterdir()) == sorted(p.name for p in kept)
+
+
+# --------------------------------------------------------------------------- the plane
+def _plane_run(controller="qp2", **change):
+    """A plane run's record as notebook 09 writes it (claims.plane_run of its summary)."""
+    run = {"scenario": "obstacle-field-16", "controller": controller, "on_infeasible": "brake",
+           "n_agents": 16, "dt": 0.01, "steps": 4666, "complete": True, "D_s": 0.2,
+           "collisions": 0, "obstacle_hits": 0, "min_pair_distance": 0.2115,
+           "min_obstacle_clearance": 0.2064,
+           "bound_excess": dict.fromkeys(claims.PLANE_BOUNDS, 0.0),
+           "infeasible_agent_steps": 52, "agents_ever_infeasible": 4,
+           "final_formation_error_max": 2.26, "n_obstacles": 8}
+    return {**run, **change}
+
+
+def records_without_notebooks(records: Path, monkeypatch, p1=None) -> Path:
+    """A build's records, written here without running a notebook: the paper's claims, the
+    safety table, the solvers' agreement, the six figures and the two studies as stand-ins;
+    the plane's claims by :func:`claims.record`, judged by their criteria."""
+    records.mkdir()
+    for c in CLAIMS:
+        (records / f"claim-{c}.json").write_text(json.dumps(
+            {"claim": c, "statement": f"statement {c}", "measures": "m",
+             "criterion": CLAIMS[c].criterion, "measured": f"measured {c}: 1",
+             "verdict": "reproduced", "values": {"count": 3, "first_time": 11.6},
+             "notebook": CLAIMS[c].notebook, "section": CLAIMS[c].section}))
+    (records / "safety-fig3.json").write_text(json.dumps(
+        {"scenario": "fig3", "controller": "qp2", "steps": 10, "dt": 1e-3, "min_h_plus": 0.1,
+         "min_h_minus": 0.1, "min_h_s": 1.0, "position_excess": 0.0,
+         "position_excess_between_samples": 0.0, "velocity_excess": 0.0, "input_excess": 0.0,
+         "infeasible_steps": 0}))
+    (records / "measurement-solver-agreement.json").write_text(json.dumps(
+        {"key": "solver-agreement", "text": "The solvers agree.", "values": {}}))
+    for name in ("fig1", "fig2", "fig3", "fig4", "fig5", "fig6"):
+        (records / f"figure-{name}.png").write_bytes(b"png")
+    for key in ("sampled-data", "robustness"):
+        (records / f"study-{key}.json").write_text(json.dumps(
+            {"key": key, "title": key, "notebook": "07_sampled_data", "text": ["t"],
+             "tables": [], "figures": [], "values": {}}))
+    monkeypatch.setenv("SAFECBF_RECORD_DIR", str(records))
+    qp2 = _plane_run(**({"infeasible_without_orthant": 52} | (p1 or {})))
+    claims.record("P1", qp2)
+    claims.record("P2", {"qp1": _plane_run("qp1", infeasible_agent_steps=942,
+                                           agents_ever_infeasible=14), "qp2": qp2})
+    monkeypatch.delenv("SAFECBF_RECORD_DIR")
+    return records
+
+
+def test_the_plane_has_its_own_ledger_after_the_papers(tmp_path, monkeypatch):
+    records = records_without_notebooks(tmp_path / "records", monkeypatch)
+    html = render_index(records, pages={"09_plane": "09_plane.html"})
+    paper = html[html.index('id="claims"'):html.index('id="plane"')]
+    section = html[html.index('<h2 id="plane">'):html.index('id="safety"')]
+    assert 'href="#plane"' in html
+    assert re.findall(r'<tr id="(\w+)">', paper) == list(CLAIMS)
+    assert re.findall(r'<tr id="(\w+)">', section) == list(PLANE_CLAIMS)
+    for key, verdict in (("P1", "partly"), ("P2", "reproduced")):
+        rec = json.loads((records / f"claim-{key}.json").read_text())
+        assert rec["verdict"] == verdict
+        row = re.search(rf'<tr id="{key}">(.*?)</tr>', section, re.S).group(1)
+        assert str(escape(rec["criterion"])) in row and str(escape(rec["measured"])) in row
+        assert f'>{verdict}</td>' in row and str(escape(rec["statement"])) in row
+        assert f'href="09_plane.html#{CLAIMS_ALL[key].section}"' in row
+    assert "Of our 2 claims in the plane: 1 reproduced (P2); 1 partly (P1)." in section
+    assert 'Measured and drawn in <a href="09_plane.html">09_plane</a>.' in section
+
+
+def test_a_plane_claim_not_reproduced_is_shown(tmp_path, monkeypatch):
+    records = records_without_notebooks(tmp_path / "records", monkeypatch,
+                                        p1={"collisions": 2, "min_pair_distance": 0.17})
+    html = render_index(records)
+    row = re.search(r'<tr id="P1">(.*?)</tr>', html, re.S).group(1)
+    assert ">not reproduced</td>" in row and "closest pair 0.1700 m" in row
+    assert "2 pair-periods" in row and "0 claims" not in html
+    assert "1 not reproduced (P1)" in html
+
+
+@pytest.mark.parametrize("key", ["P1", "P2"])
+def test_a_missing_plane_claim_stops_the_index(tmp_path, monkeypatch, key):
+    records = records_without_notebooks(tmp_path / "records", monkeypatch)
+    render_index(records)  # complete: renders
+    (records / f"claim-{key}.json").unlink()
+    with pytest.raises(ReportError, match=rf"no notebook recorded the plane's claim\(s\) "
+                                          rf"\['{key}'\] of the section In the plane"):
+        render_index(records)

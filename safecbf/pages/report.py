@@ -42,7 +42,7 @@ from ..files import private_directory, swap_directory
 from ..model.scenarios import CAPTIONS, FIG4_REASONS, FIGURES, PAPER_CONTROLLER, REASONS, paper
 from ..run.compiled import check_cache
 from ..run.result_file import versions
-from ..study.claims import CLAIMS, VERDICTS
+from ..study.claims import CLAIMS, PLANE_CLAIMS, VERDICTS
 from . import site
 from .course import for_edition
 from .execute import NotebookError, RunningKernels, run_notebook
@@ -374,11 +374,16 @@ def _claim_list(keys: list[str]) -> str:
     return ", ".join(keys)
 
 
+def _verdict_counts(claims: dict, keys) -> str:
+    """Say how many of ``keys`` had each verdict, naming them: "1 reproduced (P2); ..."."""
+    by_verdict = {v: [c for c in keys if claims[c]["verdict"] == v] for v in VERDICTS}
+    return "; ".join(f"{len(ks)} {verdict} ({_claim_list(ks)})"
+                     for verdict, ks in by_verdict.items() if ks)
+
+
 def _summary(claims: dict, safety: list[dict], agreement: dict) -> list[str]:
     """Compose the summary's sentences, each from a record of this build."""
-    by_verdict = {v: [c for c in CLAIMS if claims[c]["verdict"] == v] for v in VERDICTS}
-    counts = "; ".join(f"{len(keys)} {verdict} ({_claim_list(keys)})"
-                       for verdict, keys in by_verdict.items() if keys)
+    counts = _verdict_counts(claims, CLAIMS)
     out = [f"We rebuilt both controllers and two solvers for them. {agreement['text']}",
            f"Of the paper's {len(CLAIMS)} claims: {counts}. The ledger gives each measurement "
            "and the criterion that judged it."]
@@ -431,8 +436,8 @@ def render_index(record_dir, timings: dict | None = None, pages: dict | None = N
     Raises
     ------
     ReportError
-        If a claim, a figure, the safety records, the solvers' agreement or a study of
-        :data:`STUDIES` were not recorded.
+        If a claim (the paper's or the plane's), a figure, the safety records, the solvers'
+        agreement or a study of :data:`STUDIES` were not recorded.
     """
     record_dir = Path(record_dir)
     timings, pages = dict(timings or {}), dict(pages or {})
@@ -440,6 +445,10 @@ def render_index(record_dir, timings: dict | None = None, pages: dict | None = N
     missing = [c for c in CLAIMS if c not in claims]
     if missing:
         raise ReportError(f"no notebook recorded claim(s) {missing}")
+    missing = [c for c in PLANE_CLAIMS if c not in claims]
+    if missing:
+        raise ReportError(f"no notebook recorded the plane's claim(s) {missing} of the "
+                          "section In the plane")
     safety = sorted(_read(record_dir, "safety-*.json"), key=lambda s: s["scenario"])
     if not safety:
         raise ReportError("no notebook recorded a run's safety margins")
@@ -491,6 +500,10 @@ def render_index(record_dir, timings: dict | None = None, pages: dict | None = N
 
     ledger = [dict(claims[c], href=href(claims[c]["notebook"], claims[c]["section"]))
               for c in CLAIMS]
+    plane = [dict(claims[c], href=href(claims[c]["notebook"], claims[c]["section"]))
+             for c in PLANE_CLAIMS]
+    plane_pages = [{"notebook": n, "href": href(n)}
+                   for n in dict.fromkeys(claims[c]["notebook"] for c in PLANE_CLAIMS)]
     findings = [dict(f, href=href(f["notebook"])) for f in _read(record_dir, "finding-*.json")]
     for rec in beyond:
         rec["href"] = href(rec["notebook"])
@@ -509,7 +522,10 @@ def render_index(record_dir, timings: dict | None = None, pages: dict | None = N
         next=COURSE_PAGE, edition=edition,
         built=f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M UTC}", commit=_git_commit(),
         pages=page_list, summary=_summary(claims, safety, measurements["solver-agreement"]),
-        claims=ledger, safety=safety, agreement=measurements["solver-agreement"]["text"],
+        claims=ledger, plane=plane, plane_pages=plane_pages,
+        plane_counts=f"Of our {len(PLANE_CLAIMS)} claims in the plane: "
+                     f"{_verdict_counts(claims, PLANE_CLAIMS)}.",
+        safety=safety, agreement=measurements["solver-agreement"]["text"],
         parameters=_parameters(), figures=figures, extra_figures=extra, findings=findings,
         studies=beyond,
         explanations=explanations, environment=environment)
