@@ -31,6 +31,8 @@ EXPECTED_VERDICTS = {
     "C1": "reproduced", "C2": "reproduced", "C3": "reproduced", "C4": "reproduced",
     "C5": "reproduced", "C6": "not reproduced", "C7": "reproduced", "C8": "reproduced",
     "C9": "reproduced",
+    # the plane's (notebook 09): P1 safe with 52 infeasible agent-steps under full braking
+    "P1": "partly", "P2": "reproduced",
 }
 
 
@@ -64,23 +66,24 @@ def record_copying_notebook(path: Path, records: Path, fail_claim: str | None = 
 
 def test_verdicts_are_the_expected_ones(report):
     records = report.parent / "records"
-    got = {c: json.loads((records / f"claim-{c}.json").read_text())["verdict"] for c in CLAIMS}
+    got = {c: json.loads((records / f"claim-{c}.json").read_text())["verdict"]
+           for c in CLAIMS_ALL}
     changed = {c: f"expected {EXPECTED_VERDICTS[c]!r}, this build measured {got[c]!r}"
-               for c in CLAIMS if got[c] != EXPECTED_VERDICTS[c]}
+               for c in CLAIMS_ALL if got[c] != EXPECTED_VERDICTS[c]}
     assert not changed, changed
 
 
 def test_ledger_prints_criterion_measurement_and_verdict_of_each_record(report):
     text = report.read_text()
     records = report.parent / "records"
-    for c in CLAIMS:
+    for c in CLAIMS_ALL:
         rec = json.loads((records / f"claim-{c}.json").read_text())
         row = re.search(rf'<tr id="{c}">(.*?)</tr>', text, re.S)
         assert row, c
         cells = row.group(1)
         assert re.search(r'class="measured">[^<]*\d', cells), c  # a measured number
         assert "{" not in re.search(r'class="measured">([^<]*)<', cells).group(1), c
-        assert escape(CLAIMS[c].criterion) in cells, c
+        assert escape(CLAIMS_ALL[c].criterion) in cells, c
         assert f'>{rec["verdict"]}</td>' in cells, c
 
 
