@@ -3,7 +3,10 @@ r"""The readable reference: one agent's QP stated as a cvxpy problem, row for ro
 :func:`cvxpy_problem` calls the very functions of :mod:`safecbf.model.constraints` and the
 controller's rows on a cvxpy variable ``w``, so the printed problem is the paper's program
 line for line (each constraint named by its equation,
-:func:`~safecbf.control.rows.constraint_names`).
+:func:`~safecbf.control.rows.constraint_names`). :func:`plane_cvxpy_problem` does the same for
+an agent of a team in R^m (:mod:`safecbf.control.plane_step`'s QP: the box rows of every
+axis, the distance rows of :mod:`safecbf.model.distance`, the CLF row summed over the axes),
+the reference the compiled plane step is held to (tests/test_plane_reference.py).
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from ..model import constraints as C
 from .rows import CONTROLLERS, constraint_names
 from .step import StepController, _state, check_arguments
 
-__all__ = ["affine_text", "cvxpy_problem"]
+__all__ = ["affine_text", "cvxpy_problem", "plane_cvxpy_problem"]
 
 def _num(x: float) -> str:
     return f"{x:.4g}"
@@ -230,3 +233,157 @@ def cvxpy_problem(scenario, controller: str, agent: int, x1, x2, t: float = 0.0)
         header=header, slack_weight=c)
 
 
+
+
+#: The equation of each plane distance family (mathematics §10), for the constraints' names.
+_DISTANCE_EQUATIONS = {"braking_distance_row": "braking distance (D1)",
+                       "exponential_distance_row": "exponential distance (D3)"}
+
+
+def _plane_state(name: str, value, n: int, m: int) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (n, m):
+        raise ScenarioError(f"{name}: got shape {arr.shape}, expected ({n}, {m}) for N = {n} "
+                            f"agents in R^{m}", parameter=name)
+    if not np.all(np.isfinite(arr)):
+        raise ScenarioError(f"{name}: expected finite numbers", parameter=name)
+    return arr
+
+
+def plane_cvxpy_problem(scenario, controller: str, agent: int, x, v, t: float = 0.0,
+                        carried=None):
+    r"""Agent ``i``'s QP in the plane built from the family functions, as a cvxpy problem.
+
+    .. math::
+
+        \begin{aligned}
+        \min_{w_i \in \mathbb R^m,\ \delta_i}\quad & \|w_i\|^2 + c\,\delta_i^2 \\
+        \text{s.t.}\quad & \textstyle\sum_{k=1}^m V_{ik}(w_{ik}) \le \delta_i
+            && \text{(7) on each axis's formation error, summed} \\
+        & r_{ik}(w_{ik}) \ge 0 && \text{the box rows of every axis } k \\
+        & a_{ij}^\top w_i + b_{ij} - t_j \ge 0
+            && j \text{ with } \|p_i - p_j\| \le R_s \\
+        & a_{il}^\top w_i + b_{il} \ge 0
+            && \text{obstacle } l \text{ with } \|p_i - o_l\| - r_l \le R_s
+        \end{aligned}
+
+    The same functions as the compiled step (:mod:`safecbf.control.plane_step`), called on a
+    :class:`cvxpy.Variable` ``w`` of shape (m,): axis ``k``'s CLF term is
+    :func:`~safecbf.model.constraints.clf_condition` of ``w[k]`` and the axis's
+    :class:`~safecbf.model.constraints.LocalInfo` (its formation error by
+    :func:`~safecbf.model.constraints.consensus_errors` on :math:`p_{\cdot k} - d_{\cdot k}`,
+    its desired velocity by :func:`~safecbf.model.constraints.desired_velocity`); its box rows
+    are the rows of ``CONTROLLERS[box].rows`` of ``w[k]``; each distance row is the family of
+    :data:`~safecbf.control.plane_step.PLANE_CONTROLLERS` (QP2:
+    :func:`~safecbf.model.distance.braking_distance_row`, QP1:
+    :func:`~safecbf.model.distance.exponential_distance_row`) of the information
+    :func:`~safecbf.model.distance.pair_info` and
+    :func:`~safecbf.model.distance.obstacle_info` build. Neighbours and obstacles are found
+    here by plain distances (no tree). Unlike the compiled step, rows that hold for every
+    input of the box (implied by the input rows) are kept, so a solve of this checks that
+    leaving them out changes nothing. :math:`t_j` is neighbour ``j``'s shortfall of the step
+    before (``carried``, the least-violation policy's, mathematics §11). Only the QP is
+    stated, never the policy of an infeasible step: solve it with
+    ``problem.solve(solver="CLARABEL")``; only status ``"optimal"`` is a solution.
+
+    Parameters
+    ----------
+    scenario : PlaneScenario
+    controller : {"clf", "qp1", "qp2"}
+    agent : int
+        Zero-based agent index.
+    x, v : array_like, shape (N, m)
+        The team's positions and velocities.
+    t : float
+        Time: the leader's position (and velocity, when the followers know it).
+    carried : array_like, shape (N,), optional
+        Each agent's shortfall of the step before, ``>= 0`` (default 0): agent ``i``'s row
+        about neighbour ``j`` asks ``carried[j]`` more, as the compiled step's does.
+
+    Returns
+    -------
+    cvxpy.Problem
+        With attributes ``w``, ``delta``, ``named`` (constraint name -> cvxpy constraint, in
+        order: the CLF row, the box rows axis by axis, the neighbours', the obstacles'),
+        ``rows`` (name -> ``(a, b)`` of each distance row, ``a @ w + b >= 0`` with the
+        shortfall taken off) and ``infos`` (the axes' ``LocalInfo``).
+
+    Raises
+    ------
+    ScenarioError
+        For an invalid argument, or a neighbour or obstacle within the sensing radius and
+        within its safety distance (the distance barriers are not defined there: the
+        compiled step declares such a step infeasible).
+    """
+    import cvxpy as cp
+
+    from ..model import distance as D
+    from ..model.plane import PlaneScenario
+    from ..model.scenario import _real_scalar
+    from .plane_step import PLANE_CONTROLLERS, check_plane_controller
+    from .step import canonical_laplacian
+
+    if not isinstance(scenario, PlaneScenario):
+        raise ScenarioError(f"scenario: got {type(scenario).__name__}, expected a "
+                            "PlaneScenario", parameter="scenario")
+    sc = scenario
+    box, family = PLANE_CONTROLLERS[check_plane_controller(controller)]
+    n, m = sc.n_agents, sc.n_axes
+    if isinstance(agent, bool) or not isinstance(agent, int | np.integer) or \
+            not 0 <= agent < n:
+        raise ScenarioError(f"agent = {agent!r}, expected an integer with 0 <= agent < {n}",
+                            parameter="agent")
+    i = int(agent)
+    x, v = _plane_state("x", x, n, m), _plane_state("v", v, n, m)
+    carried = np.zeros(n) if carried is None else np.asarray(carried, dtype=float)
+    if carried.shape != (n,) or not np.all(np.isfinite(carried) & (carried >= 0)):
+        raise ScenarioError(f"carried: got shape {carried.shape}, expected ({n},) finite "
+                            "shortfalls >= 0", parameter="carried")
+    t = _real_scalar("t", t)
+    if not np.isfinite(t):
+        raise ScenarioError(f"t = {t}, expected a finite time", parameter="t")
+    lead_pos, lead_vel = sc.leader_state(t)
+    used = lead_vel if sc.leader_velocity_known else np.zeros(m)
+    L = canonical_laplacian(sc)
+    rho1, rho2, rho3, rho4 = sc.rho
+    infos = []
+    for k in range(m):  # each axis: the line's information about the formation error
+        xi, xi_dot = C.consensus_errors(L, sc.leader_weights, x[:, k] - sc.offsets[:, k],
+                                        v[:, k], float(lead_pos[k]), float(used[k]))
+        x_d2, xdot_d2 = C.desired_velocity(xi[i], xi_dot[i], sc.k1, sc.k2, sc.eps)
+        infos.append(C.LocalInfo(x[i, k], v[i, k], float(x_d2), float(xdot_d2), sc.p[i, k],
+                                 sc.v[i, k], sc.w_max[i, k], sc.alpha[i], sc.f_hat[i, k],
+                                 sc.gamma[i, k], sc.lam, rho1, rho2, rho3, rho4, sc.beta[i],
+                                 sc.dt))
+    w, delta = cp.Variable(m, name="w"), cp.Variable(name="delta")
+    named, rows = {}, {}
+    named["CLF (7), summed over the axes <= delta"] = \
+        cp.sum([C.clf_condition(w[k], infos[k]) for k in range(m)]) <= delta
+    ctrl = CONTROLLERS[box]
+    for k in range(m):
+        for name, row in zip(ctrl.row_names, ctrl.rows(w[k], infos[k]), strict=True):
+            named[f"axis {k + 1}: {name} >= 0"] = _affine_row(row, name, box, w) >= 0
+    if family is not None and sc.sensing_radius > 0:
+        row_of, what = getattr(D, family), _DISTANCE_EQUATIONS[family]
+        gam = sc.gamma_distance
+        gaps = np.linalg.norm(x - x[i], axis=1)
+        for j in np.flatnonzero((gaps <= sc.sensing_radius) & (np.arange(n) != i)):
+            s = D.pair_info(i, j, x[i], v[i], x[j], v[j], gam[i], gam[j], sc.alpha[i],
+                            sc.f_hat[i], sc.D_s, rho2, rho3, rho4)
+            a, b = row_of(s)
+            name = f"neighbour {j + 1}: {what} >= 0"
+            rows[name] = (np.asarray(a, dtype=float), float(b) - float(carried[j]))
+            named[name] = a @ w + (b - carried[j]) >= 0
+        for o in range(sc.n_obstacles):
+            if np.linalg.norm(x[i] - sc.obstacles[o]) - sc.radii[o] <= sc.sensing_radius:
+                s = D.obstacle_info(i, o, x[i], v[i], sc.obstacles[o], sc.radii[o], gam[i],
+                                    sc.alpha[i], sc.f_hat[i], sc.D_s, rho2, rho3, rho4)
+                a, b = row_of(s)
+                name = f"obstacle {o + 1}: {what} >= 0"
+                rows[name] = (np.asarray(a, dtype=float), float(b))
+                named[name] = a @ w + b >= 0
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(w) + sc.slack_weight * cp.square(delta)),
+                         list(named.values()))
+    problem.w, problem.delta, problem.named = w, delta, named
+    problem.rows, problem.infos = rows, infos
+    return problem
