@@ -23,7 +23,7 @@ from safecbf.pages.course import CourseError
 
 ROOT = Path(__file__).parent.parent
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
-GRADED = [p for p in NOTEBOOKS if p.stem[:2] in {f"{k:02d}" for k in range(1, 10)}]
+GRADED = [p for p in NOTEBOOKS if p.stem[:2] in {f"{k:02d}" for k in range(1, 11)}]
 
 v4 = nbformat.v4
 

@@ -129,7 +129,7 @@ def test_no_page_shows_an_error_stderr_or_a_machine_path(report):
 def test_every_page_can_be_navigated(report):
     names = [p.name for p in pages(report)]
     notebooks = sorted(n for n in names if n[:2].isdigit())
-    assert len(notebooks) == 10 and "mathematics.html" in names
+    assert len(notebooks) == 11 and "mathematics.html" in names
     for k, name in enumerate(notebooks):
         html = (report.parent / name).read_text()
         nav = re.search(r'<nav class="report-nav".*?</nav>', html, re.S).group(0)
