@@ -11,6 +11,7 @@ from urllib.parse import unquote, urlsplit
 
 import nbformat
 import pytest
+from markupsafe import escape
 
 from safecbf.pages import site
 from safecbf.pages.report import ROOT, ReportError, build_report, render_pages
@@ -122,7 +123,7 @@ def test_the_landing_page_is_read_from_the_notebooks(build):
     for k, u in enumerate(units):
         end = places[k + 1] if k + 1 < len(units) else len(text)
         block = text[places[k]:end]
-        assert html.escape(u.title, quote=False) in block, u.stem
+        assert str(escape(u.title)) in block, u.stem  # as the page's Jinja escapes it
         assert f'href="{u.stem}.html"' in block, u.stem
         assert u.objectives, f"{u.stem} has no learning objectives"
         assert block.count("<li>") >= len(u.objectives), u.stem
