@@ -54,3 +54,28 @@ def test_controllers():
     CONTROLLERS["unconstrained_test"] = Controller(unconstrained_rows, ("always",))
     yield
     del CONTROLLERS["frozen_test"], CONTROLLERS["unconstrained_test"]
+
+
+def _random_qps(scenario, controller, n_states, seed):
+    """QPData of n_states random states (5 agents each), inside and outside the safe sets."""
+    import numpy as np
+
+    from safecbf.control.problem import build_qp
+    from safecbf.control.step import StepController
+
+    rng = np.random.default_rng(seed)
+    ctrl = StepController(scenario, controller)
+    out = []
+    for _ in range(n_states):
+        x1 = rng.uniform(-1.1, 1.1, 5) * scenario.p
+        x2 = rng.uniform(-1.1, 1.1, 5) * scenario.v
+        info = ctrl.local_info(x1, x2, rng.uniform(-4, 4), rng.uniform(-0.8, 0.8))
+        out.append(build_qp(controller, info, scenario.slack_weight))
+    return out
+
+
+@pytest.fixture(scope="session")
+def random_qps():
+    """``random_qps(scenario, controller, n_states, seed)``: the QPData of random states (5
+    agents each, inside and outside the safe sets), for the solvers' tests."""
+    return _random_qps

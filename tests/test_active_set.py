@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 from numba import njit
 
-from safecbf import StepController, cvxpy_problem
+from safecbf import cvxpy_problem
 from safecbf.control import active_set as AS
 from safecbf.control.exact import row_allowance as exact_allowance
 from safecbf.control.exact import solve_agent_qp
-from safecbf.control.problem import INFEASIBLE, OPTIMAL, SOLVER_FAILURE, build_qp
+from safecbf.control.problem import INFEASIBLE, OPTIMAL, SOLVER_FAILURE
 from safecbf.control.step import CLARABEL_TOLERANCES
 from safecbf.errors import ScenarioError
 
@@ -341,27 +341,17 @@ def test_arguments_are_checked():
 
 
 # --------------------------------------------------------------------------- m = 1: exact.py
-def paper_qps(scenario, controller, n_states, seed):
-    """One-axis QPs of random states of a paper scenario, inside and outside the safe sets."""
-    rng = np.random.default_rng(seed)
-    ctrl = StepController(scenario, controller)
-    out = []
-    for _ in range(n_states):
-        x1 = rng.uniform(-1.1, 1.1, 5) * scenario.p
-        x2 = rng.uniform(-1.1, 1.1, 5) * scenario.v
-        info = ctrl.local_info(x1, x2, rng.uniform(-4, 4), rng.uniform(-0.8, 0.8))
-        qp = build_qp(controller, info, scenario.slack_weight)
-        for i in range(5):
-            out.append((np.array([qp.clf_a[i]]), float(qp.clf_b[i]),
-                        np.ascontiguousarray(qp.a[:, i:i + 1]), qp.b[:, i].copy(),
-                        float(qp.slack_weight)))
-    return out
+def paper_qps(qps):
+    """Each agent's one-axis QP of ``qps`` (QPData of 5 agents each), as the active set takes it."""
+    return [(np.array([qp.clf_a[i]]), float(qp.clf_b[i]),
+             np.ascontiguousarray(qp.a[:, i:i + 1]), qp.b[:, i].copy(), float(qp.slack_weight))
+            for qp in qps for i in range(5)]
 
 
 @pytest.mark.parametrize("controller", ["clf", "qp1", "qp2", "qp2_sd"])
-def test_one_axis_agrees_with_the_closed_form(fig3, controller):
+def test_one_axis_agrees_with_the_closed_form(fig3, controller, random_qps):
     n_infeasible = 0
-    for clf_a, clf_b, A, b, c in paper_qps(fig3, controller, 200, seed=11):
+    for clf_a, clf_b, A, b, c in paper_qps(random_qps(fig3, controller, 200, seed=11)):
         w, delta, feasible, _, _, _ = solve_agent_qp(clf_a[0], clf_b, A[:, 0], b, c)
         sol = AS.solve(clf_a, clf_b, A, b, c)
         assert sol.status == (OPTIMAL if feasible else INFEASIBLE), (clf_a, clf_b, A, b)

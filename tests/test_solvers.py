@@ -15,25 +15,12 @@ from safecbf.model import constraints as C
 from safecbf.study.analysis import feasible_region
 
 
-def random_qps(scenario, controller, n_states, seed):
-    """QPData of n_states random states (5 agents each), inside and outside the safe sets."""
-    rng = np.random.default_rng(seed)
-    ctrl = StepController(scenario, controller)
-    out = []
-    for _ in range(n_states):
-        x1 = rng.uniform(-1.1, 1.1, 5) * scenario.p
-        x2 = rng.uniform(-1.1, 1.1, 5) * scenario.v
-        info = ctrl.local_info(x1, x2, rng.uniform(-4, 4), rng.uniform(-0.8, 0.8))
-        out.append(build_qp(controller, info, scenario.slack_weight))
-    return out
-
-
 def objective(qp, w):
     return w**2 + qp.slack_weight * np.maximum(0.0, qp.clf_a * w + qp.clf_b) ** 2
 
 
 @pytest.mark.parametrize("controller", ["clf", "qp1", "qp2"])
-def test_exact_matches_clarabel_on_random_states(fig3, controller):
+def test_exact_matches_clarabel_on_random_states(fig3, controller, random_qps):
     ref = ClarabelQP(controller, fig3.slack_weight, CLARABEL_TOLERANCES)
     n_feasible = n_infeasible = n_failed = 0
     for qp in random_qps(fig3, controller, 240, seed={"clf": 1, "qp1": 2, "qp2": 3}[controller]):
@@ -55,7 +42,7 @@ def test_exact_matches_clarabel_on_random_states(fig3, controller):
 
 
 @pytest.mark.parametrize("controller", ["qp1", "qp2"])
-def test_exact_solution_is_optimal_on_a_grid(fig3, controller):
+def test_exact_solution_is_optimal_on_a_grid(fig3, controller, random_qps):
     """Brute force: no point of a fine grid of the feasible interval does better."""
     for qp in random_qps(fig3, controller, 40, seed=7):
         w, delta, status, lo, hi = solve_exact(qp)
@@ -82,7 +69,7 @@ def test_row_without_w_and_negative_is_infeasible():
     assert solve_exact(qp)[2][0] == INFEASIBLE
 
 
-def test_clarabel_user_limit_is_a_failure_not_a_solution(fig3):
+def test_clarabel_user_limit_is_a_failure_not_a_solution(fig3, random_qps):
     ref = ClarabelQP("qp2", 1.0, {"max_iter": 1})
     qp = random_qps(fig3, "qp2", 1, seed=3)[0]
     _, _, status, texts, _ = ref.solve(qp)
