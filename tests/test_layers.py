@@ -195,6 +195,19 @@ def test_the_readme_layout_lists_every_file():
                               f"{sorted(listed - actual)}, which do not exist")
 
 
+def test_every_module_path_a_reader_is_shown_exists():
+    """A path like safecbf/claims.py in the README, the report's templates, the mathematics
+    or a notebook names a module that exists (the layering moved every module once)."""
+    root = PACKAGE.parent
+    places = [README, root / "reports" / "mathematics.md",
+              *sorted((root / "reports" / "templates").glob("*")),
+              *sorted((root / "notebooks").glob("*.ipynb"))]
+    missing = sorted({(place.name, path) for place in places
+                      for path in re.findall(r"safecbf/[\w/]+\.py", place.read_text())
+                      if not (root / path).is_file()})
+    assert not missing, missing
+
+
 @pytest.mark.slow
 def test_kernel_show_prints_the_module_that_runs(capsys):
     """``python -m safecbf kernel --show`` prints the very text the cache compiles, per part."""
