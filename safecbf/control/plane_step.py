@@ -123,6 +123,25 @@ def _keep(a_row, b_row, w_max):
     return not least > 1e-12 * scale
 
 
+@njit(cache=CACHE, error_model="numpy")
+def _add_distance_row(s, shortfall, least_violation, w_max, A, b, r):
+    # agent i's row of one neighbour or obstacle (the overlap row (D4) inside the safety
+    # distance, under least violation), less the shortfall it takes on, written as row r
+    # unless the box implies it; returns (kept, inside the safety distance)
+    a_row, b_row = DISTANCE_ROW(s)
+    inside = False
+    if not math.isfinite(b_row) and least_violation:
+        inside = True
+        a_row, b_row = D.overlap_row(s)
+    b_row -= shortfall
+    if not _keep(a_row, b_row, w_max):
+        return 0, inside
+    for k in range(a_row.shape[0]):
+        A[r, k] = a_row[k]
+    b[r] = b_row
+    return 1, inside
+
+
 @njit(cache=True, error_model="numpy")
 def _least_violation(A, b, n_box, m, wi, A2, lam2, work2, act2, clf2):
     # min |w|^2 + s^2 s.t. the box rows A w + b >= 0 (kept), the distance rows
@@ -201,18 +220,12 @@ def _step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indi
                     dv[k] = v[i, k] - v[j, k]
                 s = D.DistanceInfo(dp, dv, agent_data[2, i], agent_data[2, j],
                                    agent_data[0, i], f_hat_i, d_s, sr2, sr3, sr4)
-                a_row, b_row = DISTANCE_ROW(s)
-                if not math.isfinite(b_row) and policy == 3:
-                    overlap = True
-                    a_row, b_row = D.overlap_row(s)
-                if carried[j] > 0.0:  # the neighbour's shortfall last step: take it on
-                    b_row -= carried[j]
-                if _keep(a_row, b_row, axis_data[2, i]):
-                    r = N_ROWS * m + n_dist
-                    for k in range(m):
-                        A[r, k] = a_row[k]
-                    b[r] = b_row
-                    n_dist += 1
+                # the neighbour's shortfall last step: taken on
+                kept, inside = _add_distance_row(s, carried[j] if carried[j] > 0.0 else 0.0,
+                                                 policy == 3, axis_data[2, i], A, b,
+                                                 N_ROWS * m + n_dist)
+                n_dist += kept
+                overlap = overlap or inside
             for o in range(n_obst):
                 gap = 0.0
                 for k in range(m):
@@ -222,16 +235,10 @@ def _step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indi
                 if math.sqrt(gap) - radii[o] <= sense:
                     s = D.DistanceInfo(dp, dv, agent_data[2, i], 0.0, agent_data[0, i],
                                        f_hat_i, radii[o] + d_s, sr2, sr3, sr4)
-                    a_row, b_row = DISTANCE_ROW(s)
-                    if not math.isfinite(b_row) and policy == 3:
-                        overlap = True
-                        a_row, b_row = D.overlap_row(s)
-                    if _keep(a_row, b_row, axis_data[2, i]):
-                        r = N_ROWS * m + n_dist
-                        for k in range(m):
-                            A[r, k] = a_row[k]
-                        b[r] = b_row
-                        n_dist += 1
+                    kept, inside = _add_distance_row(s, 0.0, policy == 3, axis_data[2, i], A,
+                                                     b, N_ROWS * m + n_dist)
+                    n_dist += kept
+                    overlap = overlap or inside
         n_rows[i] = n_dist
         if m == 1 and n_dist == 0:  # the line's QP: the line's closed form, bit for bit
             w0, d0, ok, lo, up, _ = solve_agent_qp(clf_a[0], clf_b, boxa[0], boxb[0], sc)
