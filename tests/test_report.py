@@ -515,33 +515,41 @@ def test_a_report_directory_holding_a_users_file_is_refused(tmp_path, capsys):
 @pytest.mark.browser
 @pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed")
 def test_report_renders_in_headless_chromium(report):
+    """Every page, as a reader's browser shows it: MathJax typesets without an error, every
+    image loads, and nothing is fetched that the report does not hold (a missing font file
+    included: CI's run caught one that only the plane's pages asked for)."""
     from playwright.sync_api import sync_playwright
 
+    pages = sorted(report.parent.glob("*.html"))
+    assert len(pages) >= 13, pages
+    errors, failed = [], []
     with sync_playwright() as pw:
         browser = pw.chromium.launch(
             executable_path=CHROMIUM,
             args=["--no-sandbox", "--disable-gpu", "--disable-background-networking",
                   "--disable-component-update", "--disable-sync", "--no-first-run"])
         page = browser.new_page()
-        errors = []
-        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        failed = []
-        page.on("requestfailed", lambda r: failed.append(r.url))
-        for name in ("index.html", "05_qp2_safe_tracking.html", "mathematics.html"):
-            page.goto((report.parent / name).as_uri())
+        current = [""]
+        page.on("console", lambda m: errors.append((current[0], m.text))
+                if m.type == "error" else None)
+        page.on("pageerror", lambda e: errors.append((current[0], str(e))))
+        page.on("requestfailed", lambda r: failed.append((current[0], r.url)))
+        for path in pages:
+            name = current[0] = path.name
+            notebook = name[:2].isdigit()
+            page.goto(path.as_uri())
             page.wait_for_function(
-                "() => window.MathJax && MathJax.Hub && MathJax.Hub.queue.pending === 0 "
-                "&& document.querySelectorAll('.MathJax_MathML math').length > 0",
+                "() => window.MathJax && MathJax.Hub && MathJax.Hub.queue.pending === 0",
                 timeout=60_000)
             n_math = page.evaluate("document.querySelectorAll('.MathJax_MathML math').length")
             images = page.evaluate(
                 "Array.from(document.images).map(i => [i.complete, i.naturalWidth])")
-            assert n_math > 0, name
+            if notebook or name in ("index.html", "mathematics.html"):
+                assert n_math > 0, name
             assert all(ok and w > 0 for ok, w in images), (name, images)
-            if name != "mathematics.html":
+            if notebook:
                 assert images, name
-            assert "Math Processing Error" not in page.content()
+            assert "Math Processing Error" not in page.content(), name
         browser.close()
     assert not errors, (errors, failed)
     assert not failed, failed  # nothing fetched from the network or missing

@@ -92,6 +92,20 @@ def test_no_link_points_at_a_notebook_or_the_markdown(build):
         assert not re.search(r'href="[^"]*mathematics\.md', text), page.name
 
 
+#: MathJax's MathML output draws these alphabets from its TeX web fonts (``MathJax_AMS``,
+#: ``MathJax_Script``, ...), which the report does not ship: a page using one asks for a
+#: missing font file (CI's chromium test caught ``\mathbb R``). Write the letter itself (ℝ).
+FONT_ALPHABETS = re.compile(r"\\(mathbb|mathcal|mathscr|mathfrak|Bbb)\b")
+
+
+def test_no_page_asks_for_a_font_the_report_does_not_ship(build):
+    assert sorted((build / "mathjax" / "fonts" / "HTML-CSS").iterdir()) == [
+        build / "mathjax" / "fonts" / "HTML-CSS" / "STIX-Web"]
+    used = {page.name: sorted(set(FONT_ALPHABETS.findall(page.read_text(encoding="utf-8"))))
+            for page in sorted(build.glob("*.html"))}
+    assert not {name: found for name, found in used.items() if found}
+
+
 def test_previous_and_next_at_the_top_and_the_bottom_of_every_page(build):
     notebooks = sorted(p.name for p in build.glob("[0-9][0-9]_*.html"))
     order = ["course.html", *notebooks, "mathematics.html"]
