@@ -288,3 +288,35 @@ def test_bad_run_arguments_are_refused_in_one_line(kwargs, parameter):
 
 def test_the_step_kernel_is_compiled_once_per_controller():
     assert step_kernel("qp2") is step_kernel("qp2")
+
+
+@pytest.mark.filterwarnings("ignore:Animation was deleted")  # its frames drawn by hand
+def test_the_plane_animation_draws_each_runs_own_verdicts(swap16_brake):
+    """plots.animate_plane: a frame shows the run's positions, outlines in red exactly the
+    agents infeasible at that step, and counts the periods below D_s from the run's series."""
+    import matplotlib.pyplot as plt
+
+    from safecbf.pages import plots
+
+    sc = antipodal_swap(16, dt=1e-2)
+    run = swap16_brake
+    k = int(np.flatnonzero(run.series["infeasible"])[0])  # a step with an infeasible agent
+    frames = run.steps_completed  # one frame per step: frame k shows step k
+    anim = plots.animate_plane({"brake": run, "again": run}, sc, frames=frames, dpi=20)
+    discs, stamps = anim._func(k)[:2], anim._func(k)[2:]
+    for disc, stamp in zip(discs, stamps, strict=True):
+        np.testing.assert_array_equal(disc.get_offsets(), run.x[k])
+        red = disc.get_edgecolors()[:, 3] > 0
+        np.testing.assert_array_equal(red, run.status[k] != 0)
+        assert red.any()
+        below = int(np.count_nonzero(run.series["min_pair_distance"][:k] < sc.D_s))
+        assert f"t = {run.t[k]:4.1f} s: {int(red.sum())} infeasible" in stamp.get_text()
+        assert f"{below} periods below D_s so far" in stamp.get_text()
+    html = plots.offline_jshtml(plots.animate_plane({"brake": run}, sc, frames=2, dpi=20))
+    assert html.count("data:image/png;base64,") == 2
+    plt.close("all")
+    summary = simulate_plane(sc, "qp2", steps=3, record="summary")
+    with pytest.raises(ValueError, match=r"results\['s'\]: got states of shape \(0, 16, 2\), "
+                                         r"expected a run in the plane recorded with "
+                                         r"record='states'"):
+        plots.animate_plane({"s": summary}, sc)

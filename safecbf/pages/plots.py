@@ -11,8 +11,9 @@ from ..model.scenario import Scenario
 from ..run.result import SimulationResult
 from ..study.analysis import feasible_region
 
-__all__ = ["animate_team", "barrier_panel", "barrier_panels", "compare_qp1_qp2", "draw_bounds",
-           "draw_graph", "feasibility_map", "figure_panels", "infeasible_timeline",
+__all__ = ["animate_plane", "animate_team", "barrier_panel", "barrier_panels",
+           "compare_qp1_qp2", "draw_bounds", "draw_graph", "feasibility_map", "figure_panels",
+           "infeasible_timeline",
            "interval_panel", "interval_picture", "legend_outside", "offline_jshtml"]
 
 COLORS = plt.get_cmap("tab10").colors
@@ -466,6 +467,99 @@ def animate_team(results: dict, frames: int = 40, dpi: int = 50, every_s: float 
         return dots + leaders + stamps
 
     anim = FuncAnimation(fig, draw, frames=frames, interval=150, blit=False)
+    plt.close(fig)
+    return anim
+
+
+def animate_plane(results: dict, scenario, frames: int = 30, dpi: int = 55):
+    """Animate a team in the plane, one panel per run: agents as discs, obstacles, verdicts.
+
+    Each agent is a disc of diameter ``D_s`` centred on its position, so two discs overlap
+    exactly where the pair is closer than ``D_s`` at that sample; a disc is outlined in red
+    at a step where the agent's QP had no solution. Obstacles are drawn at their radius.
+    Each panel's stamp counts, at that frame, the infeasible agents, the pairs within
+    ``D_s`` and the periods so far whose smallest distance (exact between samples, the
+    run's own ``series["min_pair_distance"]``) was below ``D_s``.
+
+    Parameters
+    ----------
+    results : dict
+        Title -> :class:`~safecbf.run.plane.PlaneResult` with two axes, recorded with
+        ``record="states"`` (for example the same scenario under two policies).
+    scenario : PlaneScenario
+        The runs' scenario (its ``D_s``, obstacles and team size).
+    frames : int
+        Number of frames, spread evenly over the first run's samples (few: the animation is
+        embedded in the page).
+    dpi : int
+        Resolution of each frame.
+
+    Returns
+    -------
+    matplotlib.animation.FuncAnimation
+        Embed it offline with ``HTML(offline_jshtml(anim))``.
+
+    Raises
+    ------
+    ValueError
+        A run not in the plane, or without recorded states.
+    """
+    from matplotlib.animation import FuncAnimation
+    from matplotlib.collections import EllipseCollection
+    from matplotlib.patches import Circle
+
+    from ..errors import ScenarioError
+
+    runs = list(results.items())
+    for title, run in runs:
+        if run.x.ndim != 3 or run.x.shape[2] != 2 or run.x.shape[0] < 2:
+            raise ScenarioError(f"results[{title!r}]: got states of shape {run.x.shape}, "
+                               "expected a run in the plane recorded with record='states'",
+                               parameter="results")
+    first = runs[0][1]
+    n_samples = min(first.status.shape[0], first.x.shape[0])
+    index = np.linspace(0, n_samples - 1, frames).round().astype(int)
+    reach = 1.1 * float(max(np.abs(run.x).max() for _, run in runs))
+    if scenario.n_obstacles:
+        reach = max(reach, 1.05 * float(np.max(np.abs(scenario.obstacles)
+                                               + scenario.radii[:, None])))
+    colours = plt.get_cmap("hsv")(np.arange(scenario.n_agents) / scenario.n_agents)
+    red, clear = np.array([[0.85, 0.0, 0.0, 1.0]]), np.array([[0.0, 0.0, 0.0, 0.0]])
+    fig, axes = plt.subplots(1, len(runs), figsize=(WIDTH, 6.2), dpi=dpi, squeeze=False,
+                             layout="constrained")
+    discs, stamps = [], []
+    for ax, (title, run) in zip(axes[0], runs, strict=True):
+        for centre, radius in zip(scenario.obstacles, scenario.radii, strict=True):
+            ax.add_patch(Circle(centre, radius, color="0.55", zorder=1))
+        disc = EllipseCollection(scenario.D_s, scenario.D_s, 0.0, units="xy",
+                                 offsets=run.x[0], offset_transform=ax.transData,
+                                 facecolors=colours, edgecolors="none", linewidths=1.5,
+                                 zorder=2)
+        ax.add_collection(disc)
+        ax.set_xlim(-reach, reach)
+        ax.set_ylim(-reach, reach)
+        ax.set_aspect("equal")
+        ax.set_title(title, fontsize=11)
+        discs.append(disc)
+        stamps.append(ax.text(0.02, 0.97, "", transform=ax.transAxes, va="top", fontsize=10))
+    pairs = np.triu_indices(scenario.n_agents, 1)
+
+    def draw(f):
+        for disc, stamp, (_, run) in zip(discs, stamps, runs, strict=True):
+            k = min(index[f], run.status.shape[0] - 1, run.x.shape[0] - 1)
+            disc.set_offsets(run.x[k])
+            bad = run.status[k] != 0
+            disc.set_edgecolors(np.where(bad[:, None], red, clear))
+            gaps = np.linalg.norm(run.x[k][:, None] - run.x[k][None], axis=2)[pairs]
+            step = int(round(run.t[k] / scenario.dt))  # the samples may be every k-th step
+            so_far = int(np.count_nonzero(run.series["min_pair_distance"][:step]
+                                          < scenario.D_s))
+            stamp.set_text(f"t = {run.t[k]:4.1f} s: {int(bad.sum())} infeasible, "
+                           f"{int(np.count_nonzero(gaps < scenario.D_s))} pairs within D_s;\n"
+                           f"{so_far} periods below D_s so far")
+        return discs + stamps
+
+    anim = FuncAnimation(fig, draw, frames=frames, interval=200, blit=False)
     plt.close(fig)
     return anim
 
