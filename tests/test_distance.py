@@ -570,3 +570,16 @@ def test_held_minimum_distance_exact_cases():
         D.held_min_distance([1.0], [0.0], [0.0], -1.0)
     with pytest.raises(ScenarioError, match="expected one shape"):
         D.held_min_distance([1.0, 0.0], [0.0], [0.0], 1.0)
+
+
+def test_inside_accepts_a_state_within_the_safety_distance_for_the_exponential_rows():
+    """pair_info / obstacle_info(inside=True): the exponential row is defined there (and
+    is what the compiled QP1 step uses); the braking-distance row is not finite."""
+    s = D.pair_info(0, 1, [0.0, 0.0], [0.3, 0.0], [0.05, 0.0], [0.0, 0.0], 1.0, 1.0, 0.1,
+                    [0.0, 0.0], 0.2, inside=True)
+    a, b = D.exponential_distance_row(s)
+    assert np.isfinite(a).all() and np.isfinite(b)
+    assert not np.isfinite(D.braking_distance_row(s)[1])
+    s = D.obstacle_info(0, 0, [0.1, 0.0], [0.0, 0.0], [0.0, 0.0], 0.5, 1.0, 0.1, [0.0, 0.0],
+                        0.2, inside=True)
+    assert s.reach == 0.7 and np.isfinite(D.exponential_distance_row(s)[1])

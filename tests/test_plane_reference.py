@@ -288,3 +288,37 @@ def test_a_pair_inside_the_safety_distance_is_refused_and_infeasible():
     assert status[0] == INFEASIBLE and status[1] == INFEASIBLE
     with pytest.raises(ScenarioError, match="agents 1 and 2 are in collision"):
         plane_cvxpy_problem(sc, "qp2", 0, x, v)
+
+
+def test_qp1_within_the_safety_distance_and_the_clf_controller_agree_with_the_reference():
+    """QP1's exponential rows are defined inside the safety distance (no square root), so the
+    compiled step solves QP1 there and the reference must build the same QP: pairs 0.1 and
+    0.02 m apart (D_s = 0.2), one at the same position, an agent inside an obstacle's margin
+    and one inside the obstacle. The CLF controller (box rows (9) only) on random states."""
+    rng = np.random.default_rng(11)
+    swap, field = antipodal_swap(16, dt=1e-2), obstacle_field(32, dt=1e-2)
+    tally = Tally("qp1 inside D_s")
+    for gap in (0.1, 0.02, 0.0):
+        x, v, t = next(random_states(swap, rng, 1, (-2.0, 2.0)))
+        x[1] = x[0] + gap * np.array([0.6, 0.8])
+        assert (compiled_step(swap, "qp1", x, v, t)[2][:2] > 0).all()  # their rows are kept
+        compare_state(tally, swap, "qp1", x, v, t, label=f"swap gap {gap}")
+        with pytest.raises(ScenarioError, match="agents 1 and 2 are"):
+            plane_cvxpy_problem(swap, "qp2", 0, x, v, t)
+    t = 20.0
+    lead, _ = field.leader_state(t)
+    x = lead + field.offsets
+    c, r = field.obstacles[0], field.radii[0]
+    x[0] = c + np.array([r + 0.5 * field.D_s, 0.0])  # in the margin
+    x[1] = c + np.array([0.0, 0.5 * r])  # inside the disc
+    v = rng.uniform(-0.9, 0.9, x.shape)
+    v[:2] = 0.0  # at rest inside: the two agents' obstacle rows are not implied by the box
+    assert (compiled_step(field, "qp1", x, v, t)[2][:2] > 0).all()
+    compare_state(tally, field, "qp1", x, v, t, label="field inside")
+    tally.check(least_infeasible=0, least_tight=1)
+    assert tally.n == 3 * swap.n_agents + field.n_agents
+    clf = Tally("clf")
+    for x, v, t in random_states(swap, rng, 2, (-2.0, 2.0)):
+        compare_state(clf, swap, "clf", x, v, t, label="swap clf")
+    clf.check(least_infeasible=0, most_no_verdict=0, least_tight=0)
+    assert clf.counts["optimal"] == 2 * swap.n_agents

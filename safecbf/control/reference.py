@@ -311,9 +311,10 @@ def plane_cvxpy_problem(scenario, controller: str, agent: int, x, v, t: float = 
     Raises
     ------
     ScenarioError
-        For an invalid argument, or a neighbour or obstacle within the sensing radius and
-        within its safety distance (the distance barriers are not defined there: the
-        compiled step declares such a step infeasible).
+        For an invalid argument, or, for ``qp2``, a neighbour or obstacle within the
+        sensing radius and within its safety distance (the braking-distance barrier is not
+        defined there: the compiled step declares such a step infeasible). ``qp1``'s
+        exponential rows are defined there, and its QP is built.
     """
     import cvxpy as cp
 
@@ -365,11 +366,14 @@ def plane_cvxpy_problem(scenario, controller: str, agent: int, x, v, t: float = 
             named[f"axis {k + 1}: {name} >= 0"] = _affine_row(row, name, box, w) >= 0
     if family is not None and sc.sensing_radius > 0:
         row_of, what = getattr(D, family), _DISTANCE_EQUATIONS[family]
+        # the exponential rows are defined within the safety distance (the compiled step
+        # solves QP1 there); the braking-distance rows are not: such a state is refused
+        inside = family == "exponential_distance_row"
         gam = sc.gamma_distance
         gaps = np.linalg.norm(x - x[i], axis=1)
         for j in np.flatnonzero((gaps <= sc.sensing_radius) & (np.arange(n) != i)):
             s = D.pair_info(i, j, x[i], v[i], x[j], v[j], gam[i], gam[j], sc.alpha[i],
-                            sc.f_hat[i], sc.D_s, rho2, rho3, rho4)
+                            sc.f_hat[i], sc.D_s, rho2, rho3, rho4, inside=inside)
             a, b = row_of(s)
             name = f"neighbour {j + 1}: {what} >= 0"
             rows[name] = (np.asarray(a, dtype=float), float(b) - float(carried[j]))
@@ -377,7 +381,8 @@ def plane_cvxpy_problem(scenario, controller: str, agent: int, x, v, t: float = 
         for o in range(sc.n_obstacles):
             if np.linalg.norm(x[i] - sc.obstacles[o]) - sc.radii[o] <= sc.sensing_radius:
                 s = D.obstacle_info(i, o, x[i], v[i], sc.obstacles[o], sc.radii[o], gam[i],
-                                    sc.alpha[i], sc.f_hat[i], sc.D_s, rho2, rho3, rho4)
+                                    sc.alpha[i], sc.f_hat[i], sc.D_s, rho2, rho3, rho4,
+                                    inside=inside)
                 a, b = row_of(s)
                 name = f"obstacle {o + 1}: {what} >= 0"
                 rows[name] = (np.asarray(a, dtype=float), float(b))

@@ -453,7 +453,7 @@ def _number(name, x, allow_zero=False):
 
 
 def pair_info(i, j, p_i, v_i, p_j, v_j, gamma_i, gamma_j, alpha_i, f_hat_i, D_s,
-              rho2=1.0, rho3=1.0, rho4=1.0) -> DistanceInfo:
+              rho2=1.0, rho3=1.0, rho4=1.0, inside: bool = False) -> DistanceInfo:
     r"""Return agent ``i``'s information about neighbour ``j``, refusing a collision.
 
     Parameters
@@ -472,6 +472,10 @@ def pair_info(i, j, p_i, v_i, p_j, v_j, gamma_i, gamma_j, alpha_i, f_hat_i, D_s,
         Safety distance between the centres.
     rho2, rho3, rho4 : float
         Rates (:class:`DistanceInfo`).
+    inside : bool
+        Accept a pair within the safety distance, for the exponential rows, which are defined
+        there (:func:`exponential_distance_row` needs no square root and no direction; the
+        compiled QP1 step solves its QP at such a state, and the reference must too).
 
     Returns
     -------
@@ -480,8 +484,8 @@ def pair_info(i, j, p_i, v_i, p_j, v_j, gamma_i, gamma_j, alpha_i, f_hat_i, D_s,
     Raises
     ------
     ScenarioError
-        Shapes that disagree, a non-positive rate or deceleration, or
-        :math:`\|p_i - p_j\| \le D_s`: the barriers are not defined there (at
+        Shapes that disagree, a non-positive rate or deceleration, or (unless ``inside``)
+        :math:`\|p_i - p_j\| \le D_s`: the braking-distance barrier is not defined there (at
         :math:`\Delta p = 0` not even a direction is).
     """
     p_i = _vector("p_i", p_i)
@@ -492,7 +496,7 @@ def pair_info(i, j, p_i, v_i, p_j, v_j, gamma_i, gamma_j, alpha_i, f_hat_i, D_s,
                      _number("D_s", D_s, True), _number("rho2", rho2), _number("rho3", rho3),
                      _number("rho4", rho4))
     d = float(np.sqrt(inner(s.dp, s.dp)))
-    if not d > s.reach:
+    if not (inside or d > s.reach):
         what = "at the same position" if d == 0 else "in collision"
         raise ScenarioError(f"agents {i + 1} and {j + 1} are {what}: |p_{i + 1} - p_{j + 1}| = "
                             f"{d!r}, expected > D_s = {s.reach!r}", parameter="p", agent=i)
@@ -500,7 +504,7 @@ def pair_info(i, j, p_i, v_i, p_j, v_j, gamma_i, gamma_j, alpha_i, f_hat_i, D_s,
 
 
 def obstacle_info(i, k, p_i, v_i, center, radius, gamma_i, alpha_i, f_hat_i, D_s,
-                  rho2=1.0, rho3=1.0, rho4=1.0) -> DistanceInfo:
+                  rho2=1.0, rho3=1.0, rho4=1.0, inside: bool = False) -> DistanceInfo:
     r"""Return agent ``i``'s information about obstacle ``k``, refusing an agent inside it.
 
     Parameters
@@ -513,7 +517,7 @@ def obstacle_info(i, k, p_i, v_i, center, radius, gamma_i, alpha_i, f_hat_i, D_s
         The obstacle's centre :math:`o` (a disc for m = 2, a ball for m = 3).
     radius : float
         Its radius :math:`r \ge 0`.
-    gamma_i, alpha_i, f_hat_i, rho2, rho3, rho4
+    gamma_i, alpha_i, f_hat_i, rho2, rho3, rho4, inside
         As for :func:`pair_info`.
     D_s : float
         Safety distance kept from the obstacle's surface.
@@ -527,7 +531,7 @@ def obstacle_info(i, k, p_i, v_i, center, radius, gamma_i, alpha_i, f_hat_i, D_s
     Raises
     ------
     ScenarioError
-        Shapes that disagree, or :math:`\|p_i - o\| \le r + D_s`.
+        Shapes that disagree, or (unless ``inside``) :math:`\|p_i - o\| \le r + D_s`.
     """
     p_i = _vector("p_i", p_i)
     m = p_i.shape[0]
@@ -537,7 +541,7 @@ def obstacle_info(i, k, p_i, v_i, center, radius, gamma_i, alpha_i, f_hat_i, D_s
                      _vector("f_hat_i", f_hat_i, m), reach, _number("rho2", rho2),
                      _number("rho3", rho3), _number("rho4", rho4))
     d = float(np.sqrt(inner(s.dp, s.dp)))
-    if not d > reach:
+    if not (inside or d > reach):
         raise ScenarioError(f"agent {i + 1} is inside obstacle {k + 1} or its margin: "
                             f"|p_{i + 1} - o_{k + 1}| = {d!r}, expected > r + D_s = {reach!r}",
                             parameter="p", agent=i)
