@@ -579,7 +579,8 @@ def test_inside_accepts_a_state_within_the_safety_distance_for_the_exponential_r
                     [0.0, 0.0], 0.2, inside=True)
     a, b = D.exponential_distance_row(s)
     assert np.isfinite(a).all() and np.isfinite(b)
-    assert not np.isfinite(D.braking_distance_row(s)[1])
+    with np.errstate(invalid="ignore"):  # the square root of a negative number: nan
+        assert not np.isfinite(D.braking_distance_row(s)[1])
     s = D.obstacle_info(0, 0, [0.1, 0.0], [0.0, 0.0], [0.0, 0.0], 0.5, 1.0, 0.1, [0.0, 0.0],
                         0.2, inside=True)
     assert s.reach == 0.7 and np.isfinite(D.exponential_distance_row(s)[1])
