@@ -584,3 +584,154 @@ def test_inside_accepts_a_state_within_the_safety_distance_for_the_exponential_r
     s = D.obstacle_info(0, 0, [0.1, 0.0], [0.0, 0.0], [0.0, 0.0], 0.5, 1.0, 0.1, [0.0, 0.0],
                         0.2, inside=True)
     assert s.reach == 0.7 and np.isfinite(D.exponential_distance_row(s)[1])
+
+
+# --------------------------------------------------------------------------- over one held period
+def ref_sampled_need(d, sigma, big_gamma, reach, dt, a_bar):
+    """The least worst-case radial acceleration over a period (§11), by bisection on the
+    end-of-period condition written out here (not the closed form the library uses)."""
+    gamma_s = 0.999 * big_gamma
+    eps = a_bar**2 * dt**3 / (16 * reach)
+    bound = reach + a_bar * dt**2 / 8 + eps**2 / (2 * gamma_s)
+    rate = sigma - eps
+
+    def end_room(a):  # increasing in a: a later stop, farther apart
+        position, velocity = d + rate * dt + a * dt * dt / 2, rate + a * dt
+        return position - bound - max(-velocity, 0.0) ** 2 / (2 * gamma_s)
+
+    lo, hi = -1e7, 1e7
+    for _ in range(400):
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        lo, hi = (lo, mid) if end_room(mid) >= 0 else (mid, hi)
+    return hi, eps
+
+
+def sampled_pair(rng, m, obstacle=False):
+    st = random_pair(rng, m, obstacle)
+    dt = float(rng.choice([1e-3, 1e-2, 0.05, 0.2]))
+    a_bar = rng.uniform(1.0, 6.0)
+    return st, dt, a_bar
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+@pytest.mark.parametrize("obstacle", [False, True])
+def test_sampled_braking_distance_row_is_its_condition(m, obstacle):
+    """b of the sampled row against the end-of-period condition solved by bisection, term by
+    term; the margin and its square, the chord's dip and the split each change b by far more
+    than the tolerance at most states."""
+    rng = np.random.default_rng(70 + 10 * m + obstacle)
+    got, terms, eps_seen = [], [], []
+    for _ in range(300):
+        st, dt, a_bar = sampled_pair(rng, m, obstacle)
+        s = D.DistanceInfo(**st)
+        w = rng.uniform(-2, 2, m)
+        a, b = D.sampled_braking_distance_row(s, dt, a_bar)
+        d = np.linalg.norm(st["dp"])
+        n = st["dp"] / d
+        np.testing.assert_allclose(a, n, rtol=1e-15)
+        need, eps = ref_sampled_need(d, dot(n, st["dv"]), st["gamma"] + st["gamma_other"],
+                                     st["reach"], dt, a_bar)
+        share = st["gamma"] / (st["gamma"] + st["gamma_other"])
+        got.append(a @ w + b)
+        terms.append([dot(n, w), dot(n, st["f_hat"]), -st["alpha"] * np.abs(n).sum(),
+                      -share * need])
+        eps_seen.append(eps / dt > 1e-9 * abs(need))  # the margin shows in b
+    scale = np.abs(np.array(terms)).sum(axis=1)
+    np.testing.assert_array_less(np.abs(np.array(got) - np.array(terms).sum(axis=1)),
+                                 1e-10 * scale)
+    assert np.mean(eps_seen) > 0.5
+
+
+def test_sampled_distance_functions_compile_to_the_same_numbers():
+    rng = np.random.default_rng(5)
+
+    @njit
+    def compiled(s, dt, a_bar):
+        a, b = D.sampled_braking_distance_row(s, dt, a_bar)
+        return a, b, D.sampled_distance_barrier(s, dt, a_bar)
+
+    for m in (1, 2, 3):
+        st, dt, a_bar = sampled_pair(rng, m)
+        s = D.DistanceInfo(**{k: (np.asarray(v, dtype=float) if k in ("dp", "dv", "f_hat")
+                                  else float(v)) for k, v in st.items()})
+        a, b, h = compiled(s, dt, a_bar)
+        a0, b0 = D.sampled_braking_distance_row(s, dt, a_bar)
+        np.testing.assert_array_equal(a, a0)
+        assert b == b0 and h == D.sampled_distance_barrier(s, dt, a_bar)
+
+
+def held_distances(dp, dv, acc_pieces, dt, n=4001):
+    """Distance at n instants of a period whose relative acceleration changes at dt/3 and
+    2dt/3 (three held pieces), and the end state."""
+    taus = np.linspace(0.0, dt, n)
+    out = np.empty(n)
+    p, v, t0 = np.array(dp, dtype=float), np.array(dv, dtype=float), 0.0
+    cuts = [dt / 3, 2 * dt / 3, dt]
+    k = 0
+    for piece, end in enumerate(cuts):
+        a = acc_pieces[piece]
+        while k < n and taus[k] <= end + 1e-18:
+            tau = taus[k] - t0
+            out[k] = np.linalg.norm(p + v * tau + 0.5 * a * tau * tau)
+            k += 1
+        tau = end - t0
+        p, v, t0 = p + v * tau + 0.5 * a * tau * tau, v + a * tau, end
+    return out, p, v
+
+
+@pytest.mark.parametrize("m", [2, 3])
+def test_the_sampled_rows_keep_the_pair_apart_between_samples_and_in_the_safe_set(m):
+    """Both agents on their sampled rows' boundaries (each takes exactly its share), the
+    drifts at their worst along the pair's direction or anywhere in their bands and switching
+    within the period: the distance, sampled densely, never goes below r + D_s, and at the
+    next sample the pair is again in the sampled barrier's safe set (judged along its new
+    direction)."""
+    rng = np.random.default_rng(90 + m)
+    tested, tight = 0, 0
+    q, alpha_i, alpha_j = 1.5, 0.1, 0.15
+    for k in range(30_000):
+        if tested == 300:
+            break
+        reach = rng.uniform(0.2, 0.6)
+        dt = float(rng.choice([1e-2, 0.05, 0.1]))
+        direction = rng.normal(size=m)
+        direction /= np.linalg.norm(direction)
+        dp = direction * (reach + rng.uniform(0.0, 0.5))
+        along = k % 2 == 0  # half of them closing in head on: the barrier is then tight
+        dv = rng.uniform(-1.5, 1.5, m) * (0.02 if along else 1.0) + \
+            (direction * rng.uniform(-1.5, 0.0) if along else 0.0)
+        f_i, f_j = rng.uniform(-0.05, 0.05, m), rng.uniform(-0.05, 0.05, m)
+        g_i, g_j = q - alpha_i - 0.05, q - alpha_j - 0.05
+        a_bar = math.sqrt(m) * (2 * q + alpha_i + alpha_j + 0.1)  # |a_i - a_j| for any w, d
+        s_i = D.DistanceInfo(dp, dv, g_i, g_j, alpha_i, f_i, reach, 1.0, 1.0, 1.0)
+        s_j = D.DistanceInfo(-dp, -dv, g_j, g_i, alpha_j, f_j, reach, 1.0, 1.0, 1.0)
+        if not D.sampled_distance_barrier(s_i, dt, a_bar) >= 0:
+            continue
+        rows = []
+        for s in (s_i, s_j):  # the input that meets the row exactly, plus a sideways part
+            a, b = D.sampled_braking_distance_row(s, dt, a_bar)
+            side = rng.uniform(-q, q, m) * (0.02 if along else 1.0)
+            w = side - a * (a @ side + b)  # a @ w + b = 0
+            rows.append((a, b, w))
+        (a_i, b_i, w_i), (a_j, b_j, w_j) = rows
+        if np.abs(w_i).max() > q or np.abs(w_j).max() > q:
+            continue  # outside the box: a_bar would not bound it
+        n = dp / np.linalg.norm(dp)
+        pieces = []
+        for _piece in range(3):
+            if rng.random() < 0.6:  # the worst drifts along n: pushing the pair together
+                d_i, d_j = f_i - alpha_i * np.sign(n), f_j + alpha_j * np.sign(n)
+            else:
+                d_i = f_i + rng.uniform(-alpha_i, alpha_i, m)
+                d_j = f_j + rng.uniform(-alpha_j, alpha_j, m)
+            pieces.append((w_i + d_i) - (w_j + d_j))
+        dist, p_end, v_end = held_distances(dp, dv, pieces, dt)
+        assert dist.min() >= reach * (1 - 1e-12), (dist.min(), reach)
+        end = D.DistanceInfo(p_end, v_end, g_i, g_j, alpha_i, f_i, reach, 1.0, 1.0, 1.0)
+        h_end = D.sampled_distance_barrier(end, dt, a_bar)
+        assert h_end >= -1e-12, h_end
+        tested += 1
+        tight += h_end < 1e-3
+    assert tested == 300 and tight >= 30, (tested, tight)

@@ -25,6 +25,7 @@ function                              condition
 :func:`braking_distance_row`          :math:`\dot h_{ij} + \rho_4 h_{ij} \ge 0`, agent i's share
 :func:`exponential_distance_row`      :math:`\dot\psi_1 + \rho_3\psi_1 \ge 0`, agent i's share
 :func:`overlap_row`                   inside the safety distance: push apart at :math:`\gamma_i`
+:func:`sampled_braking_distance_row`  over one held period (§11), agent i's share
 ====================================  ==============================================
 
 A neighbour and an obstacle are one barrier: an obstacle is a neighbour that never brakes
@@ -50,7 +51,12 @@ import numpy as np
 from numba.extending import overload
 
 from ..errors import ScenarioError
-from .constraints import jittable
+from .constraints import (
+    SAMPLED_DECELERATION_FRACTION,
+    braking_end_velocity,
+    jittable,
+    positive_part,
+)
 
 __all__ = [
     "DistanceInfo",
@@ -73,6 +79,10 @@ __all__ = [
     "pair_info",
     "push_away_input",
     "responsibility",
+    "sampled_braking_distance_row",
+    "sampled_distance_barrier",
+    "sampled_distance_bound",
+    "sampled_distance_margin",
     "times",
     "usable_deceleration",
 ]
@@ -309,6 +319,135 @@ def braking_distance_row(s: DistanceInfo):
     bracket = (big_gamma * radial / z + (inner(s.dv, s.dv) - radial * radial) / d
                + s.rho4 * (z + radial))
     return n, inner(n, s.f_hat) - s.alpha * norm1(n) + responsibility(s) * bracket
+
+
+@jittable
+def sampled_distance_bound(s: DistanceInfo, dt, a_bar):
+    r"""Distance kept at the samples, :math:`\bar D = r + D_s + \bar a\,\Delta t^2/8` (§11).
+
+    Along the pair's direction :math:`\hat n` at a sample, :math:`s = \hat n^\top\Delta p` is
+    a scalar double integrator whose acceleration is at most :math:`\bar a` in size, so it
+    dips below its chord by at most :math:`\bar a\Delta t^2/8` (as §9's position bound); with
+    both ends at :math:`\bar D` or beyond, :math:`\|\Delta p\| \ge s \ge r + D_s` throughout.
+
+    Parameters
+    ----------
+    s : DistanceInfo
+    dt : float
+        Sampling period.
+    a_bar : float
+        Bound on the relative acceleration's norm :math:`\|\ddot p_i - \ddot p_j\|` over the
+        period (obstacle: :math:`\|\ddot p_i\|`), for every input and drift allowed.
+
+    Returns
+    -------
+    float or ndarray, shape (K,)
+    """
+    return s.reach + a_bar * dt * dt / 8
+
+
+@jittable
+def sampled_distance_margin(s: DistanceInfo, dt, a_bar):
+    r"""Return the margin for the turn of the pair's direction, :math:`\varepsilon` (§11).
+
+    :math:`\varepsilon = \bar a^2\Delta t^3/(16(r + D_s))`, a radial speed.
+
+    With :math:`\tau` the offset across :math:`\hat n` (0 at the sample), :math:`d\dot d =
+    s\dot s + \tau^\top\dot\tau` and over a period :math:`\tau^\top\dot\tau \ge -\bar a^2
+    \Delta t^3/16` for any acceleration of norm at most :math:`\bar a` (§11), so at the next
+    sample :math:`\dot d \ge \dot s - \varepsilon` where :math:`\dot s \le 0`, and
+    :math:`\dot d \ge -\varepsilon` otherwise.
+
+    Parameters
+    ----------
+    s : DistanceInfo
+    dt, a_bar : float
+        As :func:`sampled_distance_bound`.
+
+    Returns
+    -------
+    float or ndarray, shape (K,)
+    """
+    return a_bar * a_bar * dt * dt * dt / (16 * s.reach)
+
+
+@jittable
+def sampled_distance_barrier(s: DistanceInfo, dt, a_bar):
+    r"""Return the sampled-data distance barrier at a sample (§11): ``>= 0`` in its safe set.
+
+    .. math::
+
+        h^s_{ij} = \|\Delta p\| - \bar D - \frac{\max(-\sigma, 0)^2}{2\Gamma^s_{ij}},
+        \qquad \Gamma^s_{ij} = 0.999\,(\gamma_i + \gamma_j)
+
+    (§9's :math:`h^-` of the scalar :math:`s = \|\Delta p\|`, radial speed :math:`\sigma =
+    \hat n^\top\Delta v`, bound :func:`sampled_distance_bound`): the pair, decelerating along
+    :math:`\hat n` at :math:`\Gamma^s_{ij}`, stops before :math:`\bar D`.
+
+    Parameters
+    ----------
+    s : DistanceInfo
+    dt, a_bar : float
+        As :func:`sampled_distance_bound`.
+
+    Returns
+    -------
+    float or ndarray, shape (K,)
+    """
+    d = np.sqrt(inner(s.dp, s.dp))
+    radial = inner(s.dp, s.dv) / d
+    gamma_s = SAMPLED_DECELERATION_FRACTION * (s.gamma + s.gamma_other)
+    return d - sampled_distance_bound(s, dt, a_bar) - positive_part(-radial) ** 2 / (2 * gamma_s)
+
+
+@jittable
+def sampled_braking_distance_row(s: DistanceInfo, dt, a_bar):
+    r"""Agent ``i``'s share of the pair's condition over one held period (§11): ``a @ w + b >= 0``.
+
+    §9's (S2) for the scalar :math:`s = \hat n^\top\Delta p` with the lower bound
+    :math:`\bar D + \varepsilon^2/(2\Gamma^s_{ij})` and the radial speed lowered by
+    :math:`\varepsilon` (:func:`sampled_distance_margin`): the relative acceleration along
+    :math:`\hat n`, at its worst over both drifts' bands, must be at least
+
+    .. math::
+
+        B = \frac{-y^*(R) - \sigma_\varepsilon}{\Delta t}, \qquad
+        R = \|\Delta p\| - \bar D - \frac{\varepsilon^2}{2\Gamma^s_{ij}}
+        + \sigma_\varepsilon\frac{\Delta t}{2}, \qquad \sigma_\varepsilon = \sigma - \varepsilon
+
+    with :math:`y^*` of :func:`~safecbf.model.constraints.braking_end_velocity` at
+    :math:`\Gamma^s_{ij}`. That acceleration is :math:`\sum (\pm\hat n)^\top w + (\pm\hat
+    n)^\top\hat f - \alpha\|\hat n\|_1` over the two agents, linear in each one's input, so
+    the condition is split by :func:`responsibility`:
+
+    .. math::
+
+        \hat n^\top w_i + \hat n^\top\hat f_i - \alpha_i\|\hat n\|_1
+        - \frac{\gamma_i}{\gamma_i + \gamma_j}\,B \ge 0
+
+    If both rows hold and the pair starts the period in :func:`sampled_distance_barrier`'s
+    safe set, then for every drift in the bands the distance stays at least :math:`r + D_s`
+    over the period and the pair is in the safe set again at the next sample (§11).
+
+    Parameters
+    ----------
+    s : DistanceInfo
+    dt, a_bar : float
+        As :func:`sampled_distance_bound`.
+
+    Returns
+    -------
+    a : ndarray, shape (m,) or (K, m)
+    b : float or ndarray, shape (K,)
+    """
+    d = np.sqrt(inner(s.dp, s.dp))
+    n = times(1.0 / d, s.dp)
+    gamma_s = SAMPLED_DECELERATION_FRACTION * (s.gamma + s.gamma_other)
+    eps = sampled_distance_margin(s, dt, a_bar)
+    rate = inner(n, s.dv) - eps
+    room = d - sampled_distance_bound(s, dt, a_bar) - eps * eps / (2 * gamma_s) + rate * dt / 2
+    need = (-braking_end_velocity(room, dt, gamma_s) - rate) / dt
+    return n, inner(n, s.f_hat) - s.alpha * norm1(n) - responsibility(s) * need
 
 
 @jittable
