@@ -106,6 +106,128 @@ def _sensing(m: int) -> float:
     return entry_radius(2 * gamma, math.sqrt(m) * 2 * AGENT["v"], D_S)
 
 
+#: :func:`narrow_gap`'s parameters, every one ours (its own reasons, :data:`GAP_REASONS`).
+GAP_PROVENANCE = {name: RECON for name in (
+    "N", "geometry", "offsets", "ordering", "leader", "wall", "gap", "adjacency",
+    "leader_weights", "p", "v", "q", "g", "alpha", "beta", "k1", "k2", "eps", "lam", "rho",
+    "slack_weight", "D_s", "sensing_radius", "T", "dt")}
+GAP_REASONS = {
+    "N": "16 agents (8 in the tests): four ranks of a block, long enough a column that the "
+         "agents queue at the gap.",
+    "geometry": "the team starts at rest as a block of 4 rows 0.6 m apart (1.8 m wide "
+                "between the outer centres), left of a wall across the plane at x = 0.",
+    "offsets": "a column along the direction of travel, 0.6 m between slots, its front at "
+               "the leader: every slot passes through the middle of the gap. Each agent "
+               "solves its own QP and a braking-distance row only ever slows it, so nothing "
+               "in the controller decides who goes first when two agents arrive at the gap "
+               "abreast (two such agents brake each other to a standstill); the formation "
+               "decides it instead, and the team re-forms from its block into the column "
+               "before the front reaches the wall.",
+    "ordering": "slots are given front to back in the block's order front to back and, "
+                "within a rank of the block, from the middle outwards (|y| first, then y), "
+                "so that the agents that reach y = 0 soonest take the earlier slots and "
+                "paths cross as little as possible.",
+    "leader": "a straight line at 0.3 m/s along the x axis from x = -6 m, the column's "
+              "front 6 m left of the wall: the column has formed (about 20 s) before its "
+              "front arrives.",
+    "wall": "discs of radius 0.25 m with centres 0.4 m apart on x = 0 (neighbouring discs "
+            "overlap, so no agent can slip between them; Corollary 10.3's spacing does not "
+            "hold, nothing of it is claimed) from the gap's edge to past the position bound "
+            "|y| <= 3 m, so that the gap is the only way through inside the box.",
+    "gap": "0.55 m between the surfaces of the two discs beside it: with D_s = 0.2 m kept "
+           "from each, the centres pass within a lane 0.15 m wide, less than D_s, so two "
+           "agents cannot pass abreast, and the block (1.8 m) cannot pass as it starts.",
+    "adjacency": "a ring over the team (the graph must be connected).",
+    "leader_weights": "every agent sees the leader (a_i0 = 1): the formation is anchored.",
+    "p": "per-axis position bounds 0.6 (N - 1) + 7 m along the corridor (16 m for 16 "
+         "agents: the column's last slot at the start and its front at the end, with room) "
+         "and 3 m across it, the wall reaching past the latter.",
+    "v": "1 m/s per axis, as the other plane scenarios.",
+    "q": "1.5 per axis with g = 1, as the other plane scenarios.",
+    "g": "1: the model's gain.",
+    "alpha": "0.1 m/s^2 of unknown drift per axis, as the other plane scenarios.",
+    "beta": "no known drift.",
+    "k1": "0.5, k2 = 0.5, as the other plane scenarios.",
+    "k2": "0.5 >= the leader's 0.3 m/s (Theorem 1).",
+    "eps": "0.1, as the other plane scenarios.",
+    "lam": "as the paper (0.1).",
+    "rho": "as the paper (1, 1, 1, 1).",
+    "slack_weight": "as the paper (1).",
+    "D_s": "0.2 m between centres and from a surface, as the other plane scenarios.",
+    "sensing_radius": "entry_radius, as the other plane scenarios (1.83 m).",
+    "T": "the leader's 6 m to the wall, the column's length and 3 m beyond, at 0.3 m/s "
+         "(16 agents: 59 s).",
+    "dt": "1 ms, as the paper's scenarios; the tests and the bench run 10 ms.",
+}
+
+
+def narrow_gap(n: int = 16, dt: float = 1e-3, T: float | None = None,
+               gap: float = 0.55) -> PlaneScenario:
+    """Return a block of ``n`` agents crossing a wall of discs through a gap, in a column.
+
+    The corridor with a narrow gap of issue 26: the team starts as a block of 4 rows left of
+    a wall at x = 0 made of overlapping discs, with one gap (``gap`` between the two discs'
+    surfaces) narrower than two agents abreast need; its formation is a column behind the
+    leader, which walks through the gap (:data:`GAP_REASONS` says why each number).
+
+    Measured (tests/test_plane_gap.py, QP2, least violation, dt = 10 ms): 16 agents all
+    through, no collision or obstacle hit between samples, closest surface 0.236 m, no
+    infeasible agent-step; the same team keeping its block as the formation stays safe but
+    deadlocks, 8 of 16 left of the wall at the end, with 4 374 infeasible agent-steps.
+
+    Parameters
+    ----------
+    n : int
+        Agents, a multiple of 4 (a block of 4 rows and ``n // 4`` ranks).
+    dt : float
+        Sampling period.
+    T : float, optional
+        Horizon; default until the column's last slot is 3 m past the wall.
+    gap : float
+        Distance between the surfaces of the two discs beside the gap [m], more than
+        ``2 D_s`` (else no centre can pass).
+
+    Returns
+    -------
+    PlaneScenario
+        Named ``"gap-{n}"``, every parameter marked reconstructed (:data:`GAP_PROVENANCE`).
+    """
+    n = _count("n", n, 4)
+    if n % 4:
+        raise ScenarioError(f"n: got {n}, expected a multiple of 4 (a block of 4 rows)",
+                            parameter="n")
+    if isinstance(gap, bool) or not isinstance(gap, numbers.Real) or not (
+            math.isfinite(gap) and gap > 2 * D_S):
+        raise ScenarioError(f"gap: got {gap!r}, expected a number > 2 D_s = {2 * D_S:g} m "
+                            "(else no centre can pass)", parameter="gap")
+    spacing, radius, pitch, width = 0.6, 0.25, 0.4, 3.0
+    start_x, speed = -6.0, 0.3
+    ranks = n // 4
+    slots = np.column_stack([-spacing * np.arange(n), np.zeros(n)])
+    # the block: ranks front to back, 4 rows; centred on the column's middle
+    middle = start_x - spacing * (n - 1) / 2
+    bx, by = np.meshgrid(middle + (np.arange(ranks)[::-1] - (ranks - 1) / 2) * spacing,
+                         (np.arange(4) - 1.5) * spacing, indexing="ij")
+    block = np.column_stack([bx.ravel(), by.ravel()])
+    order = np.lexsort((block[:, 1], np.abs(block[:, 1]), -block[:, 0]))
+    start = block[order]  # agent k starts at the k-th block position and takes slot k
+    edge = gap / 2 + radius  # the first disc's centre beside the gap
+    ys = edge + pitch * np.arange(int(math.ceil((width + radius + D_S - edge) / pitch)) + 1)
+    wall = np.vstack([np.column_stack([np.zeros_like(ys), ys]),
+                      np.column_stack([np.zeros_like(ys), -ys])])
+    length = -start_x + spacing * (n - 1) + 3.0
+    return PlaneScenario(
+        adjacency=ring_adjacency(n), leader_weights=1.0, x1_0=start, x2_0=0.0,
+        leader=LineLeader([start_x, 0.0], [speed, 0.0]), offsets=slots,
+        p=np.array([spacing * (n - 1) + 7.0, width]) * np.ones((n, 2)), obstacles=wall,
+        radii=radius, D_s=D_S,
+        sensing_radius=_sensing(2), T=length / speed if T is None else T, dt=dt,
+        name=f"gap-{n}", provenance=dict(GAP_PROVENANCE), **AGENT)
+
+
+__all__ += ["GAP_PROVENANCE", "GAP_REASONS", "narrow_gap"]
+
+
 def antipodal_swap(n: int = 64, dt: float = 1e-3, T: float = 25.0) -> PlaneScenario:
     """Return the antipodal swap: ``n`` agents on a circle, each going to the opposite point.
 
