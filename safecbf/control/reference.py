@@ -6,7 +6,9 @@ line for line (each constraint named by its equation,
 :func:`~safecbf.control.rows.constraint_names`). :func:`plane_cvxpy_problem` does the same for
 an agent of a team in R^m (:mod:`safecbf.control.plane_step`'s QP: the box rows of every
 axis, the distance rows of :mod:`safecbf.model.distance`, the CLF row summed over the axes),
-the reference the compiled plane step is held to (tests/test_plane_reference.py).
+the reference the compiled plane step is held to (tests/test_plane_reference.py), and
+:func:`plane_team_cvxpy_problem` one QP over the whole team from the same rows, each pair's
+condition written once on both agents' inputs (the centralized comparison of issue 26).
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ from ..model import constraints as C
 from .rows import CONTROLLERS, constraint_names
 from .step import StepController, _state, check_arguments
 
-__all__ = ["affine_text", "cvxpy_problem", "plane_cvxpy_problem"]
+__all__ = ["affine_text", "cvxpy_problem", "joint_pair_row", "plane_cvxpy_problem",
+           "plane_team_cvxpy_problem"]
 
 def _num(x: float) -> str:
     return f"{x:.4g}"
@@ -318,18 +321,7 @@ def plane_cvxpy_problem(scenario, controller: str, agent: int, x, v, t: float = 
     """
     import cvxpy as cp
 
-    from ..model import distance as D
-    from ..model.plane import PlaneScenario
-    from ..model.scenario import _real_scalar
-    from .plane_step import PLANE_CONTROLLERS, check_plane_controller
-    from .step import canonical_laplacian
-
-    if not isinstance(scenario, PlaneScenario):
-        raise ScenarioError(f"scenario: got {type(scenario).__name__}, expected a "
-                            "PlaneScenario", parameter="scenario")
-    sc = scenario
-    box, family = PLANE_CONTROLLERS[check_plane_controller(controller)]
-    n, m = sc.n_agents, sc.n_axes
+    sc, box, family, (n, m) = _plane_arguments(scenario, controller)
     if isinstance(agent, bool) or not isinstance(agent, int | np.integer) or \
             not 0 <= agent < n:
         raise ScenarioError(f"agent = {agent!r}, expected an integer with 0 <= agent < {n}",
@@ -340,55 +332,231 @@ def plane_cvxpy_problem(scenario, controller: str, agent: int, x, v, t: float = 
     if carried.shape != (n,) or not np.all(np.isfinite(carried) & (carried >= 0)):
         raise ScenarioError(f"carried: got shape {carried.shape}, expected ({n},) finite "
                             "shortfalls >= 0", parameter="carried")
-    t = _real_scalar("t", t)
-    if not np.isfinite(t):
-        raise ScenarioError(f"t = {t}, expected a finite time", parameter="t")
-    lead_pos, lead_vel = sc.leader_state(t)
-    used = lead_vel if sc.leader_velocity_known else np.zeros(m)
-    L = canonical_laplacian(sc)
-    rho1, rho2, rho3, rho4 = sc.rho
-    infos = []
-    for k in range(m):  # each axis: the line's information about the formation error
-        xi, xi_dot = C.consensus_errors(L, sc.leader_weights, x[:, k] - sc.offsets[:, k],
-                                        v[:, k], float(lead_pos[k]), float(used[k]))
-        x_d2, xdot_d2 = C.desired_velocity(xi[i], xi_dot[i], sc.k1, sc.k2, sc.eps)
-        infos.append(C.LocalInfo(x[i, k], v[i, k], float(x_d2), float(xdot_d2), sc.p[i, k],
-                                 sc.v[i, k], sc.w_max[i, k], sc.alpha[i], sc.f_hat[i, k],
-                                 sc.gamma[i, k], sc.lam, rho1, rho2, rho3, rho4, sc.beta[i],
-                                 sc.dt))
+    infos = _plane_axis_infos(sc, x, v, t, [i])[i]
     w, delta = cp.Variable(m, name="w"), cp.Variable(name="delta")
     named, rows = {}, {}
-    named["CLF (7), summed over the axes <= delta"] = \
-        cp.sum([C.clf_condition(w[k], infos[k]) for k in range(m)]) <= delta
-    ctrl = CONTROLLERS[box]
-    for k in range(m):
-        for name, row in zip(ctrl.row_names, ctrl.rows(w[k], infos[k]), strict=True):
-            named[f"axis {k + 1}: {name} >= 0"] = _affine_row(row, name, box, w) >= 0
+    _plane_box_rows(named, sc, box, infos, w, delta, "")
     if family is not None and sc.sensing_radius > 0:
-        row_of, what = getattr(D, family), _DISTANCE_EQUATIONS[family]
+        what = _DISTANCE_EQUATIONS[family]
         # the exponential rows are defined within the safety distance (the compiled step
         # solves QP1 there); the braking-distance rows are not: such a state is refused
         inside = family == "exponential_distance_row"
-        gam = sc.gamma_distance
-        gaps = np.linalg.norm(x - x[i], axis=1)
-        for j in np.flatnonzero((gaps <= sc.sensing_radius) & (np.arange(n) != i)):
-            s = D.pair_info(i, j, x[i], v[i], x[j], v[j], gam[i], gam[j], sc.alpha[i],
-                            sc.f_hat[i], sc.D_s, rho2, rho3, rho4, inside=inside)
-            a, b = row_of(s)
+        for j, s in _plane_neighbours(sc, i, x, v, inside):
+            a, b = _plane_row(family, s)
             name = f"neighbour {j + 1}: {what} >= 0"
             rows[name] = (np.asarray(a, dtype=float), float(b) - float(carried[j]))
             named[name] = a @ w + (b - carried[j]) >= 0
-        for o in range(sc.n_obstacles):
-            if np.linalg.norm(x[i] - sc.obstacles[o]) - sc.radii[o] <= sc.sensing_radius:
-                s = D.obstacle_info(i, o, x[i], v[i], sc.obstacles[o], sc.radii[o], gam[i],
-                                    sc.alpha[i], sc.f_hat[i], sc.D_s, rho2, rho3, rho4,
-                                    inside=inside)
-                a, b = row_of(s)
-                name = f"obstacle {o + 1}: {what} >= 0"
-                rows[name] = (np.asarray(a, dtype=float), float(b))
-                named[name] = a @ w + b >= 0
+        for o, s in _plane_obstacles(sc, i, x, v, inside):
+            a, b = _plane_row(family, s)
+            name = f"obstacle {o + 1}: {what} >= 0"
+            rows[name] = (np.asarray(a, dtype=float), float(b))
+            named[name] = a @ w + b >= 0
     problem = cp.Problem(cp.Minimize(cp.sum_squares(w) + sc.slack_weight * cp.square(delta)),
                          list(named.values()))
     problem.w, problem.delta, problem.named = w, delta, named
     problem.rows, problem.infos = rows, infos
+    return problem
+
+
+# --------------------------------------------------------------------------- shared pieces
+def _plane_arguments(scenario, controller):
+    """Check the scenario and controller; return (scenario, box, family, (N, m))."""
+    from ..model.plane import PlaneScenario
+    from .plane_step import PLANE_CONTROLLERS, check_plane_controller
+
+    if not isinstance(scenario, PlaneScenario):
+        raise ScenarioError(f"scenario: got {type(scenario).__name__}, expected a "
+                            "PlaneScenario", parameter="scenario")
+    box, family = PLANE_CONTROLLERS[check_plane_controller(controller)]
+    return scenario, box, family, (scenario.n_agents, scenario.n_axes)
+
+
+def _plane_axis_infos(sc, x, v, t, agents):
+    """Each listed agent's per-axis LocalInfo at (x, v, t): {agent: [info of each axis]}."""
+    from ..model.scenario import _real_scalar
+    from .step import canonical_laplacian
+
+    t = _real_scalar("t", t)
+    if not np.isfinite(t):
+        raise ScenarioError(f"t = {t}, expected a finite time", parameter="t")
+    m = sc.n_axes
+    lead_pos, lead_vel = sc.leader_state(t)
+    used = lead_vel if sc.leader_velocity_known else np.zeros(m)
+    L = canonical_laplacian(sc)
+    rho1, rho2, rho3, rho4 = sc.rho
+    out = {int(i): [] for i in agents}
+    for k in range(m):  # each axis: the line's information about the formation error
+        xi, xi_dot = C.consensus_errors(L, sc.leader_weights, x[:, k] - sc.offsets[:, k],
+                                        v[:, k], float(lead_pos[k]), float(used[k]))
+        for i in out:
+            x_d2, xdot_d2 = C.desired_velocity(xi[i], xi_dot[i], sc.k1, sc.k2, sc.eps)
+            out[i].append(C.LocalInfo(x[i, k], v[i, k], float(x_d2), float(xdot_d2),
+                                      sc.p[i, k], sc.v[i, k], sc.w_max[i, k], sc.alpha[i],
+                                      sc.f_hat[i, k], sc.gamma[i, k], sc.lam, rho1, rho2,
+                                      rho3, rho4, sc.beta[i], sc.dt))
+    return out
+
+
+def _plane_box_rows(named, sc, box, infos, w, delta, prefix, variable=None):
+    """Add an agent's CLF row (summed over the axes) and its axes' box rows to ``named``.
+
+    ``w`` is the agent's inputs (shape (m,)), ``variable`` the cvxpy Variable they are of
+    (default ``w``; the team's for a row of the team problem).
+    """
+    import cvxpy as cp
+
+    m = len(infos)
+    variable = w if variable is None else variable
+    named[f"{prefix}CLF (7), summed over the axes <= delta"] = \
+        cp.sum([C.clf_condition(w[k], infos[k]) for k in range(m)]) <= delta
+    ctrl = CONTROLLERS[box]
+    for k in range(m):
+        for name, row in zip(ctrl.row_names, ctrl.rows(w[k], infos[k]), strict=True):
+            named[f"{prefix}axis {k + 1}: {name} >= 0"] = \
+                _affine_row(row, name, box, variable) >= 0
+
+
+def _plane_neighbours(sc, i, x, v, inside=False):
+    """Agent i's information about each neighbour within the sensing radius: (j, info).
+
+    ``inside``: accept a pair within the safety distance (the exponential rows are defined
+    there; :func:`~safecbf.model.distance.pair_info`).
+    """
+    from ..model import distance as D
+
+    gam = sc.gamma_distance
+    _, rho2, rho3, rho4 = sc.rho
+    gaps = np.linalg.norm(x - x[i], axis=1)
+    for j in np.flatnonzero((gaps <= sc.sensing_radius) & (np.arange(sc.n_agents) != i)):
+        yield int(j), D.pair_info(i, j, x[i], v[i], x[j], v[j], gam[i], gam[j], sc.alpha[i],
+                                  sc.f_hat[i], sc.D_s, rho2, rho3, rho4, inside=inside)
+
+
+def _plane_obstacles(sc, i, x, v, inside=False):
+    """Agent i's information about each obstacle whose surface is within the radius."""
+    from ..model import distance as D
+
+    gam = sc.gamma_distance
+    _, rho2, rho3, rho4 = sc.rho
+    for o in range(sc.n_obstacles):
+        if np.linalg.norm(x[i] - sc.obstacles[o]) - sc.radii[o] <= sc.sensing_radius:
+            yield o, D.obstacle_info(i, o, x[i], v[i], sc.obstacles[o], sc.radii[o], gam[i],
+                                     sc.alpha[i], sc.f_hat[i], sc.D_s, rho2, rho3, rho4,
+                                     inside=inside)
+
+
+def _plane_row(family, s):
+    """Return the distance family's row (a, b) of one DistanceInfo (looked up when called)."""
+    from ..model import distance as D
+
+    return getattr(D, family)(s)
+
+
+def joint_pair_row(family, s_ij, s_ji):
+    r"""Return the pair's whole distance condition on both agents' inputs, from the split rows.
+
+    With :math:`(a_i, b_i)` agent ``i``'s row of ``s_ij`` and :math:`(a_j, b_j)` agent
+    ``j``'s row of ``s_ji`` (the same family, each of its own information), the pair's robust
+    condition is :math:`a_i^\top w_i + a_j^\top w_j + b_i + b_j \ge 0`: the two shares
+    :math:`\gamma_i/\Gamma` and :math:`\gamma_j/\Gamma` of the bracket add up to 1, so the sum
+    is the condition written once, not split (mathematics §10, (D1): "the two left-hand sides
+    add up to the least value of :math:`\dot h_{ij} + \rho_4 h_{ij}` over every drift in both
+    bands"). No formula of its own: the row functions of :mod:`safecbf.model.distance`,
+    added (tests/test_plane_team.py holds the sum to
+    :func:`~safecbf.model.distance.braking_distance_hdot` and
+    :func:`~safecbf.model.distance.braking_distance_barrier` at the worst drift).
+
+    Parameters
+    ----------
+    family : str
+        ``"braking_distance_row"`` or ``"exponential_distance_row"``.
+    s_ij, s_ji : DistanceInfo
+        Agent ``i``'s information about ``j`` and agent ``j``'s about ``i``.
+
+    Returns
+    -------
+    a_i, a_j : ndarray, shape (m,)
+    b : float
+    """
+    a_i, b_i = _plane_row(family, s_ij)
+    a_j, b_j = _plane_row(family, s_ji)
+    return np.asarray(a_i, dtype=float), np.asarray(a_j, dtype=float), float(b_i) + float(b_j)
+
+
+def plane_team_cvxpy_problem(scenario, controller: str, x, v, t: float = 0.0):
+    r"""One QP over the whole team's inputs and slacks, as a cvxpy problem (the centralized one).
+
+    .. math::
+
+        \begin{aligned}
+        \min_{w \in \mathbb R^{N \times m},\ \delta \in \mathbb R^N}\quad
+            & \textstyle\sum_i \|w_i\|^2 + c\,\delta_i^2 \\
+        \text{s.t.}\quad & \textstyle\sum_k V_{ik}(w_{ik}) \le \delta_i,
+            \quad r_{ik}(w_{ik}) \ge 0 && \text{every agent, as in its own QP} \\
+        & a_i^\top w_i + a_j^\top w_j + b_i + b_j \ge 0
+            && i < j,\ \|p_i - p_j\| \le R_s \text{ (once per pair)} \\
+        & a_{il}^\top w_i + b_{il} \ge 0
+            && \text{obstacle } l \text{ within } R_s \text{ of agent } i
+        \end{aligned}
+
+    The comparison issue 26 asks for beside the distributed step: each agent's CLF row and
+    box rows are those of :func:`plane_cvxpy_problem` (the same helpers), each obstacle's row
+    too; each pair's condition is :func:`joint_pair_row`, the sum of the two agents' split
+    rows, in which the shares :math:`\gamma_i/(\gamma_i + \gamma_j)` cancel. So a state where
+    every agent's own QP is feasible makes this one feasible (the agents' solutions, stacked,
+    satisfy every row: the pair row is the sum of two rows that hold), and this one can be
+    feasible where some agent's is not (a squeeze the neighbour's input resolves). No
+    shortfall is carried (one QP, no policy); rows implied by the box are kept. Solve with
+    ``problem.solve(solver="CLARABEL")``; only ``"optimal"`` is a solution.
+
+    Parameters
+    ----------
+    scenario : PlaneScenario
+    controller : {"clf", "qp1", "qp2"}
+    x, v : array_like, shape (N, m)
+    t : float
+
+    Returns
+    -------
+    cvxpy.Problem
+        With attributes ``w`` (shape (N, m)), ``delta`` (shape (N,)), ``named`` (name -> cvxpy
+        constraint: each agent's CLF and box rows under ``"agent i: "``, then the pairs', then
+        the obstacles'), ``pair_rows`` (``(i, j)`` -> ``(a_i, a_j, b)``), ``obstacle_rows``
+        (``(i, l)`` -> ``(a, b)``) and ``infos`` (agent -> its axes' ``LocalInfo``).
+
+    Raises
+    ------
+    ScenarioError
+        For an invalid argument, or a pair or obstacle within the sensing radius and its
+        safety distance (as :func:`plane_cvxpy_problem`).
+    """
+    import cvxpy as cp
+
+    sc, box, family, (n, m) = _plane_arguments(scenario, controller)
+    x, v = _plane_state("x", x, n, m), _plane_state("v", v, n, m)
+    infos = _plane_axis_infos(sc, x, v, t, range(n))
+    w, delta = cp.Variable((n, m), name="w"), cp.Variable(n, name="delta")
+    named, pair_rows, obstacle_rows = {}, {}, {}
+    for i in range(n):
+        _plane_box_rows(named, sc, box, infos[i], w[i], delta[i], f"agent {i + 1}: ", w)
+    if family is not None and sc.sensing_radius > 0:
+        what = _DISTANCE_EQUATIONS[family]
+        for i in range(n):
+            for j, s_ij in _plane_neighbours(sc, i, x, v):
+                if j < i:
+                    continue
+                s_ji = next(s for k, s in _plane_neighbours(sc, j, x, v) if k == i)
+                a_i, a_j, b = joint_pair_row(family, s_ij, s_ji)
+                pair_rows[(i, j)] = (a_i, a_j, b)
+                named[f"agents {i + 1} and {j + 1}: {what}, joint >= 0"] = \
+                    a_i @ w[i] + a_j @ w[j] + b >= 0
+        for i in range(n):
+            for o, s in _plane_obstacles(sc, i, x, v):
+                a, b = _plane_row(family, s)
+                obstacle_rows[(i, o)] = (np.asarray(a, dtype=float), float(b))
+                named[f"agent {i + 1}, obstacle {o + 1}: {what} >= 0"] = a @ w[i] + b >= 0
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(w) + sc.slack_weight
+                                     * cp.sum_squares(delta)), list(named.values()))
+    problem.w, problem.delta, problem.named = w, delta, named
+    problem.pair_rows, problem.obstacle_rows, problem.infos = pair_rows, obstacle_rows, infos
     return problem
