@@ -31,7 +31,10 @@ Prints, row by row as each is measured:
    plane's run against the line's run;
 7. a machine reference, a fixed compiled loop's time per element, at the start and at the
    end, and in each run's process just before its warm runs: the column ``x ref`` is the
-   run's time over it, comparable between days and between minutes of a shared machine.
+   run's time over it, comparable between days and between minutes of a shared machine;
+8. the centralized comparison (:func:`centralized_plane`): one cvxpy + Clarabel QP over the
+   whole swap of N = 10, 30, 100 agents against the distributed step at the same states,
+   build and solve times and the steps each finds feasible.
 
 Nothing is asserted: the speed goals are read off this output, not enforced by flaky tests.
 The machine's load is printed first; other processes on a shared machine change every number.
@@ -811,6 +814,7 @@ def _print_table(args) -> None:
         "(target <= 60 s and >= 1.7x)")
     _print_threads(out)
     _print_plane(out, PLANE_LONG_DTS if args.long else PLANE_DTS)
+    _print_centralized(out)
     out(f"machine reference at the end: {machine_reference():.1f} ns per element  "
         f"load {_load()}")
 
@@ -883,6 +887,175 @@ def _load() -> str:
     """Return the 1-minute load average now (each row carries the load it was measured under)."""
     return f"{os.getloadavg()[0]:.2f}" if hasattr(os, "getloadavg") else "n/a"
 
+
+
+# --------------------------------------------------------------------------- the centralized QP
+#: :func:`centralized_plane`: the swaps' sizes, the states sampled along each run (half of
+#: them evenly, half among its infeasible steps), and the wall time of one centralized solve
+#: beyond which no larger team is tried.
+CENTRAL_SIZES, CENTRAL_STATES, CENTRAL_MAX_SOLVE_S = (10, 30, 100), 8, 5.0
+#: Repeats of the distributed step at each sampled state (the median is kept).
+CENTRAL_STEP_REPEATS = 20
+
+
+def _distributed_step(sc, prepared, x, v, t, carried):
+    """Return the statuses of one distributed step of the whole team at (x, v, t).
+
+    The compiled kernel driven as the run drives it: neighbours, formation errors per axis,
+    every agent's QP and the default least-violation policy, ``carried`` the shortfalls
+    taken on; ``prepared`` is the scenario's arrays and Laplacian (:func:`_prepare_step`).
+    """
+    from .control.plane_step import neighbours, step_kernel
+    from .model import constraints as C
+
+    n, m = sc.n_agents, sc.n_axes
+    ar, L = prepared
+    lead, lead_v = sc.leader_state(t)
+    used = lead_v if sc.leader_velocity_known else np.zeros(m)
+    xi, xi_dot = np.empty((n, m)), np.empty((n, m))
+    for k in range(m):
+        xi[:, k], xi_dot[:, k] = C.consensus_errors(L, sc.leader_weights,
+                                                    x[:, k] - sc.offsets[:, k], v[:, k],
+                                                    float(lead[k]), float(used[k]))
+    indptr, indices, _ = neighbours(x, sc.sensing_radius)
+    w, delta = np.zeros((n, m)), np.zeros(n)
+    status, n_rows, violation = np.zeros(n, np.int8), np.zeros(n, np.int64), np.zeros(n)
+    step_kernel("qp2")(3, np.ascontiguousarray(x), np.ascontiguousarray(v), xi, xi_dot,
+                       ar["axis_data"], ar["agent_data"], ar["scalars"], indptr, indices,
+                       ar["centres"], ar["radii"], w, delta, status, n_rows, violation,
+                       np.ascontiguousarray(carried, dtype=float))
+    return status
+
+
+def _prepare_step(sc):
+    """Return what a scenario's distributed step needs that no state changes."""
+    from .control.plane_step import plane_arrays
+    from .control.step import canonical_laplacian
+
+    return plane_arrays(sc), canonical_laplacian(sc)
+
+
+def centralized_plane(sizes=CENTRAL_SIZES, n_states: int = CENTRAL_STATES,
+                      max_solve_s: float = CENTRAL_MAX_SOLVE_S) -> list[dict]:
+    """Time one centralized cvxpy + Clarabel QP over the whole team against the distributed step.
+
+    For each size N, the antipodal swap of N agents runs once at 10 ms (QP2, least
+    violation, the distributed run). At ``n_states`` of its states (half evenly along the
+    run, half evenly among the steps where some agent was infeasible) the centralized problem
+    (:func:`~safecbf.control.reference.plane_team_cvxpy_problem`) is built and solved by
+    Clarabel at the library's reference tolerances (wall and CPU of each), and the
+    distributed step is timed at the same state (the neighbour search, the formation errors
+    and the compiled kernel of every agent's QP, median of :data:`CENTRAL_STEP_REPEATS`).
+    The verdicts compared: the run's own (its statuses, with the shortfalls carried from the
+    step before; the step replayed with them must give the same, counted) and the
+    distributed step at the state with nothing carried (the rows the centralized problem
+    sums). No larger N is tried once a solve (build + solve) took more than ``max_solve_s``.
+
+    Returns
+    -------
+    list of dict
+        One per size: medians of the times, the counts of verdicts, the run's own per-step
+        time, the load.
+    """
+    import cvxpy as cp
+
+    from .control.reference import plane_team_cvxpy_problem
+    from .control.step import CLARABEL_TOLERANCES
+    from .model.plane_scenarios import antipodal_swap
+    from .run.plane import simulate_plane
+
+    rows = []
+    for n in sizes:
+        sc = antipodal_swap(n, dt=1e-2)
+        simulate_plane(sc, "qp2", steps=3)  # compile or load before timing
+        run = simulate_plane(sc, "qp2")
+        s = run.summary()
+        prepared = _prepare_step(sc)
+        bad = np.flatnonzero((run.status != 0).any(axis=1))
+        half = n_states // 2
+        along = np.linspace(0, run.steps_completed - 1, n_states - min(half, len(bad)))
+        picked = sorted(set(along.astype(int).tolist())
+                        | set(bad[np.linspace(0, len(bad) - 1, min(half, len(bad))).astype(int)]
+                              .tolist() if len(bad) else []))
+        row = {"n": n, "states": 0, "pairs": [], "build": [], "solve": [], "clarabel_s": [],
+               "step": [], "run_infeasible": 0, "fresh_infeasible": 0,
+               "central_feasible_where_run_not": 0, "central_feasible_where_fresh_not": 0,
+               "central_infeasible": 0, "central_no_verdict": 0, "replay_differs": 0,
+               "run_step_s": s["ns_per_agent_step"] * 1e-9 * n, "stopped": False}
+        for k in picked:
+            x, v, t = run.x[k], run.v[k], float(run.t[k])
+            last = run.violation[k - 1] if k else np.zeros(n)
+            carried = np.where(np.isfinite(last), last, 0.0)
+            # the step as the run took it (its shortfalls carried) must give the run's verdicts
+            replay = _distributed_step(sc, prepared, x, v, t, carried)
+            row["replay_differs"] += not np.array_equal(replay != 0, run.status[k] != 0)
+            times = []
+            for _ in range(CENTRAL_STEP_REPEATS):
+                w0, c0 = time.perf_counter(), time.process_time()
+                fresh = _distributed_step(sc, prepared, x, v, t, np.zeros(n))
+                times.append((time.perf_counter() - w0, time.process_time() - c0))
+            row["step"].append((statistics.median(a for a, _ in times),
+                                statistics.median(b for _, b in times)))
+            run_bad = bool(np.any(run.status[k] != 0))
+            fresh_bad = bool(np.any(fresh != 0))
+            w0, c0 = time.perf_counter(), time.process_time()
+            problem = plane_team_cvxpy_problem(sc, "qp2", x, v, t)
+            w1, c1 = time.perf_counter(), time.process_time()
+            try:
+                problem.solve(solver=cp.CLARABEL, **CLARABEL_TOLERANCES)
+                status = problem.status
+            except cp.error.SolverError:
+                status = "solver_error"
+            w2, c2 = time.perf_counter(), time.process_time()
+            row["build"].append((w1 - w0, c1 - c0))
+            row["solve"].append((w2 - w1, c2 - c1))
+            row["clarabel_s"].append(float(problem.solver_stats.solve_time or 0.0)
+                                     if problem.solver_stats else float("nan"))
+            row["pairs"].append(len(problem.pair_rows))
+            row["states"] += 1
+            row["run_infeasible"] += run_bad
+            row["fresh_infeasible"] += fresh_bad
+            ok = status == cp.OPTIMAL
+            row["central_infeasible"] += status == cp.INFEASIBLE
+            row["central_no_verdict"] += status not in (cp.OPTIMAL, cp.INFEASIBLE)
+            row["central_feasible_where_run_not"] += ok and run_bad
+            row["central_feasible_where_fresh_not"] += ok and fresh_bad
+            if w2 - w0 > max_solve_s:
+                row["stopped"] = True
+        row["load"] = _load()
+        rows.append(row)
+        if row["stopped"]:
+            break
+    return rows
+
+
+def _print_centralized(out) -> None:
+    out("\nthe centralized comparison: one cvxpy + Clarabel QP over the whole swap (every "
+        "agent's CLF and box rows, each pair's braking-distance condition once on both "
+        "inputs) against the distributed step (every agent's own compiled QP) at the same "
+        "states of the swap's run at 10 ms; times are medians over the states, wall (CPU); "
+        "'infeasible' counts states where some agent's own QP was, as the run had it "
+        "(shortfalls carried) / with nothing carried")
+    for r in centralized_plane():
+        def med(key, r=r):
+            return (statistics.median(a for a, _ in r[key]),
+                    statistics.median(b for _, b in r[key]))
+        (bw, bc), (sw, sc_), (dw, dc) = med("build"), med("solve"), med("step")
+        out(f"{'swap ' + str(r['n']):>24} | {r['states']} states, "
+            f"{statistics.median(r['pairs']):.0f} pairs | centralized build {bw:6.2f} s "
+            f"({bc:5.2f}) + solve {sw:6.2f} s ({sc_:5.2f}), largest build + solve "
+            f"{max(b[0] + q[0] for b, q in zip(r['build'], r['solve'], strict=True)):.2f} s, "
+            "Clarabel itself "
+            f"{statistics.median(r['clarabel_s']) * 1e3:.1f} ms | distributed step "
+            f"{dw * 1e3:7.3f} ms ({dc * 1e3:6.3f}), the run's own {r['run_step_s'] * 1e3:.3f} "
+            f"ms per step | infeasible {r['run_infeasible']} / {r['fresh_infeasible']}, "
+            f"centralized feasible there {r['central_feasible_where_run_not']} / "
+            f"{r['central_feasible_where_fresh_not']}, centralized infeasible "
+            f"{r['central_infeasible']}, no verdict {r['central_no_verdict']} | replayed "
+            f"steps off the run's verdicts {r['replay_differs']}"
+            + (" | stopped: a solve took over "
+               f"{CENTRAL_MAX_SOLVE_S:g} s" if r["stopped"] else "")
+            + f" | load {r['load']}")
 
 if __name__ == "__main__":
     raise SystemExit(main())
