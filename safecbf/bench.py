@@ -28,7 +28,8 @@ Prints, row by row as each is measured:
 6. the plane (:func:`plane_runs`): the antipodal swap of 64 agents and the obstacle field of
    32 at dt = 10 ms (and 1 ms with ``--long``), with their collisions, closest distances and
    infeasible agent-steps measured between samples, and Fig. 3 as a team in R^1 through the
-   plane's run against the line's run;
+   plane's run against the line's run; and (:func:`gap_runs`) the corridor with a narrow
+   gap, 16 agents, in the same format;
 7. a machine reference, a fixed compiled loop's time per element, at the start and at the
    end, and in each run's process just before its warm runs: the column ``x ref`` is the
    run's time over it, comparable between days and between minutes of a shared machine;
@@ -814,6 +815,7 @@ def _print_table(args) -> None:
         "(target <= 60 s and >= 1.7x)")
     _print_threads(out)
     _print_plane(out, PLANE_LONG_DTS if args.long else PLANE_DTS)
+    _print_gap(out, PLANE_LONG_DTS if args.long else PLANE_DTS)
     _print_centralized(out)
     out(f"machine reference at the end: {machine_reference():.1f} ns per element  "
         f"load {_load()}")
@@ -887,6 +889,60 @@ def _load() -> str:
     """Return the 1-minute load average now (each row carries the load it was measured under)."""
     return f"{os.getloadavg()[0]:.2f}" if hasattr(os, "getloadavg") else "n/a"
 
+
+
+# --------------------------------------------------------------------------- the corridor
+def gap_runs(dts=PLANE_DTS, n: int = 16) -> list[dict]:
+    """Time the corridor with a narrow gap as :func:`plane_runs` times the swap and the field.
+
+    :func:`~safecbf.model.plane_scenarios.narrow_gap` of ``n`` agents, once per sampling
+    period (after a short run that compiles or loads the step), QP2 and the default policy;
+    each row has :func:`plane_runs`' keys and ``through``, the agents past the wall at the end.
+    """
+    from .model.plane_scenarios import narrow_gap
+    from .run.plane import simulate_plane
+
+    rows = []
+    for dt in dts:
+        sc = narrow_gap(n, dt=dt)
+        simulate_plane(sc, "qp2", steps=3)
+        w0, c0 = time.perf_counter(), time.process_time()
+        res = simulate_plane(sc, "qp2", record_every=sc.n_steps)  # the first and last states
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        s = res.summary()
+        agent_steps = s["steps"] * s["n_agents"]
+        rows.append({"run": f"gap {n} dt={dt:g}", "wall_s": wall, "cpu_s": cpu,
+                     "ns_per_agent_step": wall / agent_steps * 1e9,
+                     "cpu_ns_per_agent_step": cpu / agent_steps * 1e9,
+                     "agent_steps": agent_steps, "collisions": s["collisions"],
+                     "obstacle_hits": s["obstacle_hits"],
+                     "min_pair_distance": s["min_pair_distance"],
+                     "min_obstacle_clearance": s["min_obstacle_clearance"], "D_s": s["D_s"],
+                     "excess": max(s["bound_excess"].values()),
+                     "infeasible_agent_steps": s["infeasible_agent_steps"],
+                     "through": int(np.count_nonzero(res.x[-1, :, 0] > 0.0)), "n_agents": n,
+                     "load": _load()})
+    return rows
+
+
+def _plane_row_text(r: dict) -> str:
+    """One row of the plane's table (the format of :func:`_print_plane`)."""
+    head = (f"{r['run']:>24} | {r['ns_per_agent_step'] / 1e3:7.2f} us "
+            f"({r['cpu_ns_per_agent_step'] / 1e3:6.2f})")
+    clear = r["min_obstacle_clearance"]
+    head += (f" | {r['agent_steps']:>9,} agent-steps in {r['wall_s']:6.1f} s | "
+             f"collisions {r['collisions']}, obstacle hits {r['obstacle_hits']} | "
+             f"closest pair {r['min_pair_distance']:.4f}"
+             + (f", surface {clear:.4f}" if math.isfinite(clear) else "")
+             + f" (D_s {r['D_s']:g}) | excess {r['excess']:.1e} | infeasible "
+             f"{r['infeasible_agent_steps']:,}")
+    return head
+
+
+def _print_gap(out, dts) -> None:
+    for r in gap_runs(dts):
+        out(_plane_row_text(r) + f" | through the gap {r['through']} of {r['n_agents']} | "
+            f"load {r['load']}")
 
 
 # --------------------------------------------------------------------------- the centralized QP

@@ -112,8 +112,9 @@ GAP_PROVENANCE = {name: RECON for name in (
     "leader_weights", "p", "v", "q", "g", "alpha", "beta", "k1", "k2", "eps", "lam", "rho",
     "slack_weight", "D_s", "sensing_radius", "T", "dt")}
 GAP_REASONS = {
-    "N": "16 agents (8 in the tests): four ranks of a block, long enough a column that the "
-         "agents queue at the gap.",
+    "N": "16 agents (the tests run 16, and 8 for the geometry and the centralized QP's "
+         "states): four ranks of a block, a column long enough that the agents queue at "
+         "the gap.",
     "geometry": "the team starts at rest as a block of 4 rows 0.6 m apart (1.8 m wide "
                 "between the outer centres), left of a wall across the plane at x = 0.",
     "offsets": "a column along the direction of travel, 0.6 m between slots, its front at "
@@ -128,8 +129,8 @@ GAP_REASONS = {
                 "so that the agents that reach y = 0 soonest take the earlier slots and "
                 "paths cross as little as possible.",
     "leader": "a straight line at 0.3 m/s along the x axis from x = -6 m, the column's "
-              "front 6 m left of the wall: the column has formed (about 20 s) before its "
-              "front arrives.",
+              "front 6 m left of the wall: the column has formed (within about 15 s in the "
+              "runs, every agent within 0.06 m of y = 0) before its front arrives at 20 s.",
     "wall": "discs of radius 0.25 m with centres 0.4 m apart on x = 0 (neighbouring discs "
             "overlap, so no agent can slip between them; Corollary 10.3's spacing does not "
             "hold, nothing of it is claimed) from the gap's edge to past the position bound "
@@ -156,7 +157,7 @@ GAP_REASONS = {
     "D_s": "0.2 m between centres and from a surface, as the other plane scenarios.",
     "sensing_radius": "entry_radius, as the other plane scenarios (1.83 m).",
     "T": "the leader's 6 m to the wall, the column's length and 3 m beyond, at 0.3 m/s "
-         "(16 agents: 59 s).",
+         "(16 agents: 60 s).",
     "dt": "1 ms, as the paper's scenarios; the tests and the bench run 10 ms.",
 }
 
