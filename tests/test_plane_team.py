@@ -197,7 +197,8 @@ def test_the_team_qp_is_feasible_wherever_every_agents_qp_is():
             ok, by = _rows_hold(team, ROW_TOL)
             worst = max(worst, by)
             assert ok, by
-    print("\nteam QP on random states:", counts, f"largest row violation {worst:.1e}")
+    print("\nteam QP on random states:", counts,
+          f"largest row violation {worst:.1e} (0: every row held)")
     assert counts["all agents feasible"] >= 8 and counts["pair rows"] > 0
     assert counts["obstacle rows"] > 0
 
@@ -224,3 +225,21 @@ def test_on_the_swaps_infeasible_steps_the_team_qp_is_feasible_where_agents_are_
     print("\nswap-16 infeasible steps:", tally)
     assert tally["some agent infeasible"] >= 4
     assert tally["team feasible there"] >= 1
+
+
+def test_the_benchmarks_comparison_replays_the_runs_verdicts():
+    """The bench's distributed step, with the run's shortfalls carried, gives the run's own
+    verdicts; its counts are consistent (the centralized QP is counted feasible only where it
+    was solved, at most at every state where an agent's QP was infeasible)."""
+    from safecbf.bench import centralized_plane
+
+    (row,) = centralized_plane(sizes=(10,), n_states=4, max_solve_s=60.0)
+    print("\nbench swap-10:", {k: row[k] for k in (
+        "states", "run_infeasible", "fresh_infeasible", "central_feasible_where_run_not",
+        "central_feasible_where_fresh_not", "central_infeasible", "replay_differs")})
+    assert row["states"] == 4 and row["replay_differs"] == 0
+    assert row["run_infeasible"] >= 1  # half the states are taken among infeasible steps
+    assert row["central_feasible_where_run_not"] <= row["run_infeasible"]
+    assert row["central_feasible_where_fresh_not"] <= row["fresh_infeasible"]
+    assert row["central_no_verdict"] == 0 and not row["stopped"]
+    assert len(row["build"]) == len(row["solve"]) == len(row["step"]) == 4
