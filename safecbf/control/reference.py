@@ -422,14 +422,19 @@ def _plane_neighbours(sc, i, x, v, inside=False):
     ``inside``: accept a pair within the safety distance (the exponential rows are defined
     there; :func:`~safecbf.model.distance.pair_info`).
     """
+    gaps = np.linalg.norm(x - x[i], axis=1)
+    for j in np.flatnonzero((gaps <= sc.sensing_radius) & (np.arange(sc.n_agents) != i)):
+        yield int(j), _plane_pair_info(sc, i, int(j), x, v, inside)
+
+
+def _plane_pair_info(sc, i, j, x, v, inside=False):
+    """Agent i's information about agent j (pair_info with the scenario's numbers)."""
     from ..model import distance as D
 
     gam = sc.gamma_distance
     _, rho2, rho3, rho4 = sc.rho
-    gaps = np.linalg.norm(x - x[i], axis=1)
-    for j in np.flatnonzero((gaps <= sc.sensing_radius) & (np.arange(sc.n_agents) != i)):
-        yield int(j), D.pair_info(i, j, x[i], v[i], x[j], v[j], gam[i], gam[j], sc.alpha[i],
-                                  sc.f_hat[i], sc.D_s, rho2, rho3, rho4, inside=inside)
+    return D.pair_info(i, j, x[i], v[i], x[j], v[j], gam[i], gam[j], sc.alpha[i], sc.f_hat[i],
+                       sc.D_s, rho2, rho3, rho4, inside=inside)
 
 
 def _plane_obstacles(sc, i, x, v, inside=False):
@@ -545,7 +550,7 @@ def plane_team_cvxpy_problem(scenario, controller: str, x, v, t: float = 0.0):
             for j, s_ij in _plane_neighbours(sc, i, x, v):
                 if j < i:
                     continue
-                s_ji = next(s for k, s in _plane_neighbours(sc, j, x, v) if k == i)
+                s_ji = _plane_pair_info(sc, j, i, x, v)  # j's own information about i
                 a_i, a_j, b = joint_pair_row(family, s_ij, s_ji)
                 pair_rows[(i, j)] = (a_i, a_j, b)
                 named[f"agents {i + 1} and {j + 1}: {what}, joint >= 0"] = \
