@@ -961,7 +961,7 @@ def _distributed_step(sc, prepared, x, v, t, carried):
     every agent's QP and the default least-violation policy, ``carried`` the shortfalls
     taken on; ``prepared`` is the scenario's arrays and Laplacian (:func:`_prepare_step`).
     """
-    from .control.plane_step import neighbours, step_kernel
+    from .control.plane_step import PLANE_POLICIES, neighbours, step_kernel
     from .model import constraints as C
 
     n, m = sc.n_agents, sc.n_axes
@@ -976,7 +976,8 @@ def _distributed_step(sc, prepared, x, v, t, carried):
     indptr, indices, _ = neighbours(x, sc.sensing_radius)
     w, delta = np.zeros((n, m)), np.zeros(n)
     status, n_rows, violation = np.zeros(n, np.int8), np.zeros(n, np.int64), np.zeros(n)
-    step_kernel("qp2")(3, np.ascontiguousarray(x), np.ascontiguousarray(v), xi, xi_dot,
+    policy = PLANE_POLICIES.index("least_violation")
+    step_kernel("qp2")(policy, np.ascontiguousarray(x), np.ascontiguousarray(v), xi, xi_dot,
                        ar["axis_data"], ar["agent_data"], ar["scalars"], indptr, indices,
                        ar["centres"], ar["radii"], w, delta, status, n_rows, violation,
                        np.ascontiguousarray(carried, dtype=float))
