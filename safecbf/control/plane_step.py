@@ -50,6 +50,7 @@ every source it compiles).
 from __future__ import annotations
 
 import hashlib
+import math
 import types as pytypes
 from pathlib import Path
 
@@ -64,7 +65,8 @@ from . import active_set, codegen, exact, policies
 from .rows import CONTROLLERS
 
 __all__ = ["PLANE_CONTROLLERS", "PLANE_POLICIES", "STEP_TEMPLATE", "adjacency_lists",
-           "check_plane_controller", "close_pairs", "module_text", "neighbours",
+           "cell_pairs", "cell_workspace", "check_plane_controller", "close_pairs", "module_text",
+           "neighbours",
            "plane_arrays", "step_kernel"]
 
 #: The plane's controllers: each axis's box rows (a key of
@@ -503,3 +505,172 @@ def _counting_lists(pairs, indptr, indices):
                 indices[b + 1] = indices[b]
                 b -= 1
             indices[b + 1] = v
+
+
+def cell_pairs(x, radius: float):
+    r"""Return every pair of rows of ``x`` within ``radius``, each once (``i < j``): a cell list.
+
+    Compiled uniform-grid hashing (:func:`_cell_pairs`): each point goes into the grid cell of
+    side (just above) ``radius`` that holds it, found in an open-addressing table of the cells
+    that are occupied; each point is compared with the points of its own and the
+    :math:`3^m - 1` adjacent cells only. :math:`O(N)` for a team whose density is bounded
+    (every cell holds a bounded number of agents), whatever the box it spreads over. A pair is
+    kept where :math:`\sum_k (x_{ik} - x_{jk})^2 \le r^2`, the test of
+    :meth:`scipy.spatial.cKDTree.query_pairs` (``close_pairs``: the same set, the tests hold).
+
+    Parameters
+    ----------
+    x : ndarray, shape (N, m)
+    radius : float
+        0 or less: no pairs.
+
+    Returns
+    -------
+    ndarray of int64, shape (P, 2)
+        Sorted by ``i``, then ``j`` (the order in which the compiled run judges them).
+    """
+    x = np.ascontiguousarray(x, dtype=float)
+    n = x.shape[0]
+    ws = cell_workspace(n, x.shape[1])
+    out = np.empty((max(16, 4 * n), 2), dtype=np.int64)
+    while True:
+        count = _cell_pairs(x, float(radius), *ws, out)
+        if count <= out.shape[0]:
+            return out[:count].copy()
+        out = np.empty((count, 2), dtype=np.int64)
+
+
+def cell_workspace(n: int, m: int):
+    """Return the cell list's workspaces for ``n`` points in R^m (allocated once per run).
+
+    Returns
+    -------
+    tuple of ndarray
+        ``cells`` (N, m) int64, ``table`` (2^k >= 2N + 2,) int64, ``keys`` (T, m) int64,
+        ``start`` (N + 1,) int64, ``order`` (N,) int64, ``slot`` (N,) int64, ``row`` (N,)
+        int64.
+    """
+    size = 4
+    while size < 2 * n + 2:
+        size *= 2
+    return (np.empty((n, m), dtype=np.int64), np.empty(size, dtype=np.int64),
+            np.empty((size, m), dtype=np.int64), np.empty(n + 1, dtype=np.int64),
+            np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64),
+            np.empty(n, dtype=np.int64))
+
+
+#: The cells' side over the radius: a hair above 1, so that two points within the radius lie
+#: in the same or adjacent cells even where the division rounds (a cell list is exact for any
+#: side >= the radius; the pairs are judged by their distance).
+CELL_SIDE = 1.0 + 1e-9
+#: A team spread over more than this many cells per axis gets larger cells (exact still; the
+#: cell numbers stay far inside int64 and the division's rounding far below a cell).
+MAX_CELLS_PER_AXIS = 2.0**40
+
+
+@njit(cache=True)
+def _cell_slot(key, table, keys, mask):
+    """Return the slot of cell ``key`` in the open-addressing table (its own, or an empty one)."""
+    h = np.uint64(1469598103934665603)
+    for k in range(key.shape[0]):  # FNV-1a over the cell's numbers, then a 64-bit finaliser
+        h = (h ^ np.uint64(key[k] & 0xFFFFFFFFFFFF)) * np.uint64(1099511628211)
+    h = (h ^ (h >> np.uint64(33))) * np.uint64(0xFF51AFD7ED558CCD)
+    h = h ^ (h >> np.uint64(33))
+    slot = np.int64(h & np.uint64(mask))
+    while table[slot] >= 0:
+        same = True
+        for k in range(key.shape[0]):
+            if keys[slot, k] != key[k]:
+                same = False
+                break
+        if same:
+            return slot
+        slot = (slot + 1) & mask
+    return slot
+
+
+@njit(cache=True)
+def _cell_pairs(x, radius, cells, table, keys, start, order, slot_of, row, out):
+    """Write the pairs of ``x`` within ``radius`` into ``out`` (while they fit); their number."""
+    n, m = x.shape
+    if not radius > 0.0 or n < 2:
+        return 0
+    r2 = radius * radius
+    side = radius * CELL_SIDE
+    low = np.zeros(m)
+    for k in range(m):  # cells counted from the team's lowest coordinate on each axis
+        lo, hi = math.inf, -math.inf
+        for i in range(n):
+            if math.isfinite(x[i, k]):
+                lo = min(lo, x[i, k])
+                hi = max(hi, x[i, k])
+        if lo <= hi:
+            low[k] = lo
+            side = max(side, (hi - lo) / MAX_CELLS_PER_AXIS)
+    for i in range(n):
+        for k in range(m):  # a point that is not finite is within the radius of none
+            u = (x[i, k] - low[k]) / side
+            cells[i, k] = np.int64(math.floor(u)) if math.isfinite(u) else 0
+    mask = table.shape[0] - 1
+    table[:] = -1
+    n_cells = 0
+    for i in range(n):  # each occupied cell once: its number in the table, its count
+        s = _cell_slot(cells[i], table, keys, mask)
+        if table[s] < 0:
+            table[s] = n_cells
+            for k in range(m):
+                keys[s, k] = cells[i, k]
+            start[n_cells] = 0
+            n_cells += 1
+        slot_of[i] = table[s]
+        start[table[s]] += 1
+    total = 0  # a counting sort of the points by cell, ascending within each cell
+    for c in range(n_cells):
+        count = start[c]
+        start[c] = total
+        total += count
+    start[n_cells] = total
+    for i in range(n):
+        c = slot_of[i]
+        order[start[c]] = i
+        start[c] += 1
+    for c in range(n_cells, 0, -1):
+        start[c] = start[c - 1]
+    start[0] = 0
+    probe = np.empty(m, dtype=np.int64)
+    count = 0
+    for i in range(n):
+        found = 0
+        for nb in range(3**m):  # the cell and its neighbours: offsets -1, 0, 1 per axis
+            code = nb
+            for k in range(m):
+                probe[k] = cells[i, k] + (code % 3) - 1
+                code //= 3
+            s = _cell_slot(probe, table, keys, mask)
+            if table[s] < 0:
+                continue
+            c = table[s]
+            for a in range(start[c], start[c + 1]):
+                j = order[a]
+                if j <= i:
+                    continue
+                d2 = 0.0
+                for k in range(m):
+                    d = x[i, k] - x[j, k]
+                    d2 += d * d
+                if d2 <= r2:
+                    row[found] = j
+                    found += 1
+        for a in range(1, found):  # j ascending (few: insertion sort)
+            v = row[a]
+            b = a - 1
+            while b >= 0 and row[b] > v:
+                row[b + 1] = row[b]
+                b -= 1
+            row[b + 1] = v
+        for a in range(found):
+            if count < out.shape[0]:
+                out[count, 0] = i
+                out[count, 1] = row[a]
+            count += 1
+    return count
