@@ -152,12 +152,16 @@ def test_the_layer_check_sees_an_upward_import():
 
 
 def test_the_generated_modules_import_only_from_their_own_layer_and_below():
-    """The compiled step is control's, the compiled run is run's: their generated text too."""
+    """The compiled step is control's, the compiled run is run's: their generated text too
+    (the plane's step and run loop are one generated module, control's)."""
     from safecbf.control import compiled as step
+    from safecbf.control import plane_step
     from safecbf.run import compiled as run
 
     for module, text in (("safecbf.control.compiled", step.module_text()),
-                         ("safecbf.run.compiled", run.module_text())):
+                         ("safecbf.run.compiled", run.module_text()),
+                         *(("safecbf.control.plane_step", plane_step.module_text(c))
+                           for c in plane_step.PLANE_CONTROLLERS)):
         ast.parse(text)  # the module that runs is Python a reader can open
         upward = sorted(m for m in imports_of(module, text) if layer(m) > layer(module))
         assert not upward, f"{module}'s generated module imports {upward} from above"

@@ -23,7 +23,7 @@ import warnings
 import numpy as np
 import pytest
 
-from safecbf.control.plane_step import neighbours, plane_arrays, step_kernel
+from safecbf.control.plane_step import neighbours, plane_arrays, plane_module, step_kernel
 from safecbf.control.problem import INFEASIBLE, OPTIMAL
 from safecbf.control.reference import plane_cvxpy_problem
 from safecbf.control.step import CLARABEL_TOLERANCES
@@ -32,7 +32,7 @@ from safecbf.model import distance as D
 from safecbf.model.plane import LineLeader, PlaneScenario
 from safecbf.model.plane_scenarios import AGENT, antipodal_swap, entry_radius, obstacle_field
 from safecbf.model.scenarios import ring_adjacency
-from safecbf.run.plane import _formation_errors, simulate_plane
+from safecbf.run.plane import simulate_plane
 
 W_TOL = 1e-8  # relative to the agent's input bound max_k q_ik g_i
 #: Clarabel's tolerances, tightest first: the library's reference tolerances on
@@ -55,10 +55,10 @@ def compiled_step(sc, controller, x, v, t, carried=None):
     lead, lead_v = sc.leader_state(t)
     used = lead_v if sc.leader_velocity_known else np.zeros(m)
     xi, xi_dot = np.empty((n, m)), np.empty((n, m))
-    _formation_errors(ar["indptr"], ar["indices"], ar["data"], ar["a0"], x, v, sc.offsets,
-                      np.ascontiguousarray(lead, dtype=float),
-                      np.ascontiguousarray(used, dtype=float), xi, xi_dot,
-                      *[np.empty(n) for _ in range(4)])
+    plane_module(controller)._formation_errors(
+        ar["indptr"], ar["indices"], ar["data"], ar["a0"], x, v, sc.offsets,
+        np.ascontiguousarray(lead, dtype=float), np.ascontiguousarray(used, dtype=float), xi,
+        xi_dot, *[np.empty(n) for _ in range(4)])
     indptr, indices, _ = neighbours(x, sc.sensing_radius)
     w, delta = np.zeros((n, m)), np.zeros(n)
     status, n_rows, violation = np.zeros(n, np.int8), np.zeros(n, np.int64), np.zeros(n)

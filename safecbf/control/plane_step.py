@@ -19,8 +19,9 @@ Beyond the paper (mathematics §10, §11). Agent :math:`i` of a
   every axis obeys exactly the paper's rows, from the same functions, no formula copied;
 * the distance rows (QP2: :func:`~safecbf.model.distance.braking_distance_row`, QP1:
   :func:`~safecbf.model.distance.exponential_distance_row`; CLF: none) for every neighbour
-  whose centre lies within the sensing radius (found by :func:`neighbours`, a
-  :class:`scipy.spatial.cKDTree`) and every obstacle whose surface does.
+  whose centre lies within the sensing radius (the run finds them by :func:`cell_pairs`, a
+  compiled cell list, :math:`O(N)`; :func:`neighbours` by a :class:`scipy.spatial.cKDTree`)
+  and every obstacle whose surface does.
 
 With ``m = 1`` and no distance row the QP is the line's, and it is solved by the line's
 closed form (:func:`~safecbf.control.exact.solve_agent_qp`), so that the plane's run is the
@@ -44,7 +45,13 @@ reproduce them); ``"raise"`` stops the run
 
 The step is one compiled function over the agents, generated and cached per controller as
 the line's compiled step is (:mod:`safecbf.control.codegen`; its name carries the hash of
-every source it compiles).
+every source it compiles, the run's pieces included). The same generated module holds the
+plane run's loop (:data:`RUN_TEMPLATE`, :func:`plane_module`): ``run_chunk`` runs a chunk of
+steps, each the cell list of the pairs within the monitor radius, the sensed neighbours'
+lists, the formation errors, the step (``step_into``, its scratch allocated once per run by
+``workspace``), the held motion and the held gaps of the pairs and obstacles that could
+matter, with the run's records and accumulators written in place
+(:func:`~safecbf.run.plane.simulate_plane` calls it chunk by chunk).
 """
 
 from __future__ import annotations
@@ -64,10 +71,10 @@ from ..model import distance as D
 from . import active_set, codegen, exact, policies
 from .rows import CONTROLLERS
 
-__all__ = ["PLANE_CONTROLLERS", "PLANE_POLICIES", "STEP_TEMPLATE", "adjacency_lists",
-           "cell_pairs", "cell_workspace", "check_plane_controller", "close_pairs", "module_text",
-           "neighbours",
-           "plane_arrays", "step_kernel"]
+__all__ = ["PLANE_CONTROLLERS", "PLANE_POLICIES", "RUN_TEMPLATE", "STEP_TEMPLATE",
+           "adjacency_lists", "cell_pairs", "cell_workspace", "check_plane_controller",
+           "close_pairs", "module_text", "neighbours", "plane_arrays", "plane_module",
+           "step_kernel"]
 
 #: The plane's controllers: each axis's box rows (a key of
 #: :data:`~safecbf.control.rows.CONTROLLERS`) and the distance row family (None: no rows).
@@ -95,6 +102,7 @@ import numpy as np
 
 from safecbf.control import codegen as _codegen
 from safecbf.control.active_set import solve_agent_into
+from safecbf.control.plane_step import _cell_pairs, _counting_lists
 from safecbf.control.exact import closed_form, solve_agent_qp
 from safecbf.control.policies import fallback_input, implied_slack
 from safecbf.control.problem import INFEASIBLE, OPTIMAL
@@ -164,35 +172,42 @@ def _least_violation(A, b, n_box, m, wi, A2, lam2, work2, act2, clf2):
     return LV_SCALE * wi[m], True
 
 
-def _step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indices,
-          centres, radii, w, delta, status, n_rows, violation, carried):
+@njit(cache=CACHE)
+def workspace(m, r_max):
+    # the step's scratch arrays, for at most r_max rows (box rows, neighbours, obstacles)
+    return (np.zeros((r_max, m)), np.zeros(r_max), np.zeros(r_max), np.empty((m, N_ROWS)),
+            np.empty((m, N_ROWS)), np.empty(m), np.empty(m), np.empty(m), np.empty(m),
+            np.zeros((14, 4)), np.zeros(4, dtype=np.int64), np.zeros((r_max, m + 1)),
+            np.zeros(r_max), np.zeros(m + 2), np.zeros((2 * (m + 2) + 6, m + 2)),
+            np.zeros(m + 2, dtype=np.int64), np.zeros(m + 1))
+
+
+@njit(cache=CACHE, error_model="numpy")
+def step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indices, centres,
+         radii, w, delta, status, n_rows, violation, carried):
+    # one step on its own: scratch for this step's rows (the run allocates it once)
+    n, m = x.shape
+    max_deg = 0
+    for i in range(n):
+        max_deg = max(max_deg, indptr[i + 1] - indptr[i])
+    A, b, lam, boxa, boxb, clf_a, wi, dp, dv, work, act, A2, lam2, wide, work2, act2, clf2 = \
+        workspace(m, N_ROWS * m + max_deg + centres.shape[0])
+    return step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr,
+                     indices, centres, radii, w, delta, status, n_rows, violation, carried, A,
+                     b, lam, boxa, boxb, clf_a, wi, dp, dv, work, act, A2, lam2, wide, work2,
+                     act2, clf2)
+
+
+@njit(cache=CACHE, error_model="numpy")
+def step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indices,
+              centres, radii, w, delta, status, n_rows, violation, carried, A, b, lam, boxa,
+              boxb, clf_a, wi, dp, dv, work, act, A2, lam2, wide, work2, act2, clf2):
     n, m = x.shape
     sk1, sk2, seps, slam = scalars[0], scalars[1], scalars[2], scalars[3]
     sr1, sr2, sr3, sr4 = scalars[4], scalars[5], scalars[6], scalars[7]
     sc, sdt, d_s, sense = scalars[8], scalars[9], scalars[10], scalars[11]
     applied = 1 if policy == 2 else policy  # "raise" stops the run; brake meanwhile
     n_obst = centres.shape[0]
-    max_deg = 0
-    for i in range(n):
-        max_deg = max(max_deg, indptr[i + 1] - indptr[i])
-    r_max = N_ROWS * m + max_deg + n_obst
-    A = np.zeros((r_max, m))
-    b = np.zeros(r_max)
-    lam = np.zeros(r_max)
-    boxa = np.empty((m, N_ROWS))
-    boxb = np.empty((m, N_ROWS))
-    clf_a = np.empty(m)
-    wi = np.empty(m)
-    dp = np.empty(m)
-    dv = np.empty(m)
-    work = np.zeros((14, 4))
-    act = np.zeros(4, dtype=np.int64)
-    A2 = np.zeros((r_max, m + 1))
-    lam2 = np.zeros(r_max)
-    wide = np.zeros(m + 2)
-    work2 = np.zeros((2 * (m + 2) + 6, m + 2))
-    act2 = np.zeros(m + 2, dtype=np.int64)
-    clf2 = np.zeros(m + 1)
     infeasible = 0
     for i in range(n):
         clf_b = 0.0
@@ -292,9 +307,200 @@ def _step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indi
             total += clf_a[k] * w[i, k]
         delta[i] = max(0.0, total)
     return infeasible
+"""
+
+#: The run: chunks of steps, each the sensing, the step, the held motion and the measurements
+#: between samples of :mod:`safecbf.run.plane` (module text; the run calls it chunk by chunk).
+RUN_TEMPLATE = """
+
+@njit(cache=CACHE)
+def _formation_errors(indptr, indices, data, a0, x, v, offsets, lead, used, xi, xi_dot,
+                      col_x, col_v, out_x, out_v):
+    # per axis, the line's consensus errors of the formation errors p_i - d_i (in place)
+    n, m = x.shape
+    for k in range(m):
+        for i in range(n):
+            col_x[i] = x[i, k] - offsets[i, k]
+            col_v[i] = v[i, k]
+        C.consensus_errors_csr(indptr, indices, data, a0, col_x, col_v, lead[k], used[k],
+                               out_x, out_v)
+        for i in range(n):
+            xi[i, k] = out_x[i]
+            xi_dot[i, k] = out_v[i]
 
 
-step = njit(cache=CACHE, error_model="numpy")(_step)
+@njit(cache=CACHE)
+def _advance(x, v, w, gain, drift, dt, half_dt2, p, vb, q, g, acc, per_agent, x_old, v_old):
+    # apply the held inputs (exact motion) and fold the per-axis excesses into per_agent
+    n, m = x.shape
+    for i in range(n):
+        for k in range(m):
+            x0, v0 = x[i, k], v[i, k]
+            a = gain[i] * w[i, k] + drift[i, k]
+            x1, v1 = C.held_motion(x0, v0, a, dt, half_dt2)
+            x_old[i, k], v_old[i, k], acc[i, k] = x0, v0, a
+            x[i, k], v[i, k] = x1, v1
+            per_agent[0, i] = max(per_agent[0, i], abs(x1) - p[i, k])
+            if v0 * v1 < 0.0 and a != 0.0:
+                per_agent[1, i] = max(per_agent[1, i], abs(x0 - v0 * v0 / (2.0 * a)) - p[i, k])
+            per_agent[2, i] = max(per_agent[2, i], abs(v1) - vb[i, k])
+            per_agent[3, i] = max(per_agent[3, i], abs(w[i, k] / g[i]) - q[i, k])
+
+
+@njit(cache=CACHE)
+def _pair_gaps(pairs, x, v, a, dt, d_s, best, per_agent):
+    # smallest held distance of the pairs that could matter; (step minimum, collisions)
+    m = x.shape[1]
+    dp, dv, da = np.empty(m), np.empty(m), np.empty(m)
+    step_min = math.inf
+    hits = 0
+    for r in range(pairs.shape[0]):
+        i, j = pairs[r, 0], pairs[r, 1]
+        sp, sv, sa = 0.0, 0.0, 0.0
+        for k in range(m):
+            dp[k] = x[i, k] - x[j, k]
+            dv[k] = v[i, k] - v[j, k]
+            da[k] = a[i, k] - a[j, k]
+            sp += dp[k] * dp[k]
+            sv += dv[k] * dv[k]
+            sa += da[k] * da[k]
+        bound = math.sqrt(sp) - math.sqrt(sv) * dt - 0.5 * math.sqrt(sa) * dt * dt
+        if bound >= max(d_s, best, step_min):
+            continue
+        gap, _ = D.held_gap(dp, dv, da, dt)
+        step_min = min(step_min, gap)
+        per_agent[5, i] = min(per_agent[5, i], gap)
+        per_agent[5, j] = min(per_agent[5, j], gap)
+        if gap < d_s:
+            hits += 1
+    return step_min, hits
+
+
+@njit(cache=CACHE)
+def _obstacle_gaps(x, v, a, centres, radii, dt, d_s, best, per_agent):
+    # smallest held distance to an obstacle's surface; (step minimum, hits below D_s)
+    n, m = x.shape
+    dp, da = np.empty(m), np.empty(m)
+    step_min = math.inf
+    hits = 0
+    for i in range(n):
+        sv, sa = 0.0, 0.0
+        for k in range(m):
+            sv += v[i, k] * v[i, k]
+            sa += a[i, k] * a[i, k]
+        reach = math.sqrt(sv) * dt + 0.5 * math.sqrt(sa) * dt * dt
+        for o in range(centres.shape[0]):
+            sp = 0.0
+            for k in range(m):
+                dp[k] = x[i, k] - centres[o, k]
+                da[k] = a[i, k]
+                sp += dp[k] * dp[k]
+            if math.sqrt(sp) - radii[o] - reach >= max(d_s, best, step_min):
+                continue
+            gap, _ = D.held_gap(dp, v[i], da, dt)
+            gap -= radii[o]
+            step_min = min(step_min, gap)
+            per_agent[6, i] = min(per_agent[6, i], gap)
+            if gap < d_s:
+                hits += 1
+    return step_min, hits
+
+
+@njit(cache=CACHE)
+def _sensed(monitored, n_pairs, x, sense, sensed):
+    # the monitored pairs whose centres are within the sensing radius, in their order
+    m = x.shape[1]
+    kept = 0
+    for r in range(n_pairs):
+        i, j = monitored[r, 0], monitored[r, 1]
+        s = 0.0
+        for k in range(m):
+            d = x[i, k] - x[j, k]
+            s += d * d
+        if math.sqrt(s) <= sense:
+            sensed[kept, 0] = i
+            sensed[kept, 1] = j
+            kept += 1
+    return kept
+
+
+@njit(cache=CACHE, error_model="numpy")
+def run_chunk(k0, k1, every, keep, policy, has_rows, r_mon, x, v, lead_pos, used_vel,
+              lap_indptr, lap_indices, lap_data, a0, offsets, axis_data, agent_data, scalars,
+              centres, radii, gain, drift, dt, half_dt2, p_b, v_b, q_b, g, rec_x, rec_v, rec_w,
+              rec_delta, rec_status, rec_violation, per_agent, s_pair, s_obstacle,
+              s_infeasible, s_violation, counts, bests, xi, xi_dot, col_x, col_v, out_x, out_v,
+              w, delta, status, n_rows, violation, carried, x_old, v_old, acc, cells, table,
+              keys, start, order, slot, row, monitored, sensed, indptr, indices, A, b, lam,
+              boxa, boxb, clf_a, wi, dp, dv, work, act, A2, lam2, wide, work2, act2, clf2):
+    # steps k0 .. k1 - 1; returns the step reached: k1, or the step at which the raise
+    # policy stops (before its input is applied) or the pairs outgrow their buffers
+    # (counts[4]: how many, before anything of the step is done). counts: collisions,
+    # obstacle hits, distance rows, first collision step (-1: none), pairs, steps completed;
+    # bests: smallest pair distance and obstacle clearance so far
+    n = x.shape[0]
+    d_s, sense = scalars[10], scalars[11]
+    for k in range(k0, k1):
+        # one cell list: the pairs checked between samples and those sensed
+        n_mon = _cell_pairs(x, r_mon, cells, table, keys, start, order, slot, row, monitored)
+        if n_mon > monitored.shape[0]:  # no room: the run grows the buffers, redoes step k
+            counts[4] = n_mon
+            return k
+        for i in range(n + 1):
+            indptr[i] = 0
+        if has_rows:
+            n_sensed = _sensed(monitored, n_mon, x, sense, sensed)
+            _counting_lists(sensed[:n_sensed], indptr, indices[:2 * n_sensed])
+        _formation_errors(lap_indptr, lap_indices, lap_data, a0, x, v, offsets, lead_pos[k],
+                          used_vel[k], xi, xi_dot, col_x, col_v, out_x, out_v)
+        bad = step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr,
+                        indices, centres, radii, w, delta, status, n_rows, violation, carried,
+                        A, b, lam, boxa, boxb, clf_a, wi, dp, dv, work, act, A2, lam2, wide,
+                        work2, act2, clf2)
+        # each agent's shortfall, taken on by its neighbours at the next step
+        # (least_violation only: other policies leave violation at 0; inf is not carried)
+        for i in range(n):
+            carried[i] = violation[i] if math.isfinite(violation[i]) else 0.0
+        if bad and policy == 2:
+            return k
+        s_infeasible[k] = bad
+        largest = 0.0
+        total_rows = 0
+        for i in range(n):
+            if violation[i] > largest or math.isnan(violation[i]):  # numpy's max: nan wins
+                largest = violation[i]
+            if status[i] != 0:
+                per_agent[4, i] += 1.0
+            per_agent[7, i] = max(per_agent[7, i], float(n_rows[i]))
+            total_rows += n_rows[i]
+        s_violation[k] = largest
+        counts[2] += total_rows
+        if keep and k % every == 0:
+            j = k // every
+            rec_w[j] = w
+            rec_delta[j] = delta
+            rec_status[j] = status
+            rec_violation[j] = violation
+        _advance(x, v, w, gain, drift, dt, half_dt2, p_b, v_b, q_b, g, acc, per_agent, x_old,
+                 v_old)
+        gap, hits = _pair_gaps(monitored[:n_mon], x_old, v_old, acc, dt, d_s, bests[0],
+                               per_agent)
+        s_pair[k] = gap
+        bests[0] = min(bests[0], gap)
+        if hits and counts[3] < 0:
+            counts[3] = k
+        counts[0] += hits
+        if centres.shape[0]:
+            gap, hits = _obstacle_gaps(x_old, v_old, acc, centres, radii, dt, d_s, bests[1],
+                                       per_agent)
+            s_obstacle[k] = gap
+            bests[1] = min(bests[1], gap)
+            counts[1] += hits
+        if keep and (k + 1) % every == 0:
+            rec_x[(k + 1) // every] = x
+            rec_v[(k + 1) // every] = v
+        counts[5] = k + 1
+    return k1
 """
 
 
@@ -319,7 +525,7 @@ def module_text(controller: str) -> str:
     header = HEADER.format(sources=_sources_hash(), distance_rows=family is not None,
                            lv_scale=LV_SCALE)
     pick = f"DISTANCE_ROW = D.{family}\n" if family else "DISTANCE_ROW = D.braking_distance_row\n"
-    return header + pick + STEP_TEMPLATE
+    return header + pick + STEP_TEMPLATE + RUN_TEMPLATE
 
 
 def check_plane_controller(controller) -> str:
@@ -358,6 +564,20 @@ def step_kernel(controller: str):
         a row that holds for every input of the input box is implied by the input rows and
         left out, exactly) written in place.
     """
+    return plane_module(controller).step
+
+
+def plane_module(controller: str) -> pytypes.ModuleType:
+    """Return the generated module of ``controller`` (compiled or loaded on first use).
+
+    It holds the step (``step``, and ``step_into`` with the scratch of ``workspace``) and the
+    run's compiled loop (``run_chunk``, which :func:`~safecbf.run.plane.simulate_plane` calls
+    chunk by chunk, and the pieces it calls); :func:`module_text` is its text.
+
+    Returns
+    -------
+    module
+    """
     box, family = PLANE_CONTROLLERS[check_plane_controller(controller)]
     mod = _LOADED.get(controller)
     if mod is None:
@@ -367,14 +587,15 @@ def step_kernel(controller: str):
                  C.tuple_difference, exact.closed_form, exact.solve_agent_qp,
                  exact.within_allowance, policies.fallback_input, policies.implied_slack,
                  D.DistanceInfo, D.braking_distance_row, D.exponential_distance_row,
-                 active_set.solve_agent_into)
+                 active_set.solve_agent_into, D.held_gap, C.held_motion,
+                 C.consensus_errors_csr, _cell_pairs, _counting_lists)
         try:
             mod = codegen.generated_module("plane", controller, text, roots, ctrl.rows,
                                            len(ctrl.row_names))
         except NumbaError as exc:
             raise codegen.cannot_compile(controller, ctrl.rows, exc) from exc
         _LOADED[controller] = mod
-    return mod.step
+    return mod
 
 
 def plane_arrays(scenario) -> dict:

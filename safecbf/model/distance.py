@@ -39,7 +39,8 @@ braking-distance row at once when the others the agent must mind lie in one clos
 seen from it; beyond :func:`idle_clearance` a row holds for every input in the box; braking
 along :math:`-v` does not satisfy even one row in general. Nothing is proved for the
 exponential rows. Between samples, :func:`held_min_distance` is the exact smallest distance
-over a period of held accelerations.
+over a period of held accelerations
+(:func:`held_gap` the same, compiled: the run's measurement).
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ import math
 from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 from numba.extending import overload
 
 from ..errors import ScenarioError
@@ -68,6 +70,7 @@ __all__ = [
     "exponential_distance_barrier",
     "exponential_distance_psi1",
     "exponential_distance_row",
+    "held_gap",
     "held_min_distance",
     "held_obstacle_distance",
     "held_pair_distance",
@@ -854,6 +857,98 @@ def held_min_distance(dp, dv, da, dt):
     out = np.array([_held_min_one(a, b, c, dt) for a, b, c in zip(dp, dv, da, strict=True)])
     out = out.reshape(-1, 2)
     return out[:, 0], out[:, 1]
+
+
+@njit(cache=True)
+def _gap_at(dp, dv, da, t):
+    s = 0.0
+    for k in range(dp.shape[0]):
+        y = dp[k] + dv[k] * t + 0.5 * da[k] * (t * t)
+        s += y * y
+    return math.sqrt(s)
+
+
+@njit(cache=True)
+def _cubic(c3, c2, c1, c0, t):
+    return ((c3 * t + c2) * t + c1) * t + c0
+
+
+@njit(cache=True)
+def held_gap(dp, dv, da, dt):
+    r"""Return the exact smallest :math:`\|\Delta p + \Delta v\tau + \Delta a\tau^2/2\|` on [0, dt].
+
+    The quartic of :func:`held_min_distance`, compiled (the plane run's measurement): its
+    minimum is at an end or at a root of the cubic :math:`\tfrac12\phi'`. The cubic's own
+    stationary points (a quadratic's roots) split the period into at most three pieces on which
+    it is monotone; a piece whose ends differ in sign holds one root, found by bisection to the
+    last bit of :math:`\tau`. Every candidate is a point of the period, so the value is attained.
+
+    Parameters
+    ----------
+    dp, dv, da : ndarray, shape (m,)
+    dt : float
+
+    Returns
+    -------
+    distance, tau : float
+    """
+    c3, c2, c1, c0 = 0.0, 0.0, 0.0, 0.0
+    for k in range(dp.shape[0]):
+        c3 += 0.5 * da[k] * da[k]
+        c2 += 1.5 * dv[k] * da[k]
+        c1 += dv[k] * dv[k] + dp[k] * da[k]
+        c0 += dp[k] * dv[k]
+    cuts = np.empty(4)
+    cuts[0] = 0.0
+    nc = 1
+    # stationary points of the cubic: 3 c3 t^2 + 2 c2 t + c1 = 0
+    qa, qb, qc = 3.0 * c3, 2.0 * c2, c1
+    roots = np.empty(2)
+    nr = 0
+    if qa != 0.0:
+        disc = qb * qb - 4.0 * qa * qc
+        if disc >= 0.0:
+            sq = math.sqrt(disc)
+            qq = -0.5 * (qb + (sq if qb >= 0.0 else -sq))
+            if qq != 0.0:
+                roots[0], roots[1] = qq / qa, qc / qq
+                nr = 2
+            else:
+                roots[0] = 0.0
+                nr = 1
+    elif qb != 0.0:
+        roots[0] = -qc / qb
+        nr = 1
+    if nr == 2 and roots[0] > roots[1]:
+        roots[0], roots[1] = roots[1], roots[0]
+    for r in range(nr):
+        if 0.0 < roots[r] < dt:
+            cuts[nc] = roots[r]
+            nc += 1
+    cuts[nc] = dt
+    nc += 1
+    best, tau = _gap_at(dp, dv, da, 0.0), 0.0
+    end = _gap_at(dp, dv, da, dt)
+    if end < best:
+        best, tau = end, dt
+    for piece in range(nc - 1):
+        lo, hi = cuts[piece], cuts[piece + 1]
+        glo, ghi = _cubic(c3, c2, c1, c0, lo), _cubic(c3, c2, c1, c0, hi)
+        if not (glo < 0.0 < ghi):  # a minimum of phi needs phi' rising through zero
+            continue
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            if mid <= lo or mid >= hi:
+                break
+            if _cubic(c3, c2, c1, c0, mid) < 0.0:
+                lo = mid
+            else:
+                hi = mid
+        for t in (lo, hi):
+            val = _gap_at(dp, dv, da, t)
+            if val < best:
+                best, tau = val, t
+    return best, tau
 
 
 def held_pair_distance(p_i, v_i, a_i, p_j, v_j, a_j, dt):

@@ -8,10 +8,10 @@ as the line's run does axis by axis (:func:`~safecbf.model.constraints.held_moti
 
 **What is measured, and where.** Over a period every relative acceleration is constant, so
 each pair's and each agent-obstacle distance is exact on the held motion:
-:func:`held_gap` finds the smallest distance over the period (the same quartic as
-:func:`~safecbf.model.distance.held_min_distance`, compiled, its cubic's roots bracketed and
-bisected; the tests hold the two equal, and both to dense sub-sampling). The pairs checked
-are those within the monitor radius at the period's start,
+:func:`~safecbf.model.distance.held_gap` finds the smallest distance over the period (the
+same quartic as :func:`~safecbf.model.distance.held_min_distance`, compiled, its cubic's
+roots bracketed and bisected; the tests hold the two equal, and both to dense sub-sampling).
+The pairs checked are those within the monitor radius at the period's start,
 
 .. math::
 
@@ -25,6 +25,19 @@ where its period's lower bound :math:`\|\Delta p\| - \|\Delta v\|\Delta t -
 others cannot change either number. Per axis, the position's excess over its bound is measured
 at the samples and at its extremum between them (where the velocity crosses zero), the
 velocity's at the samples (monotone over a period) and the input's at every step.
+
+**How it runs.** The whole time loop is compiled, in the plane's generated module
+(:func:`~safecbf.control.plane_step.plane_module`, cached per controller as the step is):
+this function allocates every record, accumulator and workspace once, then calls its
+``run_chunk`` on chunks of steps (:class:`~safecbf.run.driver.Chunks`, about a quarter of a
+second each), so that Ctrl-C or any exception between chunks keeps the steps completed
+(``partial_result``), and the raise policy's stop is raised here with the agents and the
+time. Each step finds the pairs within the monitor radius by a compiled cell list
+(:func:`~safecbf.control.plane_step.cell_pairs`, :math:`O(N)` for a team of bounded density)
+and judges them in ascending :math:`(i, j)` order; the sensed pairs among them give the
+neighbour lists. The per-agent ``min_pair_distance`` depends on that order where it is not
+exact (a pair is skipped once the period's smallest so far is below its bound); the run's
+numbers (collisions, the smallest distances, the series) do not.
 
 A collision is a pair-period whose smallest distance is below :math:`D_s`; an obstacle hit an
 agent-period whose smallest distance to the surface is below :math:`D_s`. Infeasible steps are
@@ -41,21 +54,20 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 
 from ..control.plane_step import (
     PLANE_CONTROLLERS,
     PLANE_POLICIES,
-    adjacency_lists,
+    cell_workspace,
     check_plane_controller,
-    close_pairs,
     plane_arrays,
-    step_kernel,
+    plane_module,
 )
 from ..errors import InfeasibleStepError, ScenarioError
-from ..model import constraints as C
+from ..model.distance import held_gap
 from ..model.plane import PlaneScenario
 from ..model.scenario import check_memory
+from .driver import FIRST_CHUNK_AGENT_STEPS, Chunks
 
 __all__ = ["EXCESS_RTOL", "PER_AGENT_ROWS", "PlaneResult", "held_gap", "monitor_radius",
            "simulate_plane"]
@@ -63,6 +75,9 @@ __all__ = ["EXCESS_RTOL", "PER_AGENT_ROWS", "PlaneResult", "held_gap", "monitor_
 #: An excess over a bound below this fraction of it is rounding, not a violation (as the
 #: line's :meth:`~safecbf.run.result.SimulationResult.violations`).
 EXCESS_RTOL = 1e-12
+#: Room for this many monitored pairs per agent at first (the run grows it where a step has
+#: more, and redoes that step).
+PAIRS_PER_AGENT = 8
 #: Rows of the per-agent accumulators ``PlaneResult.per_agent`` (N of each).
 PER_AGENT_ROWS = ("position_excess", "position_excess_between_samples", "velocity_excess",
                   "input_excess", "infeasible_steps", "min_pair_distance",
@@ -70,191 +85,6 @@ PER_AGENT_ROWS = ("position_excess", "position_excess_between_samples", "velocit
 
 
 # --------------------------------------------------------------------------- compiled pieces
-@njit(cache=True)
-def _gap_at(dp, dv, da, t):
-    s = 0.0
-    for k in range(dp.shape[0]):
-        y = dp[k] + dv[k] * t + 0.5 * da[k] * (t * t)
-        s += y * y
-    return math.sqrt(s)
-
-
-@njit(cache=True)
-def _cubic(c3, c2, c1, c0, t):
-    return ((c3 * t + c2) * t + c1) * t + c0
-
-
-@njit(cache=True)
-def held_gap(dp, dv, da, dt):
-    r"""Return the exact smallest :math:`\|\Delta p + \Delta v\tau + \Delta a\tau^2/2\|` on [0, dt].
-
-    The quartic of :func:`~safecbf.model.distance.held_min_distance`: its minimum is at an end
-    or at a root of the cubic :math:`\tfrac12\phi'`. The cubic's own stationary points (a
-    quadratic's roots) split the period into at most three pieces on which it is monotone;
-    a piece whose ends differ in sign holds one root, found by bisection to the last bit of
-    :math:`\tau`. Every candidate is a point of the period, so the value is attained.
-
-    Parameters
-    ----------
-    dp, dv, da : ndarray, shape (m,)
-    dt : float
-
-    Returns
-    -------
-    distance, tau : float
-    """
-    c3, c2, c1, c0 = 0.0, 0.0, 0.0, 0.0
-    for k in range(dp.shape[0]):
-        c3 += 0.5 * da[k] * da[k]
-        c2 += 1.5 * dv[k] * da[k]
-        c1 += dv[k] * dv[k] + dp[k] * da[k]
-        c0 += dp[k] * dv[k]
-    cuts = np.empty(4)
-    cuts[0] = 0.0
-    nc = 1
-    # stationary points of the cubic: 3 c3 t^2 + 2 c2 t + c1 = 0
-    qa, qb, qc = 3.0 * c3, 2.0 * c2, c1
-    roots = np.empty(2)
-    nr = 0
-    if qa != 0.0:
-        disc = qb * qb - 4.0 * qa * qc
-        if disc >= 0.0:
-            sq = math.sqrt(disc)
-            qq = -0.5 * (qb + (sq if qb >= 0.0 else -sq))
-            if qq != 0.0:
-                roots[0], roots[1] = qq / qa, qc / qq
-                nr = 2
-            else:
-                roots[0] = 0.0
-                nr = 1
-    elif qb != 0.0:
-        roots[0] = -qc / qb
-        nr = 1
-    if nr == 2 and roots[0] > roots[1]:
-        roots[0], roots[1] = roots[1], roots[0]
-    for r in range(nr):
-        if 0.0 < roots[r] < dt:
-            cuts[nc] = roots[r]
-            nc += 1
-    cuts[nc] = dt
-    nc += 1
-    best, tau = _gap_at(dp, dv, da, 0.0), 0.0
-    end = _gap_at(dp, dv, da, dt)
-    if end < best:
-        best, tau = end, dt
-    for piece in range(nc - 1):
-        lo, hi = cuts[piece], cuts[piece + 1]
-        glo, ghi = _cubic(c3, c2, c1, c0, lo), _cubic(c3, c2, c1, c0, hi)
-        if not (glo < 0.0 < ghi):  # a minimum of phi needs phi' rising through zero
-            continue
-        for _ in range(200):
-            mid = 0.5 * (lo + hi)
-            if mid <= lo or mid >= hi:
-                break
-            if _cubic(c3, c2, c1, c0, mid) < 0.0:
-                lo = mid
-            else:
-                hi = mid
-        for t in (lo, hi):
-            val = _gap_at(dp, dv, da, t)
-            if val < best:
-                best, tau = val, t
-    return best, tau
-
-
-@njit(cache=True)
-def _formation_errors(indptr, indices, data, a0, x, v, offsets, lead, used, xi, xi_dot,
-                      col_x, col_v, out_x, out_v):
-    """Per axis, the line's consensus errors of the formation errors p_i - d_i (in place)."""
-    n, m = x.shape
-    for k in range(m):
-        for i in range(n):
-            col_x[i] = x[i, k] - offsets[i, k]
-            col_v[i] = v[i, k]
-        C.consensus_errors_csr(indptr, indices, data, a0, col_x, col_v, lead[k], used[k],
-                               out_x, out_v)
-        for i in range(n):
-            xi[i, k] = out_x[i]
-            xi_dot[i, k] = out_v[i]
-
-
-@njit(cache=True)
-def _advance(x, v, w, gain, drift, dt, half_dt2, p, vb, q, g, acc, per_agent, x_old, v_old):
-    """Apply the held inputs (exact motion) and fold the per-axis excesses into ``per_agent``."""
-    n, m = x.shape
-    for i in range(n):
-        for k in range(m):
-            x0, v0 = x[i, k], v[i, k]
-            a = gain[i] * w[i, k] + drift[i, k]
-            x1, v1 = C.held_motion(x0, v0, a, dt, half_dt2)
-            x_old[i, k], v_old[i, k], acc[i, k] = x0, v0, a
-            x[i, k], v[i, k] = x1, v1
-            per_agent[0, i] = max(per_agent[0, i], abs(x1) - p[i, k])
-            if v0 * v1 < 0.0 and a != 0.0:
-                per_agent[1, i] = max(per_agent[1, i], abs(x0 - v0 * v0 / (2.0 * a)) - p[i, k])
-            per_agent[2, i] = max(per_agent[2, i], abs(v1) - vb[i, k])
-            per_agent[3, i] = max(per_agent[3, i], abs(w[i, k] / g[i]) - q[i, k])
-
-
-@njit(cache=True)
-def _pair_gaps(pairs, x, v, a, dt, d_s, best, per_agent):
-    """Smallest held distance of the pairs that could matter; (step minimum, collisions)."""
-    m = x.shape[1]
-    dp, dv, da = np.empty(m), np.empty(m), np.empty(m)
-    step_min = math.inf
-    hits = 0
-    for r in range(pairs.shape[0]):
-        i, j = pairs[r, 0], pairs[r, 1]
-        sp, sv, sa = 0.0, 0.0, 0.0
-        for k in range(m):
-            dp[k] = x[i, k] - x[j, k]
-            dv[k] = v[i, k] - v[j, k]
-            da[k] = a[i, k] - a[j, k]
-            sp += dp[k] * dp[k]
-            sv += dv[k] * dv[k]
-            sa += da[k] * da[k]
-        bound = math.sqrt(sp) - math.sqrt(sv) * dt - 0.5 * math.sqrt(sa) * dt * dt
-        if bound >= max(d_s, best, step_min):
-            continue
-        gap, _ = held_gap(dp, dv, da, dt)
-        step_min = min(step_min, gap)
-        per_agent[5, i] = min(per_agent[5, i], gap)
-        per_agent[5, j] = min(per_agent[5, j], gap)
-        if gap < d_s:
-            hits += 1
-    return step_min, hits
-
-
-@njit(cache=True)
-def _obstacle_gaps(x, v, a, centres, radii, dt, d_s, best, per_agent):
-    """Smallest held distance to an obstacle's surface; (step minimum, hits below D_s)."""
-    n, m = x.shape
-    dp, da = np.empty(m), np.empty(m)
-    step_min = math.inf
-    hits = 0
-    for i in range(n):
-        sv, sa = 0.0, 0.0
-        for k in range(m):
-            sv += v[i, k] * v[i, k]
-            sa += a[i, k] * a[i, k]
-        reach = math.sqrt(sv) * dt + 0.5 * math.sqrt(sa) * dt * dt
-        for o in range(centres.shape[0]):
-            sp = 0.0
-            for k in range(m):
-                dp[k] = x[i, k] - centres[o, k]
-                da[k] = a[i, k]
-                sp += dp[k] * dp[k]
-            if math.sqrt(sp) - radii[o] - reach >= max(d_s, best, step_min):
-                continue
-            gap, _ = held_gap(dp, v[i], da, dt)
-            gap -= radii[o]
-            step_min = min(step_min, gap)
-            per_agent[6, i] = min(per_agent[6, i], gap)
-            if gap < d_s:
-                hits += 1
-    return step_min, hits
-
-
 def monitor_radius(scenario: PlaneScenario) -> float:
     r"""Return the radius within which pairs are checked between samples (module text).
 
@@ -472,7 +302,7 @@ def simulate_plane(scenario: PlaneScenario, controller: str = "qp2",
                  "record='summary', a larger record_every or fewer steps", "steps")
 
     setup = time.perf_counter()
-    kernel = step_kernel(controller)
+    mod = plane_module(controller)
     arrays = plane_arrays(sc)
     setup_s = time.perf_counter() - setup
     t_grid, lead_pos, lead_vel, used_vel = sc.leader_samples(n_total)
@@ -499,43 +329,57 @@ def simulate_plane(scenario: PlaneScenario, controller: str = "qp2",
               "min_obstacle_clearance": np.full(n_total, np.inf),
               "infeasible": np.zeros(n_total, dtype=np.int64),
               "largest_violation": np.zeros(n_total)}
-    xi, xi_dot = np.empty((n, m)), np.empty((n, m))
-    cols = [np.empty(n) for _ in range(4)]
-    w = np.zeros((n, m))
-    delta = np.zeros(n)
-    status = np.zeros(n, dtype=np.int8)
-    n_rows = np.zeros(n, dtype=np.int64)
-    violation = np.zeros(n)
-    carried = np.zeros(n)
-    x_old, v_old, acc = np.empty((n, m)), np.empty((n, m)), np.empty((n, m))
-    empty_ptr, empty_idx = np.zeros(n + 1, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    # collisions, obstacle hits, distance rows, first collision step (-1: none), pairs the
+    # buffers lacked room for (0: none), steps completed; the smallest distances so far
+    counts = np.array([0, 0, 0, -1, 0, 0], dtype=np.int64)
+    bests = np.full(2, np.inf)
+    # every workspace once per run: the step's rows (at most N - 1 neighbours), the cell list
+    work = [np.empty((n, m)), np.empty((n, m)), *(np.empty(n) for _ in range(4)),
+            np.zeros((n, m)), np.zeros(n), np.zeros(n, dtype=np.int8),
+            np.zeros(n, dtype=np.int64), np.zeros(n), np.zeros(n), np.empty((n, m)),
+            np.empty((n, m)), np.empty((n, m)), *cell_workspace(n, m)]
+    step_ws = mod.workspace(m, mod.N_ROWS * m + max(n - 1, 0) + sc.n_obstacles)
+    status = work[8]  # each agent's status of the last step (the raise policy names them)
+
+    def buffers(pairs: int):  # the monitored and sensed pairs, each agent's neighbours
+        return [np.empty((pairs, 2), dtype=np.int64), np.empty((pairs, 2), dtype=np.int64),
+                np.zeros(n + 1, dtype=np.int64), np.empty(2 * pairs, dtype=np.int64)]
+
+    lists = buffers(PAIRS_PER_AGENT * n + 16)
     ax = arrays["axis_data"]
-    p_b, v_b, q_b = np.ascontiguousarray(sc.p), np.ascontiguousarray(sc.v), np.ascontiguousarray(
-        sc.q)
+    p_b, v_b, q_b = (np.ascontiguousarray(getattr(sc, k)) for k in ("p", "v", "q"))
     g = np.ascontiguousarray(sc.g, dtype=float)
     dt, half_dt2 = sc.dt, 0.5 * sc.dt * sc.dt
-    state = {"collisions": 0, "obstacle_hits": 0, "best_pair": math.inf,
-             "best_obstacle": math.inf, "rows": 0, "done": 0, "first_collision": None,
-             "first_step_s": 0.0}
+    timing = {"compile_s": 0.0}
+
+    def chunk(k0: int, k1: int) -> int:
+        return mod.run_chunk(
+            k0, k1, every, keep, policy, has_rows, r_mon, x, v, lead_pos, used_vel,
+            arrays["indptr"], arrays["indices"], arrays["data"], arrays["a0"], sc.offsets, ax,
+            arrays["agent_data"], arrays["scalars"], arrays["centres"], arrays["radii"], gain,
+            drift, dt, half_dt2, p_b, v_b, q_b, g, rec_x, rec_v, rec_w, rec_delta, rec_status,
+            rec_violation, per_agent, series["min_pair_distance"],
+            series["min_obstacle_clearance"], series["infeasible"],
+            series["largest_violation"], counts, bests, *work, *lists, *step_ws)
 
     def result(k_done: int, wall: float, stopped_by: BaseException | None = None):
         ms, mw = (k_done // every + 1, (k_done + every - 1) // every) if keep else (0, 0)
         target = lead_pos[k_done][None, :] + sc.offsets
+        first = int(counts[3])
         md = {"scenario_name": sc.name,
               "bounds_min": {name: np.min(getattr(sc, name), axis=1).tolist()
                              for name in ("p", "v", "q")},
               "scenario": sc.to_dict(), "n_axes": m, "dt": dt,
               "D_s": sc.D_s, "sensing_radius": sc.sensing_radius, "monitor_radius": r_mon,
               "steps_completed": k_done, "steps_requested": n_total,
-              "complete": stopped_by is None, "collisions": state["collisions"],
-              "first_collision_step": state["first_collision"],
-              "obstacle_hits": state["obstacle_hits"], "min_pair_distance": state["best_pair"],
-              "min_obstacle_clearance": state["best_obstacle"],
-              "distance_rows_total": state["rows"],
+              "complete": stopped_by is None, "collisions": int(counts[0]),
+              "first_collision_step": first if first >= 0 else None,
+              "obstacle_hits": int(counts[1]), "min_pair_distance": float(bests[0]),
+              "min_obstacle_clearance": float(bests[1]),
+              "distance_rows_total": int(counts[2]),
               "final_formation_error_max": float(np.max(np.linalg.norm(x - target, axis=1))),
-              "wall_time_s": wall, "setup_time_s": setup_s + state["first_step_s"],
-              "ns_per_agent_step": 1e9 * (wall - state["first_step_s"])
-              / max(1, (k_done - 1) * n),
+              "wall_time_s": wall, "setup_time_s": setup_s + timing["compile_s"],
+              "ns_per_agent_step": 1e9 * (wall - timing["compile_s"]) / max(1, k_done * n),
               "provenance": dict(sc.provenance)}
         if stopped_by is not None:
             md["stopped_by"] = f"{type(stopped_by).__name__}: {stopped_by}"[:500]
@@ -548,61 +392,32 @@ def simulate_plane(scenario: PlaneScenario, controller: str = "qp2",
             controller=controller, on_infeasible=on_infeasible, metadata=md)
 
     start = time.perf_counter()
-    done = 0
     try:
-        for k in range(n_total):
-            monitored = close_pairs(x, r_mon)  # one tree: the pairs checked and sensed
-            if has_rows:
-                gaps = np.linalg.norm(x[monitored[:, 0]] - x[monitored[:, 1]], axis=1)
-                indptr, indices = adjacency_lists(monitored[gaps <= sc.sensing_radius], n)
-            else:
-                indptr, indices = empty_ptr, empty_idx
-            _formation_errors(arrays["indptr"], arrays["indices"], arrays["data"], arrays["a0"],
-                              x, v, sc.offsets, lead_pos[k], used_vel[k], xi, xi_dot, *cols)
-            bad = kernel(policy, x, v, xi, xi_dot, ax, arrays["agent_data"],
-                         arrays["scalars"], indptr, indices, arrays["centres"], arrays["radii"],
-                         w, delta, status, n_rows, violation, carried)
-            # each agent's shortfall, taken on by its neighbours at the next step
-            # (least_violation only: other policies leave violation at 0; inf is not carried)
-            np.copyto(carried, np.where(np.isfinite(violation), violation, 0.0))
-            if bad and policy == 2:
+        chunk(0, 0)  # compile (or load from the disk cache) before anything is timed
+        timing["compile_s"] = time.perf_counter() - start
+        chunks = Chunks(1, False, max(1, FIRST_CHUNK_AGENT_STEPS // max(n, 1)))
+        k = 0
+        while k < n_total:
+            _, steps_next = chunks.next()
+            k1 = min(n_total, k + steps_next)
+            t0 = time.perf_counter()
+            reached = chunk(k, k1)
+            elapsed = time.perf_counter() - t0
+            if reached < k1 and counts[4]:  # more pairs than room: grow, redo the step
+                lists = buffers(2 * int(counts[4]))
+                counts[4] = 0
+            elif reached < k1:  # the raise policy stopped the run at step `reached`
                 agents = np.flatnonzero(status != 0).tolist()
                 raise InfeasibleStepError(
-                    f"t = {t_grid[k]:g} s: {controller} is infeasible in R^{m} for agent(s) "
-                    f"{[i + 1 for i in agents[:10]]} (indices {agents[:10]})",
-                    agents=agents, time=float(t_grid[k]))
-            series["infeasible"][k] = bad
-            series["largest_violation"][k] = violation.max(initial=0.0)
-            per_agent[4] += status != 0
-            per_agent[7] = np.maximum(per_agent[7], n_rows)
-            state["rows"] += int(n_rows.sum())
-            if keep and k % every == 0:
-                j = k // every
-                rec_w[j], rec_delta[j], rec_status[j] = w, delta, status
-                rec_violation[j] = violation
-            _advance(x, v, w, gain, drift, dt, half_dt2, p_b, v_b, q_b, g, acc, per_agent,
-                     x_old, v_old)
-            gap, hits = _pair_gaps(monitored, x_old, v_old, acc, dt, sc.D_s,
-                                   state["best_pair"], per_agent)
-            series["min_pair_distance"][k] = gap
-            state["best_pair"] = min(state["best_pair"], gap)
-            if hits and state["first_collision"] is None:
-                state["first_collision"] = k
-            state["collisions"] += hits
-            if sc.n_obstacles:
-                gap, hits = _obstacle_gaps(x_old, v_old, acc, arrays["centres"],
-                                           arrays["radii"], dt, sc.D_s,
-                                           state["best_obstacle"], per_agent)
-                series["min_obstacle_clearance"][k] = gap
-                state["best_obstacle"] = min(state["best_obstacle"], gap)
-                state["obstacle_hits"] += hits
-            if keep and (k + 1) % every == 0:
-                rec_x[(k + 1) // every], rec_v[(k + 1) // every] = x, v
-            done = k + 1
-            if k == 0:  # the first step compiles (or loads) the helpers: not timed
-                state["first_step_s"] = time.perf_counter() - start
+                    f"t = {t_grid[reached]:g} s: {controller} is infeasible in R^{m} for "
+                    f"agent(s) {[i + 1 for i in agents[:10]]} (indices {agents[:10]})",
+                    agents=agents, time=float(t_grid[reached]))
+            if reached > k:
+                chunks.done(1, reached - k, elapsed)
+            k = reached
     except BaseException as exc:  # anything, Ctrl-C included: keep the run so far
-        with contextlib.suppress(Exception):
-            exc.partial_result = result(done, time.perf_counter() - start, stopped_by=exc)
+        with contextlib.suppress(Exception):  # the steps the compiled loop completed
+            exc.partial_result = result(int(counts[5]), time.perf_counter() - start,
+                                        stopped_by=exc)
         raise
     return result(n_total, time.perf_counter() - start)
