@@ -97,21 +97,33 @@ class LineLeader:
 
 @dataclass(frozen=True)
 class AxisLeader:
-    """A line scenario's leader as a leader of one axis (positions of shape (K, 1)).
+    """A line scenario's leader as a leader of one axis (positions of shape (K, 1)), or of each.
 
     Parameters
     ----------
     line : callable
         ``line(t) -> (position, velocity)`` with numbers of ``t``'s shape (a line leader such
         as :class:`~safecbf.model.scenario.CosineLeader`).
+    axes : int
+        The line's leader on each of this many axes (1, 2 or 3; default 1).
     """
 
     line: Callable
+    axes: int = 1
+
+    def __post_init__(self):
+        if isinstance(self.axes, bool) or self.axes not in (1, 2, 3):
+            raise ScenarioError(f"axes: got {self.axes!r}, expected 1, 2 or 3",
+                                parameter="leader")
 
     def __call__(self, t):
-        """Return the line's position and velocity with a trailing axis of length 1."""
+        """Return the line's position and velocity with a trailing axis of length ``axes``."""
         pos, vel = self.line(t)
-        return np.asarray(pos, dtype=float)[..., None], np.asarray(vel, dtype=float)[..., None]
+        pos, vel = np.asarray(pos, dtype=float)[..., None], np.asarray(vel, dtype=float)[..., None]
+        if self.axes == 1:
+            return pos, vel
+        reps = (1,) * (pos.ndim - 1) + (self.axes,)
+        return np.tile(pos, reps), np.tile(vel, reps)
 
 
 def _leader_vector(name, value, m=None):

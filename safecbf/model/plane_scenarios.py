@@ -1,4 +1,4 @@
-r"""Teams in the plane, with provenance: an antipodal swap, an obstacle field crossed in formation.
+r"""Teams in the plane, with provenance: an antipodal swap, an obstacle field, a random team.
 
 Beyond the paper (issue 26): every number here is ours, so :data:`PLANE_PROVENANCE` marks
 each parameter ``"reconstructed"`` and :data:`PLANE_REASONS` says why it was chosen, as
@@ -21,7 +21,7 @@ from .plane import LineLeader, PlaneScenario, StillLeader
 from .scenarios import RECON, ring_adjacency
 
 __all__ = ["AGENT", "PLANE_PROVENANCE", "PLANE_REASONS", "antipodal_swap", "entry_radius",
-           "obstacle_field"]
+           "obstacle_field", "random_team"]
 
 #: Bounds and gains every agent of these scenarios shares (per axis where a bound).
 AGENT = {"v": 1.0, "q": 1.5, "g": 1.0, "alpha": 0.1, "beta": 0.0, "k1": 0.5, "k2": 0.5,
@@ -34,15 +34,25 @@ PLANE_PROVENANCE = {name: RECON for name in (
     "alpha", "beta", "k1", "k2", "eps", "lam", "rho", "slack_weight", "D_s",
     "sensing_radius", "obstacles", "T", "dt")}
 PLANE_REASONS = {
-    "N": "the issue's sizes: a swap of 64 agents (16 in the tests), a formation of 32.",
+    "N": "the issue's sizes: a swap of 64 agents (16 in the tests), a formation of 32, a "
+         "random team of 10^4 (10^2 and 10^3 in the bench beside it, fewer in the tests).",
     "geometry": "swap: agents evenly on a circle whose arc between two is 0.5 m (at least "
-                "3 m of radius); field: a 4 x 8 grid 0.6 m apart.",
+                "3 m of radius); field: a 4 x 8 grid 0.6 m apart; random team: a square "
+                "lattice 1.2 m apart, each point moved by up to 0.35 m per axis (seeded), so "
+                "that the density is bounded (about 0.7 agents per m^2, some 7 within the "
+                "sensing radius) and no two start closer than 0.5 m > D_s, centred on the "
+                "origin.",
     "offsets": "swap: each agent's target is its antipode turned by 0.1 rad, so that the "
                "team does not meet in one symmetric jam at the centre (a braking-distance "
-               "QP has no way out of a perfectly symmetric deadlock); field: the grid.",
-    "leader": "swap: still at the origin (the offsets are the targets); field: a straight "
-              "line at 0.3 m/s through the field.",
-    "adjacency": "a ring over the team (the graph must be connected).",
+               "QP has no way out of a perfectly symmetric deadlock); field: the grid; "
+               "random team: its start plus a displacement drawn uniformly in a disc of "
+               "1.5 m (seeded), so that every agent heads for a place near another's and "
+               "neighbours cross paths: their distance rows are active all over the team, "
+               "not only at one jam.",
+    "leader": "swap: still at the origin (the offsets are the targets); field and random "
+              "team: a straight line at 0.3 m/s (the team drifts as it shuffles).",
+    "adjacency": "a ring over the team (the graph must be connected); the random team's "
+                 "ring follows its lattice row by row, so its links are short.",
     "leader_weights": "every agent sees the leader (a_i0 = 1): the formation is anchored.",
     "v": "1 m/s per axis.",
     "q": "1.5 per axis with g = 1: authority 1.5 m/s^2, as the paper's scenarios have.",
@@ -61,8 +71,11 @@ PLANE_REASONS = {
                       "(entry_radius).",
     "obstacles": "field: discs of radius 0.3-0.5 m on the leader's path, drawn with seed 7 "
                  "and kept 1.2 m apart (surface to surface) and off the start.",
-    "T": "swap: 25 s (the swap takes about 15); field: the leader's crossing, 14 m at 0.3 m/s.",
-    "dt": "1 ms, as the paper's scenarios; the bench also runs 10 ms.",
+    "T": "swap: 25 s (the swap takes about 15); field: the leader's crossing, 14 m at 0.3 m/s; "
+         "random team: 10 s, long enough for every agent to reach its place (1.5 m at most, "
+         "at up to 1 m/s per axis).",
+    "dt": "1 ms, as the paper's scenarios; the bench also runs 10 ms; the random team 10 ms "
+          "(10^4 agents: the bench's 1000 steps are the 10 s).",
 }
 
 
@@ -309,3 +322,47 @@ def obstacle_field(n: int = 32, dt: float = 1e-3, T: float | None = None,
         obstacles=np.array(centres).reshape(-1, 2), radii=np.array(radii), D_s=D_S,
         sensing_radius=_sensing(2), T=length / speed if T is None else T, dt=dt,
         name=f"field-{n}", provenance=dict(PLANE_PROVENANCE), **AGENT)
+
+
+def random_team(n: int = 10_000, dt: float = 1e-2, T: float = 10.0,
+                seed: int = 26) -> PlaneScenario:
+    """Return a random team of ``n`` agents in a box, each heading for a place near another's.
+
+    The agents start at rest on a jittered square lattice (1.2 m apart, each point moved by up
+    to 0.35 m per axis), so that the density is bounded whatever ``n`` and no two start within
+    0.5 m (at rest every braking-distance barrier is positive: the start is in QP2's safe set);
+    each agent's offset is its start plus a displacement drawn in a disc of 1.5 m, and the
+    leader moves at 0.3 m/s along the first axis, so the team drifts while its neighbours
+    cross paths (:data:`PLANE_REASONS`).
+
+    Parameters
+    ----------
+    n : int
+        Agents (at least 2).
+    dt, T : float
+        Sampling period and horizon.
+    seed : int
+        Seed of the lattice's jitter and the displacements.
+
+    Returns
+    -------
+    PlaneScenario
+        Named ``"random-{n}"``, every parameter marked reconstructed.
+    """
+    n = _count("n", n, 2)
+    seed = _count("seed", seed, 0)
+    rng = np.random.default_rng(seed)
+    spacing, jitter, reach, speed = 1.2, 0.35, 1.5, 0.3
+    cols = math.ceil(math.sqrt(n))
+    row, col = np.divmod(np.arange(n), cols)
+    lattice = spacing * (np.column_stack([col, row]) - (cols - 1) / 2)
+    start = lattice + rng.uniform(-jitter, jitter, size=(n, 2))
+    angle = rng.uniform(0.0, 2 * math.pi, size=n)
+    length = reach * np.sqrt(rng.uniform(0.0, 1.0, size=n))  # uniform in the disc
+    offsets = start + length[:, None] * np.column_stack([np.cos(angle), np.sin(angle)])
+    bound = spacing * cols / 2 + reach + speed * T + 3.0
+    return PlaneScenario(
+        adjacency=ring_adjacency(n), leader_weights=1.0, x1_0=start, x2_0=0.0,
+        leader=LineLeader([0.0, 0.0], [speed, 0.0]), offsets=offsets, p=bound, D_s=D_S,
+        sensing_radius=_sensing(2), T=T, dt=dt, name=f"random-{n}",
+        provenance=dict(PLANE_PROVENANCE), **AGENT)
