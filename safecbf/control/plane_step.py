@@ -431,8 +431,9 @@ def run_chunk(k0, k1, every, keep, policy, has_rows, r_mon, x, v, lead_pos, used
               rec_delta, rec_status, rec_violation, per_agent, s_pair, s_obstacle,
               s_infeasible, s_violation, counts, bests, xi, xi_dot, col_x, col_v, out_x, out_v,
               w, delta, status, n_rows, violation, carried, x_old, v_old, acc, cells, table,
-              keys, start, order, slot, row, monitored, sensed, indptr, indices, A, b, lam,
-              boxa, boxb, clf_a, wi, dp, dv, work, act, A2, lam2, wide, work2, act2, clf2):
+              keys, grid, start, order, slot, row, low, probe, dims, shifts, monitored, sensed,
+              indptr, indices, A, b, lam, boxa, boxb, clf_a, wi, dp, dv, work, act, A2, lam2,
+              wide, work2, act2, clf2):
     # steps k0 .. k1 - 1; returns the step reached: k1, or the step at which the raise
     # policy stops (before its input is applied) or the pairs outgrow their buffers
     # (counts[4]: how many, before anything of the step is done). counts: collisions,
@@ -442,7 +443,8 @@ def run_chunk(k0, k1, every, keep, policy, has_rows, r_mon, x, v, lead_pos, used
     d_s, sense = scalars[10], scalars[11]
     for k in range(k0, k1):
         # one cell list: the pairs checked between samples and those sensed
-        n_mon = _cell_pairs(x, r_mon, cells, table, keys, start, order, slot, row, monitored)
+        n_mon = _cell_pairs(x, r_mon, cells, table, keys, grid, start, order, slot, row, low,
+                            probe, dims, shifts, monitored)
         if n_mon > monitored.shape[0]:  # no room: the run grows the buffers, redoes step k
             counts[4] = n_mon
             return k
@@ -732,12 +734,15 @@ def cell_pairs(x, radius: float):
     r"""Return every pair of rows of ``x`` within ``radius``, each once (``i < j``): a cell list.
 
     Compiled uniform-grid hashing (:func:`_cell_pairs`): each point goes into the grid cell of
-    side (just above) ``radius`` that holds it, found in an open-addressing table of the cells
-    that are occupied; each point is compared with the points of its own and the
-    :math:`3^m - 1` adjacent cells only. :math:`O(N)` for a team whose density is bounded
-    (every cell holds a bounded number of agents), whatever the box it spreads over. A pair is
-    kept where :math:`\sum_k (x_{ik} - x_{jk})^2 \le r^2`, the test of
-    :meth:`scipy.spatial.cKDTree.query_pairs` (``close_pairs``: the same set, the tests hold).
+    side (just above) ``radius`` that holds it; each point is compared with the points of its
+    own and the :math:`3^m - 1` adjacent cells only. The occupied cells are numbered through
+    a dense array of the grid where the team's box holds at most :data:`DENSE_CELLS_PER_POINT`
+    cells per point, and through an open-addressing hash table otherwise, so that the cost is
+    :math:`O(N)` for a team whose density is bounded (every cell holds a bounded number of
+    agents), whatever the box it spreads over. A pair is kept where
+    :math:`\sum_k (x_{ik} - x_{jk})^2 \le r^2`, the test of
+    :meth:`scipy.spatial.cKDTree.query_pairs` (:func:`close_pairs`: the same set, the tests
+    hold).
 
     Parameters
     ----------
@@ -761,23 +766,31 @@ def cell_pairs(x, radius: float):
         out = np.empty((count, 2), dtype=np.int64)
 
 
+#: The dense grid numbers the occupied cells where the team's box (one cell of margin on every
+#: side) has at most this many cells per point, plus 64; the hash table elsewhere.
+DENSE_CELLS_PER_POINT = 4
+
+
 def cell_workspace(n: int, m: int):
     """Return the cell list's workspaces for ``n`` points in R^m (allocated once per run).
 
     Returns
     -------
     tuple of ndarray
-        ``cells`` (N, m) int64, ``table`` (2^k >= 2N + 2,) int64, ``keys`` (T, m) int64,
-        ``start`` (N + 1,) int64, ``order`` (N,) int64, ``slot`` (N,) int64, ``row`` (N,)
-        int64.
+        ``cells`` (N, m) int64, ``table`` (2^k >= 2N + 2,) int64, ``keys`` (2^k, m) int64,
+        ``grid`` (4N + 64,) int64, ``start`` (N + 1,) int64, ``order``, ``slot``, ``row``
+        (N,) int64, ``low`` (m,), ``probe``, ``dims`` (m,) int64, ``shifts`` (3^m,) int64.
     """
     size = 4
     while size < 2 * n + 2:
         size *= 2
     return (np.empty((n, m), dtype=np.int64), np.empty(size, dtype=np.int64),
-            np.empty((size, m), dtype=np.int64), np.empty(n + 1, dtype=np.int64),
-            np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64),
-            np.empty(n, dtype=np.int64))
+            np.empty((size, m), dtype=np.int64),
+            np.empty(DENSE_CELLS_PER_POINT * n + 64, dtype=np.int64),
+            np.empty(n + 1, dtype=np.int64), np.empty(n, dtype=np.int64),
+            np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64), np.empty(m),
+            np.empty(m, dtype=np.int64), np.empty(m, dtype=np.int64),
+            np.empty(3**m, dtype=np.int64))
 
 
 #: The cells' side over the radius: a hair above 1, so that two points within the radius lie
@@ -811,40 +824,75 @@ def _cell_slot(key, table, keys, mask):
 
 
 @njit(cache=True)
-def _cell_pairs(x, radius, cells, table, keys, start, order, slot_of, row, out):
+def _cell_pairs(x, radius, cells, table, keys, grid, start, order, slot_of, row, low, probe,
+                dims, shifts, out):
     """Write the pairs of ``x`` within ``radius`` into ``out`` (while they fit); their number."""
     n, m = x.shape
     if not radius > 0.0 or n < 2:
         return 0
     r2 = radius * radius
     side = radius * CELL_SIDE
-    low = np.zeros(m)
     for k in range(m):  # cells counted from the team's lowest coordinate on each axis
         lo, hi = math.inf, -math.inf
         for i in range(n):
             if math.isfinite(x[i, k]):
                 lo = min(lo, x[i, k])
                 hi = max(hi, x[i, k])
+        low[k] = lo if lo <= hi else 0.0
         if lo <= hi:
-            low[k] = lo
             side = max(side, (hi - lo) / MAX_CELLS_PER_AXIS)
+    for k in range(m):
+        dims[k] = 1
     for i in range(n):
-        for k in range(m):  # a point that is not finite is within the radius of none
+        for k in range(m):  # one cell of margin: a point's cell numbers start at 1
             u = (x[i, k] - low[k]) / side
-            cells[i, k] = np.int64(math.floor(u)) if math.isfinite(u) else 0
+            c = np.int64(math.floor(u)) + 1 if math.isfinite(u) else 1
+            cells[i, k] = c
+            dims[k] = max(dims[k], c + 2)
+    n_grid = 1.0
+    for k in range(m):
+        n_grid *= dims[k]
+    dense = n_grid <= grid.shape[0]
+    stride = 1
+    for nb in range(3**m):  # the neighbours' offsets in the dense grid: -1, 0, 1 per axis
+        shifts[nb] = 0
+    for k in range(m):
+        for nb in range(3**m):
+            code = nb
+            for _ in range(k):
+                code //= 3
+            shifts[nb] += ((code % 3) - 1) * stride
+        stride *= dims[k]
     mask = table.shape[0] - 1
-    table[:] = -1
+    if dense:
+        for c in range(np.int64(n_grid)):
+            grid[c] = -1
+    else:
+        for s in range(table.shape[0]):
+            table[s] = -1
     n_cells = 0
-    for i in range(n):  # each occupied cell once: its number in the table, its count
-        s = _cell_slot(cells[i], table, keys, mask)
-        if table[s] < 0:
-            table[s] = n_cells
+    for i in range(n):  # each occupied cell once: its number (dense grid or table), its count
+        if dense:
+            s = 0
+            stride = 1
             for k in range(m):
-                keys[s, k] = cells[i, k]
-            start[n_cells] = 0
-            n_cells += 1
-        slot_of[i] = table[s]
-        start[table[s]] += 1
+                s += cells[i, k] * stride
+                stride *= dims[k]
+            if grid[s] < 0:
+                grid[s] = n_cells
+                start[n_cells] = 0
+                n_cells += 1
+            slot_of[i] = grid[s]
+        else:
+            s = _cell_slot(cells[i], table, keys, mask)
+            if table[s] < 0:
+                table[s] = n_cells
+                for k in range(m):
+                    keys[s, k] = cells[i, k]
+                start[n_cells] = 0
+                n_cells += 1
+            slot_of[i] = table[s]
+        start[slot_of[i]] += 1
     total = 0  # a counting sort of the points by cell, ascending within each cell
     for c in range(n_cells):
         count = start[c]
@@ -858,19 +906,26 @@ def _cell_pairs(x, radius, cells, table, keys, start, order, slot_of, row, out):
     for c in range(n_cells, 0, -1):
         start[c] = start[c - 1]
     start[0] = 0
-    probe = np.empty(m, dtype=np.int64)
     count = 0
     for i in range(n):
         found = 0
-        for nb in range(3**m):  # the cell and its neighbours: offsets -1, 0, 1 per axis
-            code = nb
+        home = 0
+        if dense:
+            stride = 1
             for k in range(m):
-                probe[k] = cells[i, k] + (code % 3) - 1
-                code //= 3
-            s = _cell_slot(probe, table, keys, mask)
-            if table[s] < 0:
+                home += cells[i, k] * stride
+                stride *= dims[k]
+        for nb in range(3**m):  # the cell and its neighbours: offsets -1, 0, 1 per axis
+            if dense:
+                c = grid[home + shifts[nb]]
+            else:
+                code = nb
+                for k in range(m):
+                    probe[k] = cells[i, k] + (code % 3) - 1
+                    code //= 3
+                c = table[_cell_slot(probe, table, keys, mask)]
+            if c < 0:
                 continue
-            c = table[s]
             for a in range(start[c], start[c + 1]):
                 j = order[a]
                 if j <= i:
