@@ -28,8 +28,11 @@ Prints, row by row as each is measured:
 6. the plane (:func:`plane_runs`): the antipodal swap of 64 agents and the obstacle field of
    32 at dt = 10 ms (and 1 ms with ``--long``), with their collisions, closest distances and
    infeasible agent-steps measured between samples, and Fig. 3 as a team in R^1 through the
-   plane's run against the line's run; and (:func:`gap_runs`) the corridor with a narrow
-   gap, 16 agents, in the same format;
+   plane's run against the line's run; (:func:`gap_runs`) the corridor with a narrow
+   gap, 16 agents, in the same format; then (:func:`plane_scaling`) the random team of
+   N = 10^2, 10^3, 10^4 agents in R^2 against the line's ring of N, ns per agent-step wall
+   and CPU with a new process's peak memory, and Fig. 3's size as a team in R^2 (and R^1)
+   against the line's run (``--plane``: these rows alone);
 7. a machine reference, a fixed compiled loop's time per element, at the start and at the
    end, and in each run's process just before its warm runs: the column ``x ref`` is the
    run's time over it, comparable between days and between minutes of a shared machine;
@@ -93,6 +96,21 @@ THREADS_REPEATS = 3
 #: :func:`plane_runs`: the plane's scenarios and their sampling periods (``--long`` adds 1 ms),
 #: and the steps of Fig. 3 run as a team in R^1 beside the line's run.
 PLANE_DTS, PLANE_LONG_DTS, PLANE_LINE_STEPS = (1e-2,), (1e-2, 1e-3), 5000
+
+#: :func:`plane_scaling`: the random team's sizes and steps (m = 2, dt = 10 ms), and the
+#: rounds of alternated plane and line runs; fig3's size in R^2 (5 agents, its 50 000 steps).
+PLANE_SIZES = ((100, 1000), (1000, 500), (10_000, 150))
+PLANE_ROUNDS, PLANE_FIG3_STEPS = 2, 50_000
+
+_PLANE_CHILD = r"""
+import json, resource, sys
+from safecbf.model.plane_scenarios import random_team
+from safecbf.run.plane import simulate_plane
+for n in map(int, sys.argv[2:]):  # ascending: the peak so far is this size's
+    simulate_plane(random_team(n), "qp2", steps=int(sys.argv[1]), record="summary")
+    print(json.dumps({"n": n, "peak_mb":
+                      resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}), flush=True)
+"""
 
 #: Runs of at most this many agent-steps time their warm run three times (the median): one
 #: run of a few seconds on this kind of shared machine can take twice as long as the next.
@@ -656,6 +674,122 @@ def plane_runs(dts=PLANE_DTS, line_steps: int = PLANE_LINE_STEPS) -> list[dict]:
     return rows
 
 
+def fig3_in_the_plane(m: int = 2):
+    """Return Fig. 3's team in R^m: the paper's start and leader on every axis, no rows.
+
+    Parameters
+    ----------
+    m : int
+        Axes (1: :meth:`~safecbf.model.plane.PlaneScenario.from_line` itself).
+
+    Returns
+    -------
+    PlaneScenario
+    """
+    from .model.plane import AxisLeader, PlaneScenario
+    from .model.scenarios import paper
+
+    fig3 = paper("fig3")
+    if m == 1:
+        return PlaneScenario.from_line(fig3)
+    x1, x2 = np.asarray(fig3.x1_0), np.asarray(fig3.x2_0)
+    return PlaneScenario.from_line(fig3, x1_0=np.repeat(x1[:, None], m, axis=1),
+                                   x2_0=np.repeat(x2[:, None], m, axis=1),
+                                   leader=AxisLeader(fig3.leader, axes=m),
+                                   name=f"fig3 in R^{m}")
+
+
+def _timed(run) -> tuple[float, float]:
+    w0, c0 = time.perf_counter(), time.process_time()
+    run()
+    return time.perf_counter() - w0, time.process_time() - c0
+
+
+def plane_scaling(sizes=PLANE_SIZES, rounds: int = PLANE_ROUNDS,
+                  fig3_steps: int = PLANE_FIG3_STEPS) -> list[dict]:
+    """Time the plane's run in R^2 against the line's at the same sizes, and its peak memory.
+
+    For each ``(N, steps)`` of ``sizes``: the random team of N agents
+    (:func:`~safecbf.model.plane_scenarios.random_team`, QP2, the default policy, summary)
+    and the line's ring of N agents (:func:`~safecbf.model.scenarios.ring`, QP2, one thread,
+    summary), ``steps`` steps each, alternated ``rounds`` times in this process after a
+    short run of each that compiles or loads it (medians); the peak resident memory of a new
+    process running the random teams in ascending order (``ru_maxrss``, so each size's is
+    the peak up to it, import and compiled code included). Then Fig. 3's size (5 agents,
+    ``fig3_steps`` steps) as a team in R^2 and in R^1 through the plane's run, against the
+    line's run, alternated the same way.
+
+    Returns
+    -------
+    list of dict
+        One per row: ``run``, ``agent_steps``, ``wall_ns`` and ``cpu_ns`` per agent-step
+        (medians), ``line_wall_ns`` and ``line_cpu_ns`` of the line's run beside it,
+        ``peak_mb`` where measured, the plane run's ``rows`` (mean distance rows),
+        ``infeasible`` agent-steps and ``collisions``, and the ``load`` when measured.
+    """
+    from .model.plane_scenarios import random_team
+    from .model.scenarios import paper, ring
+    from .run.driver import simulate
+    from .run.plane import simulate_plane
+
+    peaks = {}
+    child = subprocess.run([sys.executable, "-c", _PLANE_CHILD, "20",
+                            *(str(n) for n, _ in sizes)], capture_output=True, text=True,
+                           check=True).stdout
+    for line in child.strip().splitlines():
+        row = json.loads(line)
+        peaks[row["n"]] = row["peak_mb"]
+    rows = []
+    for n, steps in sizes:
+        team, chain = random_team(n), ring(n, T=steps * 1e-3)
+        simulate_plane(team, "qp2", steps=2, record="summary")
+        simulate(chain, "qp2", steps=2, record="summary", threads=1)
+        times, last = {"plane": [], "line": []}, {}
+
+        def plane_run(team=team, steps=steps, last=last):
+            last["plane"] = simulate_plane(team, "qp2", steps=steps, record="summary")
+
+        def line_run(chain=chain, steps=steps):
+            simulate(chain, "qp2", steps=steps, record="summary", threads=1)
+
+        for _ in range(rounds):
+            times["plane"].append(_timed(plane_run))
+            times["line"].append(_timed(line_run))
+        s = last["plane"].summary()
+        rows.append(_scaling_row(f"random team {n} x {steps}", n * steps, times,
+                                 peak_mb=peaks.get(n), rows=s["mean_distance_rows"],
+                                 infeasible=s["infeasible_agent_steps"],
+                                 collisions=s["collisions"]))
+    fig3 = paper("fig3")
+    plane2, plane1 = fig3_in_the_plane(2), fig3_in_the_plane(1)
+    for sc in (plane2, plane1):
+        simulate_plane(sc, "qp2", on_infeasible="midpoint", steps=2, record="summary")
+    simulate(fig3, "qp2", steps=2, record="summary", threads=1)
+    times = {"plane": [], "plane m=1": [], "line": []}
+    for _ in range(rounds + 1):
+        times["plane"].append(_timed(lambda: simulate_plane(
+            plane2, "qp2", on_infeasible="midpoint", steps=fig3_steps, record="summary")))
+        times["plane m=1"].append(_timed(lambda: simulate_plane(
+            plane1, "qp2", on_infeasible="midpoint", steps=fig3_steps, record="summary")))
+        times["line"].append(_timed(lambda: simulate(fig3, "qp2", steps=fig3_steps,
+                                                     record="summary", threads=1)))
+    rows.append(_scaling_row(f"fig3 size in R^2 5 x {fig3_steps}", 5 * fig3_steps, times,
+                             m1=times["plane m=1"]))
+    return rows
+
+
+def _scaling_row(run: str, agent_steps: int, times: dict, m1=None, **extra) -> dict:
+    def med(v, k):
+        return statistics.median(t[k] for t in v) / agent_steps * 1e9
+
+    row = {"run": run, "agent_steps": agent_steps, "wall_ns": med(times["plane"], 0),
+           "cpu_ns": med(times["plane"], 1), "line_wall_ns": med(times["line"], 0),
+           "line_cpu_ns": med(times["line"], 1), "load": _load(), **extra}
+    if m1 is not None:
+        row.update(m1_wall_ns=med(m1, 0), m1_cpu_ns=med(m1, 1))
+    return row
+
+
 @njit(cache=False)
 def _reference(x, reps):
     total = 0.0
@@ -729,10 +863,17 @@ def main(argv=None) -> int:
     parser.add_argument("--sweep-scenarios", type=int, default=None,
                         help="scenarios in the sweep measurement (default 40; 1000 with "
                              "--long)")
+    parser.add_argument("--plane", action="store_true",
+                        help="only the plane's rows: the swap, the field, fig3 through the "
+                             "plane, the random team of 10^2..10^4 against the line (about "
+                             "a minute)")
     args = parser.parse_args(argv)
     try:
         check_sizes(args.sizes)
-        _print_table(args)
+        if args.plane:
+            _print_plane_only(args)
+        else:
+            _print_table(args)
     except SafeCBFError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -817,6 +958,23 @@ def _print_table(args) -> None:
     _print_plane(out, PLANE_LONG_DTS if args.long else PLANE_DTS)
     _print_gap(out, PLANE_LONG_DTS if args.long else PLANE_DTS)
     _print_centralized(out)
+    _print_plane_scaling(out)
+    out(f"machine reference at the end: {machine_reference():.1f} ns per element  "
+        f"load {_load()}")
+
+
+def _print_plane_only(args) -> None:
+    def out(line: str = "") -> None:
+        print(line, flush=True)
+
+    v = versions()
+    out(f"safecbf benchmark, the plane's rows  python {v['python']}  numpy {v['numpy']}  "
+        f"numba {v['numba']}  {platform.machine()}  {os.cpu_count()} cores  load {_load()} "
+        "(other processes slow every number)")
+    out(f"machine reference at the start: {machine_reference():.1f} ns per element")
+    _print_plane(out, PLANE_LONG_DTS if args.long else PLANE_DTS)
+    _print_gap(out, PLANE_LONG_DTS if args.long else PLANE_DTS)
+    _print_plane_scaling(out)
     out(f"machine reference at the end: {machine_reference():.1f} ns per element  "
         f"load {_load()}")
 
@@ -875,6 +1033,27 @@ def _print_plane(out, dts) -> None:
                      + f" (D_s {r['D_s']:g}) | excess {r['excess']:.1e} | infeasible "
                      f"{r['infeasible_agent_steps']:,}")
         out(head + f" | load {r['load']}")
+
+
+def _print_plane_scaling(out) -> None:
+    out("\nthe plane in R^2 against the line (m = 1) at the same sizes: the random team of N "
+        "agents (QP2, least violation, dt 10 ms) against the line's ring of N (QP2, one "
+        f"thread), summary, medians of {PLANE_ROUNDS} alternated rounds in this process; ns "
+        "per agent-step wall (CPU, time.process_time); peak: a new process's ru_maxrss "
+        "(targets: N = 10^4 <= 1000 ns and <= 2 GB; fig3's size in R^2 within 3x of the line)")
+    for r in plane_scaling():
+        cells = (f"{r['run']:>30} | plane {r['wall_ns']:7.0f} ({r['cpu_ns']:6.0f}) | line "
+                 f"{r['line_wall_ns']:5.0f} ({r['line_cpu_ns']:4.0f}) | plane/line "
+                 f"{r['wall_ns'] / r['line_wall_ns']:5.1f}x "
+                 f"({r['cpu_ns'] / r['line_cpu_ns']:.1f}x)")
+        if "m1_wall_ns" in r:
+            cells += (f" | in R^1 through the plane {r['m1_wall_ns']:4.0f} "
+                      f"({r['m1_cpu_ns']:4.0f}), {r['m1_wall_ns'] / r['line_wall_ns']:.1f}x")
+        else:
+            peak = f"{r['peak_mb']:6.0f} MB" if r.get("peak_mb") is not None else "n/a"
+            cells += (f" | peak {peak} | rows {r['rows']:4.1f} per agent | infeasible "
+                      f"{r['infeasible']:,} | collisions {r['collisions']}")
+        out(cells + f" | load {r['load']}")
 
 
 def _line(label: str, r: dict) -> str:
