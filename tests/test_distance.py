@@ -735,3 +735,24 @@ def test_the_sampled_rows_keep_the_pair_apart_between_samples_and_in_the_safe_se
         tested += 1
         tight += h_end < 1e-3
     assert tested == 300 and tight >= 30, (tested, tight)
+
+
+def test_qp2_sd_asks_both_rows_and_each_binds_somewhere():
+    """sampled_distance_row: (D1) and the period's row have the same normal, so the row is
+    the smaller b of the two; on random pairs each is the smaller at some states."""
+    rng = np.random.default_rng(8)
+    which = []
+    for _ in range(400):
+        st, dt, a_bar = sampled_pair(rng, int(rng.integers(1, 4)))
+        s = D.DistanceInfo(**st)
+        a, b = D.sampled_distance_row(s, dt, a_bar)
+        a1, b1 = D.braking_distance_row(s)
+        a2, b2 = D.sampled_braking_distance_row(s, dt, a_bar)
+        np.testing.assert_array_equal(a, a1)
+        np.testing.assert_array_equal(a, a2)
+        assert b == min(b1, b2)
+        which.append(b1 < b2)
+    assert 5 <= sum(which) <= len(which) - 5, sum(which)  # (D1) is the tighter at most
+    inside = D.DistanceInfo(**{**st, "dp": st["dp"] / np.linalg.norm(st["dp"]) * 0.5 * st["reach"]})
+    with np.errstate(invalid="ignore"):
+        assert not np.isfinite(D.sampled_distance_row(inside, dt, a_bar)[1])  # (D1) is not

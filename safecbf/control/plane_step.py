@@ -82,7 +82,11 @@ PLANE_CONTROLLERS = {
     "clf": ("clf", None),
     "qp1": ("qp1", "exponential_distance_row"),
     "qp2": ("qp2", "braking_distance_row"),
+    "qp2_sd": ("qp2_sd", "sampled_distance_row"),
 }
+#: The distance row families that judge a whole held period (they take the sampling period
+#: and the pair's acceleration bound besides the information; mathematics §11).
+PERIOD_FAMILIES = ("sampled_braking_distance_row", "sampled_distance_row")
 #: What an agent applies where its QP has no solution (the first three are the line's
 #: POLICIES, same indices; "least_violation" is the plane's own, mathematics §11).
 PLANE_POLICIES = ("midpoint", "brake", "raise", "least_violation")
@@ -134,11 +138,12 @@ def _keep(a_row, b_row, w_max):
 
 
 @njit(cache=CACHE, error_model="numpy")
-def _add_distance_row(s, shortfall, least_violation, w_max, A, b, r):
+def _add_distance_row(s, dt, a_bar, shortfall, least_violation, w_max, A, b, r):
     # agent i's row of one neighbour or obstacle (the overlap row (D4) inside the safety
     # distance, under least violation), less the shortfall it takes on, written as row r
-    # unless the box implies it; returns (kept, inside the safety distance)
-    a_row, b_row = DISTANCE_ROW(s)
+    # unless the box implies it; returns (kept, inside the safety distance). dt and a_bar
+    # (the pair's acceleration bound) are for the families that judge a held period.
+    a_row, b_row = DISTANCE_ROW(s, dt, a_bar)
     inside = False
     if not math.isfinite(b_row) and least_violation:
         inside = True
@@ -238,7 +243,8 @@ def step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, 
                 s = D.DistanceInfo(dp, dv, agent_data[2, i], agent_data[2, j],
                                    agent_data[0, i], f_hat_i, d_s, sr2, sr3, sr4)
                 # the neighbour's shortfall last step: taken on
-                kept, inside = _add_distance_row(s, carried[j] if carried[j] > 0.0 else 0.0,
+                kept, inside = _add_distance_row(s, sdt, agent_data[3, i] + agent_data[3, j],
+                                                 carried[j] if carried[j] > 0.0 else 0.0,
                                                  policy == 3, axis_data[2, i], A, b,
                                                  N_ROWS * m + n_dist)
                 n_dist += kept
@@ -252,8 +258,9 @@ def step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, 
                 if math.sqrt(gap) - radii[o] <= sense:
                     s = D.DistanceInfo(dp, dv, agent_data[2, i], 0.0, agent_data[0, i],
                                        f_hat_i, radii[o] + d_s, sr2, sr3, sr4)
-                    kept, inside = _add_distance_row(s, 0.0, policy == 3, axis_data[2, i], A,
-                                                     b, N_ROWS * m + n_dist)
+                    kept, inside = _add_distance_row(s, sdt, agent_data[3, i], 0.0,
+                                                     policy == 3, axis_data[2, i], A, b,
+                                                     N_ROWS * m + n_dist)
                     n_dist += kept
                     overlap = overlap or inside
         n_rows[i] = n_dist
@@ -517,7 +524,7 @@ def module_text(controller: str) -> str:
 
     Parameters
     ----------
-    controller : {"clf", "qp1", "qp2"}
+    controller : {"clf", "qp1", "qp2", "qp2_sd"}
 
     Returns
     -------
@@ -526,7 +533,12 @@ def module_text(controller: str) -> str:
     _, family = PLANE_CONTROLLERS[check_plane_controller(controller)]
     header = HEADER.format(sources=_sources_hash(), distance_rows=family is not None,
                            lv_scale=LV_SCALE)
-    pick = f"DISTANCE_ROW = D.{family}\n" if family else "DISTANCE_ROW = D.braking_distance_row\n"
+    if family in PERIOD_FAMILIES:
+        pick = f"DISTANCE_ROW = D.{family}\n"
+    else:  # a family of the information alone (none: a stand-in no step calls)
+        pick = (f"\n\n@njit(cache=CACHE, error_model=\"numpy\")\n"
+                f"def DISTANCE_ROW(s, dt, a_bar):\n"
+                f"    return D.{family or 'braking_distance_row'}(s)\n")
     return header + pick + STEP_TEMPLATE + RUN_TEMPLATE
 
 
@@ -589,6 +601,7 @@ def plane_module(controller: str) -> pytypes.ModuleType:
                  C.tuple_difference, exact.closed_form, exact.solve_agent_qp,
                  exact.within_allowance, policies.fallback_input, policies.implied_slack,
                  D.DistanceInfo, D.braking_distance_row, D.exponential_distance_row,
+                 D.sampled_braking_distance_row, D.sampled_distance_row,
                  active_set.solve_agent_into, D.held_gap, C.held_motion,
                  C.consensus_errors_csr, _cell_pairs, _counting_lists)
         try:
@@ -610,9 +623,10 @@ def plane_arrays(scenario) -> dict:
     Returns
     -------
     dict
-        ``axis_data`` (5, N, m): p, v, q g, f_hat, gamma per axis; ``agent_data`` (3, N):
-        alpha, beta and the distance rows' usable deceleration; ``scalars`` (12,): k1, k2,
-        eps, lam, rho1..rho4, slack weight, dt, D_s, sensing radius; ``centres`` (K, m),
+        ``axis_data`` (5, N, m): p, v, q g, f_hat, gamma per axis; ``agent_data`` (4, N):
+        alpha, beta, the distance rows' usable deceleration and the bound on the norm of
+        the agent's acceleration (``PlaneScenario.acceleration_bound``); ``scalars`` (12,):
+        k1, k2, eps, lam, rho1..rho4, slack weight, dt, D_s, sensing radius; ``centres`` (K, m),
         ``radii`` (K,); the Laplacian's ``indptr, indices, data`` (sorted, as the line's)
         and the leader weights ``a0``.
     """
@@ -621,7 +635,8 @@ def plane_arrays(scenario) -> dict:
     sc = scenario
     L = canonical_laplacian(sc)
     axis = np.ascontiguousarray(np.stack([sc.p, sc.v, sc.w_max, sc.f_hat, sc.gamma]))
-    agent = np.ascontiguousarray(np.stack([sc.alpha, sc.beta, sc.gamma_distance]))
+    agent = np.ascontiguousarray(np.stack([sc.alpha, sc.beta, sc.gamma_distance,
+                                           sc.acceleration_bound]))
     scalars = np.array([sc.k1, sc.k2, sc.eps, sc.lam, *sc.rho, sc.slack_weight, sc.dt, sc.D_s,
                         sc.sensing_radius], dtype=float)
     return {"axis_data": axis, "agent_data": agent, "scalars": scalars,

@@ -240,7 +240,8 @@ def cvxpy_problem(scenario, controller: str, agent: int, x1, x2, t: float = 0.0)
 
 #: The equation of each plane distance family (mathematics §10), for the constraints' names.
 _DISTANCE_EQUATIONS = {"braking_distance_row": "braking distance (D1)",
-                       "exponential_distance_row": "exponential distance (D3)"}
+                       "exponential_distance_row": "exponential distance (D3)",
+                       "sampled_distance_row": "braking distance (D1) and over the period"}
 
 
 def _plane_state(name: str, value, n: int, m: int) -> np.ndarray:
@@ -341,13 +342,14 @@ def plane_cvxpy_problem(scenario, controller: str, agent: int, x, v, t: float = 
         # the exponential rows are defined within the safety distance (the compiled step
         # solves QP1 there); the braking-distance rows are not: such a state is refused
         inside = family == "exponential_distance_row"
+        acc = sc.acceleration_bound  # the pair's bound is the sum (§11; period rows only)
         for j, s in _plane_neighbours(sc, i, x, v, inside):
-            a, b = _plane_row(family, s)
+            a, b = _plane_row(family, s, sc.dt, acc[i] + acc[j])
             name = f"neighbour {j + 1}: {what} >= 0"
             rows[name] = (np.asarray(a, dtype=float), float(b) - float(carried[j]))
             named[name] = a @ w + (b - carried[j]) >= 0
         for o, s in _plane_obstacles(sc, i, x, v, inside):
-            a, b = _plane_row(family, s)
+            a, b = _plane_row(family, s, sc.dt, acc[i])
             name = f"obstacle {o + 1}: {what} >= 0"
             rows[name] = (np.asarray(a, dtype=float), float(b))
             named[name] = a @ w + b >= 0
@@ -450,10 +452,17 @@ def _plane_obstacles(sc, i, x, v, inside=False):
                                      inside=inside)
 
 
-def _plane_row(family, s):
-    """Return the distance family's row (a, b) of one DistanceInfo (looked up when called)."""
-    from ..model import distance as D
+def _plane_row(family, s, dt=None, a_bar=None):
+    """Return the distance family's row (a, b) of one DistanceInfo (looked up when called).
 
+    A family that judges a held period also takes the sampling period and the pair's
+    acceleration bound.
+    """
+    from ..model import distance as D
+    from .plane_step import PERIOD_FAMILIES
+
+    if family in PERIOD_FAMILIES:
+        return getattr(D, family)(s, dt, a_bar)
     return getattr(D, family)(s)
 
 
@@ -538,6 +547,13 @@ def plane_team_cvxpy_problem(scenario, controller: str, x, v, t: float = 0.0):
     import cvxpy as cp
 
     sc, box, family, (n, m) = _plane_arguments(scenario, controller)
+    from .plane_step import PERIOD_FAMILIES
+
+    if family in PERIOD_FAMILIES:  # two conditions per pair in one row: no joint row of it
+        raise ScenarioError(f"controller: got {controller!r}, expected 'clf', 'qp1' or 'qp2' "
+                            "(the team problem writes each pair's condition once; qp2_sd's "
+                            "row is two conditions, the smaller b of each agent)",
+                            parameter="controller")
     x, v = _plane_state("x", x, n, m), _plane_state("v", v, n, m)
     infos = _plane_axis_infos(sc, x, v, t, range(n))
     w, delta = cp.Variable((n, m), name="w"), cp.Variable(n, name="delta")

@@ -26,6 +26,7 @@ function                              condition
 :func:`exponential_distance_row`      :math:`\dot\psi_1 + \rho_3\psi_1 \ge 0`, agent i's share
 :func:`overlap_row`                   inside the safety distance: push apart at :math:`\gamma_i`
 :func:`sampled_braking_distance_row`  over one held period (§11), agent i's share
+:func:`sampled_distance_row`          both of the above (``qp2_sd`` in the plane)
 ====================================  ==============================================
 
 A neighbour and an obstacle are one barrier: an obstacle is a neighbour that never brakes
@@ -84,6 +85,7 @@ __all__ = [
     "responsibility",
     "sampled_braking_distance_row",
     "sampled_distance_barrier",
+    "sampled_distance_row",
     "sampled_distance_bound",
     "sampled_distance_margin",
     "times",
@@ -451,6 +453,33 @@ def sampled_braking_distance_row(s: DistanceInfo, dt, a_bar):
     room = d - sampled_distance_bound(s, dt, a_bar) - eps * eps / (2 * gamma_s) + rate * dt / 2
     need = (-braking_end_velocity(room, dt, gamma_s) - rate) / dt
     return n, inner(n, s.f_hat) - s.alpha * norm1(n) - responsibility(s) * need
+
+
+@jittable
+def sampled_distance_row(s: DistanceInfo, dt, a_bar):
+    r"""Return the distance row of ``qp2_sd`` in the plane: (D1) and the period's at once (§11).
+
+    :func:`braking_distance_row` and :func:`sampled_braking_distance_row` have the same
+    normal :math:`\hat n`, so asking both is one row with the smaller ``b``. The period's row
+    carries the guarantee between samples; (D1)'s decay term :math:`\rho_4 h_{ij}` slows the
+    approach long before the braking distance, which the period's row alone does not (it
+    lets a pair ride its boundary, where a step made infeasible by a squeeze has no room).
+    Not finite where (D1) is not (a pair within the safety distance).
+
+    Parameters
+    ----------
+    s : DistanceInfo
+    dt, a_bar : float
+        As :func:`sampled_distance_bound`.
+
+    Returns
+    -------
+    a : ndarray, shape (m,) or (K, m)
+    b : float or ndarray, shape (K,)
+    """
+    a, b_decay = braking_distance_row(s)
+    _, b_period = sampled_braking_distance_row(s, dt, a_bar)
+    return a, np.minimum(b_decay, b_period)
 
 
 @jittable

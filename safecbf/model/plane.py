@@ -491,6 +491,77 @@ class PlaneScenario:
                                     f"fast: got h_ij(0) = {h:g}, expected >= 0 (they cannot "
                                     "brake before D_s)", parameter="x2_0", agent=int(i))
 
+    def sampling_bound(self) -> np.ndarray:
+        r"""Return each agent's longest sampling period for ``qp2_sd``'s box rows, shape (N,).
+
+        §9's :math:`\Delta t^{\max}` (:func:`~safecbf.model.constraints.sampling_bound`) of
+        every axis, the least over the axes: for :math:`\Delta t` within it each axis's rows
+        (S1)-(S3) and (9) leave an input at every state of the sampled safe set. The
+        distance rows have no such bound (§11: feasibility with neighbours is not proved).
+        """
+        from types import SimpleNamespace
+
+        from .constraints import sampling_bound
+
+        axes = SimpleNamespace(w_max=self.w_max, alpha=self.alpha[:, None],
+                               beta=self.beta[:, None], gamma=self.gamma, v=self.v, p=self.p)
+        return sampling_bound(axes).min(axis=1)
+
+    def check_sampled_start(self) -> None:
+        r"""Refuse a start outside ``qp2_sd``'s sampled safe sets (its guarantee's start).
+
+        Every axis of every agent in §9's sampled safe set :math:`S_{\Delta t}`, and every
+        pair within the sensing radius and every obstacle whose surface is within it with
+        :func:`~safecbf.model.distance.sampled_distance_barrier` :math:`\ge 0` (§11).
+
+        Raises
+        ------
+        ScenarioError
+            Naming the agent (and the other, or the axis) and the value.
+        """
+        from . import constraints as C
+        from . import distance as D
+
+        n = self.n_agents
+        info = C.LocalInfo(self.x1_0, self.x2_0, 0.0, 0.0, self.p, self.v, self.w_max,
+                           self.alpha[:, None], self.f_hat, self.gamma, self.lam, *self.rho,
+                           self.beta[:, None], self.dt)
+        bad = np.argwhere(~C.in_sampled_safe_set(info))
+        if bad.size:
+            i, k = (int(x) for x in bad[0])
+            raise ScenarioError(
+                f"x1_0: agent {i + 1} (index {i}), axis {k + 1}: the state (p, v) = "
+                f"({self.x1_0[i, k]:g}, {self.x2_0[i, k]:g}) is outside qp2_sd's sampled safe "
+                f"set at dt = {self.dt:g} (mathematics §9); expected a state its guarantee "
+                "starts from", parameter="x1_0", agent=i)
+        if self.sensing_radius == 0:
+            return
+        from scipy.spatial import cKDTree
+
+        x1, x2, gam, acc = self.x1_0, self.x2_0, self.gamma_distance, self.acceleration_bound
+        for i, j in cKDTree(x1).query_pairs(self.sensing_radius, output_type="ndarray"):
+            s = pair_info(i, j, x1[i], x2[i], x1[j], x2[j], gam[i], gam[j], self.alpha[i],
+                          self.f_hat[i], self.D_s)
+            h = float(D.sampled_distance_barrier(s, self.dt, acc[i] + acc[j]))
+            if not h >= 0:
+                raise ScenarioError(f"x2_0: agents {i + 1} and {j + 1} start too close or "
+                                    f"closing in too fast for qp2_sd: got h^s_ij(0) = {h:g}, "
+                                    f"expected >= 0 (mathematics §11)", parameter="x2_0",
+                                    agent=int(i))
+        for i in range(n):
+            for o in range(self.n_obstacles):
+                if np.linalg.norm(x1[i] - self.obstacles[o]) - self.radii[o] > \
+                        self.sensing_radius:
+                    continue
+                s = D.obstacle_info(i, o, x1[i], x2[i], self.obstacles[o], self.radii[o],
+                                    gam[i], self.alpha[i], self.f_hat[i], self.D_s)
+                h = float(D.sampled_distance_barrier(s, self.dt, acc[i]))
+                if not h >= 0:
+                    raise ScenarioError(f"x2_0: agent {i + 1} starts too close to obstacle "
+                                        f"{o + 1} or closing in too fast for qp2_sd: got "
+                                        f"h^s(0) = {h:g}, expected >= 0 (mathematics §11)",
+                                        parameter="x2_0", agent=i)
+
     # ------------------------------------------------------------------ the leader
     def leader_state(self, t):
         """Return the leader's position and velocity at ``t``, checked.
@@ -633,6 +704,17 @@ class PlaneScenario:
         of them (for equal bounds on every axis it is the paper's :math:`\gamma_i`).
         """
         return usable_deceleration(self.w_max.min(axis=1), self.alpha, self.beta)
+
+    @property
+    def acceleration_bound(self) -> np.ndarray:
+        r"""Bound on the norm of each agent's acceleration, shape (N,).
+
+        :math:`\bar a_i = \big(\sum_k (q_{ik}g_i + \alpha_i + \beta_i)^2\big)^{1/2}`: every
+        input in the box and every drift in the band give
+        :math:`\|\ddot p_i\| \le \bar a_i`. A pair's bound is the sum of its two
+        agents' (§11's :math:`\bar a`; :func:`~safecbf.model.distance.sampled_distance_bound`).
+        """
+        return np.sqrt(((self.w_max + (self.alpha + self.beta)[:, None]) ** 2).sum(axis=1))
 
     def to_dict(self) -> dict:
         """Return a JSON-serialisable description (graph as an edge list, leader as repr)."""

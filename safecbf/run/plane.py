@@ -51,6 +51,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -63,7 +64,7 @@ from ..control.plane_step import (
     plane_arrays,
     plane_module,
 )
-from ..errors import InfeasibleStepError, ScenarioError
+from ..errors import InfeasibleStepError, SamplingBoundWarning, ScenarioError
 from ..model.distance import held_gap
 from ..model.plane import PlaneScenario
 from ..model.scenario import check_memory
@@ -238,16 +239,47 @@ def _check_choice(name, value, choices):
                             parameter=name)
 
 
+def _check_sampled(sc: PlaneScenario, controller: str, beyond: bool) -> str | None:
+    """Check a ``qp2_sd`` run's preconditions; return the warning's sentence, if any.
+
+    A dt above the box rows' bound is refused (or, asked, warned about); a start outside the
+    sampled safe sets is refused.
+    """
+    if not isinstance(beyond, bool | np.bool_):
+        raise ScenarioError(f"beyond_sampling_bound = {beyond!r}, expected True or False",
+                            parameter="beyond_sampling_bound")
+    if controller != "qp2_sd":
+        return None
+    sc.check_sampled_start()
+    bound = sc.sampling_bound()
+    over = np.flatnonzero(sc.dt > bound)
+    if not over.size:
+        return None
+    i = int(over[0])
+    text = (f"dt = {sc.dt:g} s is above qp2_sd's guaranteed sampling period for agent {i + 1} "
+            f"(index {i}): Delta t_max = {bound[i]:.6g} s (mathematics §9, "
+            "PlaneScenario.sampling_bound)")
+    if not beyond:
+        raise ScenarioError(text + "; expected dt <= Delta t_max, or "
+                            "beyond_sampling_bound=True to run without the guarantee",
+                            parameter="dt", agent=i)
+    text += "; running without the guarantee (beyond_sampling_bound=True)"
+    warnings.warn(text, SamplingBoundWarning, stacklevel=3)
+    return text
+
+
 def simulate_plane(scenario: PlaneScenario, controller: str = "qp2",
                    on_infeasible: str = "least_violation", steps: int | None = None,
-                   record: str = "states", record_every: int = 1) -> PlaneResult:
+                   record: str = "states", record_every: int = 1,
+                   beyond_sampling_bound: bool = False) -> PlaneResult:
     """Simulate a team in R^m on ``[0, T]`` (the sampled-data closed loop, exact held motion).
 
     Parameters
     ----------
     scenario : PlaneScenario
-    controller : {"qp2", "qp1", "clf"}
-        Box rows per axis and distance rows (:data:`~safecbf.control.plane_step.PLANE_CONTROLLERS`).
+    controller : {"qp2", "qp1", "clf", "qp2_sd"}
+        Box rows per axis and distance rows (:data:`~safecbf.control.plane_step.PLANE_CONTROLLERS`);
+        ``"qp2_sd"``: §9's rows per axis and §11's distance rows over a held period.
     on_infeasible : {"least_violation", "brake", "midpoint", "raise"}
         What an agent applies where its QP has no solution (default: the input of the box
         rows that violates the distance rows least, its shortfall taken on by the neighbours
@@ -259,6 +291,10 @@ def simulate_plane(scenario: PlaneScenario, controller: str = "qp2",
         Keep the states, inputs and statuses, or only the accumulators and series.
     record_every : int
         Keep every k-th sample and step.
+    beyond_sampling_bound : bool
+        ``qp2_sd`` only: run a sampling period above the box rows' guaranteed bound
+        (:meth:`~safecbf.model.plane.PlaneScenario.sampling_bound`) with a warning, issued
+        once and kept in ``metadata["warnings"]``, instead of refusing it.
 
     Returns
     -------
@@ -292,6 +328,7 @@ def simulate_plane(scenario: PlaneScenario, controller: str = "qp2",
         n_total = int(steps)
     if controller == "qp2":
         sc.check_braking_start()
+    warning = _check_sampled(sc, controller, beyond_sampling_bound)
     n, m = sc.n_agents, sc.n_axes
     every = int(record_every)
     keep = record == "states"
@@ -380,7 +417,7 @@ def simulate_plane(scenario: PlaneScenario, controller: str = "qp2",
               "final_formation_error_max": float(np.max(np.linalg.norm(x - target, axis=1))),
               "wall_time_s": wall, "setup_time_s": setup_s + timing["compile_s"],
               "ns_per_agent_step": 1e9 * (wall - timing["compile_s"]) / max(1, k_done * n),
-              "provenance": dict(sc.provenance)}
+              "provenance": dict(sc.provenance), "warnings": [warning] if warning else []}
         if stopped_by is not None:
             md["stopped_by"] = f"{type(stopped_by).__name__}: {stopped_by}"[:500]
         return PlaneResult(
