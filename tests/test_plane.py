@@ -294,6 +294,8 @@ def test_the_step_kernel_is_compiled_once_per_controller():
 def test_the_plane_animation_draws_each_runs_own_verdicts(swap16_brake):
     """plots.animate_plane: a frame shows the run's positions, outlines in red exactly the
     agents infeasible at that step, and counts the periods below D_s from the run's series."""
+    import gc
+
     import matplotlib.pyplot as plt
 
     from safecbf.pages import plots
@@ -312,6 +314,8 @@ def test_the_plane_animation_draws_each_runs_own_verdicts(swap16_brake):
         below = int(np.count_nonzero(run.series["min_pair_distance"][:k] < sc.D_s))
         assert f"t = {run.t[k]:4.1f} s: {int(red.sum())} infeasible" in stamp.get_text()
         assert f"{below} periods below D_s so far" in stamp.get_text()
+    del anim, discs, stamps
+    gc.collect()  # its warning about frames never rendered is raised here, under the filter
     html = plots.offline_jshtml(plots.animate_plane({"brake": run}, sc, frames=2, dpi=20))
     assert html.count("data:image/png;base64,") == 2
     plt.close("all")
