@@ -3,8 +3,9 @@
 :func:`~safecbf.control.plane_step.cell_pairs` returns the same set as
 :meth:`scipy.spatial.cKDTree.query_pairs` (every pair at distance <= r, each once, i < j) on
 random teams in R^1, R^2 and R^3, on points exactly at distance r, duplicates, a team in one
-cell, a team spread far wider than its radius, and N = 0, 1, 2; sorted by i, then j. Its
-cost grows as N, not N^2, for a team whose density is bounded.
+cell, a team spread far wider than its radius, and N = 0, 1, 2; sorted by i, then j; through
+the grid (dense or hashed) and pair by pair (the small teams' way) alike. Its cost grows as N,
+not N^2, for a team whose density is bounded.
 """
 
 import time
@@ -25,6 +26,8 @@ def kd_set(x, r):
 def check(x, r):
     got = cell_pairs(x, r)
     assert got.dtype == np.int64 and got.shape[1:] == (2,)
+    for brute_below in (0, 10**9):  # through the grid always, pair by pair always
+        assert np.array_equal(cell_pairs(x, r, brute_below=brute_below), got)
     pairs = list(map(tuple, got.tolist()))
     assert pairs == sorted(pairs), "not sorted by i, then j"
     assert len(pairs) == len(set(pairs)), "a pair twice"

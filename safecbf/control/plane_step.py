@@ -745,7 +745,7 @@ def _counting_lists(pairs, indptr, indices):
             indices[b + 1] = v
 
 
-def cell_pairs(x, radius: float):
+def cell_pairs(x, radius: float, brute_below: int | None = None):
     r"""Return every pair of rows of ``x`` within ``radius``, each once (``i < j``): a cell list.
 
     Compiled uniform-grid hashing (:func:`_cell_pairs`): each point goes into the grid cell of
@@ -764,6 +764,8 @@ def cell_pairs(x, radius: float):
     x : ndarray, shape (N, m)
     radius : float
         0 or less: no pairs.
+    brute_below : int, optional
+        Teams of fewer points are compared pair by pair (default :data:`SMALL_TEAM`).
 
     Returns
     -------
@@ -774,13 +776,16 @@ def cell_pairs(x, radius: float):
     n = x.shape[0]
     ws = cell_workspace(n, x.shape[1])
     out = np.empty((max(16, 4 * n), 2), dtype=np.int64)
+    brute = -1 if brute_below is None else int(brute_below)
     while True:
-        count = _cell_pairs(x, float(radius), *ws, out)
+        count = _cell_pairs(x, float(radius), *ws, out, brute)
         if count <= out.shape[0]:
             return out[:count].copy()
         out = np.empty((count, 2), dtype=np.int64)
 
 
+#: Teams of fewer agents are compared pair by pair, not through the grid.
+SMALL_TEAM = 24
 #: The dense grid numbers the occupied cells where the team's box (one cell of margin on every
 #: side) has at most this many cells per point, plus 64; the hash table elsewhere.
 DENSE_CELLS_PER_POINT = 4
@@ -840,12 +845,31 @@ def _cell_slot(key, table, keys, mask):
 
 @njit(cache=True)
 def _cell_pairs(x, radius, cells, table, keys, grid, start, order, slot_of, row, low, probe,
-                dims, shifts, out):
-    """Write the pairs of ``x`` within ``radius`` into ``out`` (while they fit); their number."""
+                dims, shifts, out, brute_below=-1):
+    """Write the pairs of ``x`` within ``radius`` into ``out`` (while they fit); their number.
+
+    A team of fewer than ``brute_below`` points (-1: :data:`SMALL_TEAM`, read here so that the
+    source key of the modules calling this sees it) is compared pair by pair (the same test,
+    the same order): a grid costs more than the 10 pairs of 5 agents.
+    """
     n, m = x.shape
     if not radius > 0.0 or n < 2:
         return 0
     r2 = radius * radius
+    if n < (SMALL_TEAM if brute_below < 0 else brute_below):
+        count = 0
+        for i in range(n):
+            for j in range(i + 1, n):
+                d2 = 0.0
+                for k in range(m):
+                    d = x[i, k] - x[j, k]
+                    d2 += d * d
+                if d2 <= r2:
+                    if count < out.shape[0]:
+                        out[count, 0] = i
+                        out[count, 1] = j
+                    count += 1
+        return count
     side = radius * CELL_SIDE
     for k in range(m):  # cells counted from the team's lowest coordinate on each axis
         lo, hi = math.inf, -math.inf
