@@ -235,3 +235,24 @@ def test_buffers_too_small_for_the_pairs_grow_and_the_step_is_redone(monkeypatch
     for name in ("x", "v", "w", "delta", "status", "violation", "per_agent"):
         assert same(getattr(tight, name), getattr(roomy, name)), name
     assert tight.metadata["distance_rows_total"] == roomy.metadata["distance_rows_total"] > 0
+
+
+def test_the_loop_is_in_the_generated_module_whose_name_hashes_what_it_calls(monkeypatch):
+    from safecbf.control import codegen, plane_step
+    from safecbf.model import constraints as C
+    from safecbf.model import distance as D
+
+    text = plane_step.module_text("qp2")
+    assert "def run_chunk(" in text and "def step_into(" in text
+    roots = plane_step.module_roots("qp2")
+    for fn in (D.held_gap, C.held_motion, C.consensus_errors_csr, plane_step._cell_pairs,
+               plane_step._counting_lists):
+        assert fn in roots
+    name = codegen.module_name("plane", "qp2", text, roots)
+    assert plane_module("qp2").__name__ == name
+    monkeypatch.setattr(plane_step, "RUN_TEMPLATE",
+                        plane_step.RUN_TEMPLATE.replace("counts[5] = k + 1", "counts[5] = k+1"))
+    edited = plane_step.module_text("qp2")
+    assert edited != text and codegen.module_name("plane", "qp2", edited, roots) != name
+    # the cell list's own source is hashed: its threshold is read in its body
+    assert "SMALL_TEAM" in plane_step._cell_pairs.py_func.__code__.co_names

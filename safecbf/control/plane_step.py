@@ -73,8 +73,8 @@ from .rows import CONTROLLERS
 
 __all__ = ["PLANE_CONTROLLERS", "PLANE_POLICIES", "RUN_TEMPLATE", "STEP_TEMPLATE",
            "adjacency_lists", "cell_pairs", "cell_workspace", "check_plane_controller",
-           "close_pairs", "module_text", "neighbours", "plane_arrays", "plane_module",
-           "step_kernel"]
+           "close_pairs", "module_roots", "module_text", "neighbours", "plane_arrays",
+           "plane_module", "step_kernel"]
 
 #: The plane's controllers: each axis's box rows (a key of
 #: :data:`~safecbf.control.rows.CONTROLLERS`) and the distance row family (None: no rows).
@@ -581,6 +581,23 @@ def step_kernel(controller: str):
     return plane_module(controller).step
 
 
+def module_roots(controller: str) -> tuple:
+    """Return the functions whose source (recursively) the generated module's name hashes.
+
+    The controller's rows function first, then what the step and the run's loop call: the
+    model's conditions and held motion, the closed form, the policies, the distance rows, the
+    active set, the held gap, the cell list and the neighbour lists.
+    """
+    box, _ = PLANE_CONTROLLERS[check_plane_controller(controller)]
+    return (CONTROLLERS[box].rows, C.desired_velocity, C.clf_condition, C.LocalInfo,
+            C.tuple_difference, exact.closed_form, exact.solve_agent_qp,
+            exact.within_allowance, policies.fallback_input, policies.implied_slack,
+            D.DistanceInfo, D.braking_distance_row, D.exponential_distance_row,
+            D.sampled_braking_distance_row, D.sampled_distance_row,
+            active_set.solve_agent_into, D.held_gap, C.held_motion, C.consensus_errors_csr,
+            _cell_pairs, _counting_lists)
+
+
 def plane_module(controller: str) -> pytypes.ModuleType:
     """Return the generated module of ``controller`` (compiled or loaded on first use).
 
@@ -597,13 +614,7 @@ def plane_module(controller: str) -> pytypes.ModuleType:
     if mod is None:
         ctrl = CONTROLLERS[box]
         text = module_text(controller)
-        roots = (ctrl.rows, C.desired_velocity, C.clf_condition, C.LocalInfo,
-                 C.tuple_difference, exact.closed_form, exact.solve_agent_qp,
-                 exact.within_allowance, policies.fallback_input, policies.implied_slack,
-                 D.DistanceInfo, D.braking_distance_row, D.exponential_distance_row,
-                 D.sampled_braking_distance_row, D.sampled_distance_row,
-                 active_set.solve_agent_into, D.held_gap, C.held_motion,
-                 C.consensus_errors_csr, _cell_pairs, _counting_lists)
+        roots = module_roots(controller)
         try:
             mod = codegen.generated_module("plane", controller, text, roots, ctrl.rows,
                                            len(ctrl.row_names))

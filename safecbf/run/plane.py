@@ -143,7 +143,8 @@ class PlaneResult:
         Accumulators over every step (:data:`PER_AGENT_ROWS`): each agent's largest excess
         over its bounds (any axis), infeasible steps, most distance rows in one step, and
         its smallest pair distance and obstacle clearance among the periods judged (exact
-        where it is below the run's smallest so far or ``D_s``; the run's minima in
+        where it is below the run's smallest so far or ``D_s``; pairs are judged in
+        ascending ``(i, j)`` order, agents in index order; the run's minima in
         :meth:`summary` are exact).
     series : dict of ndarray, shape (steps,)
         ``min_pair_distance`` and ``min_obstacle_clearance`` of each period (inf where no
