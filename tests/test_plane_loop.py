@@ -192,6 +192,18 @@ def test_the_other_controllers_loops_are_the_python_loop(controller):
                 reference_loop(sc, controller, "least_violation", steps=800))
 
 
+def test_a_team_in_r3_with_a_known_drift_and_a_ball_loops_alike():
+    from test_plane_reference import small_team_3d
+
+    sc = small_team_3d()
+    ref = reference_loop(sc, "qp2", "least_violation")
+    assert ref["state"]["rows"] > 0 and math.isfinite(ref["state"]["best_obstacle"])
+    check_equal(run(sc, "qp2", "least_violation")[0], ref)
+    heavy = dataclasses.replace(sc, true_mass=np.full(sc.n_agents, 0.985), name="team-3d-mass")
+    check_equal(run(heavy, "qp2", "brake", steps=400)[0],
+                reference_loop(heavy, "qp2", "brake", steps=400))
+
+
 def test_a_blind_team_collides_and_its_collisions_are_counted_alike():
     sc = antipodal_swap(16, dt=1e-2)
     blind = dataclasses.replace(sc, sensing_radius=0.0)
