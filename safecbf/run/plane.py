@@ -85,7 +85,7 @@ PER_AGENT_ROWS = ("position_excess", "position_excess_between_samples", "velocit
                   "min_obstacle_clearance", "distance_rows")
 
 
-# --------------------------------------------------------------------------- compiled pieces
+# --------------------------------------------------------------------------- the monitor radius
 def monitor_radius(scenario: PlaneScenario) -> float:
     r"""Return the radius within which pairs are checked between samples (module text).
 
