@@ -265,7 +265,8 @@ def step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, 
                     overlap = overlap or inside
         n_rows[i] = n_dist
         if m == 1 and n_dist == 0:  # the line's QP: the line's closed form, bit for bit
-            w0, d0, ok, lo, up, _ = solve_agent_qp(clf_a[0], clf_b, boxa[0], boxb[0], sc)
+            # (the axis's rows as the tuples the rows function returned: no array views)
+            w0, d0, ok, lo, up, _ = solve_agent_qp(clf_a[0], clf_b, at_a, at0, sc)
             if not ok and policy != 2:
                 w0 = fallback_input(applied, lo, up, v[i, 0], axis_data[2, i, 0])
                 d0 = implied_slack(clf_a[0], clf_b, w0)
