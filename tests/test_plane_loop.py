@@ -60,6 +60,7 @@ def reference_loop(sc, controller, on_infeasible, steps=None):
     status, n_rows = np.zeros(n, dtype=np.int8), np.zeros(n, dtype=np.int64)
     violation, carried = np.zeros(n), np.zeros(n)
     x_old, v_old, acc = np.empty((n, m)), np.empty((n, m)), np.empty((n, m))
+    scratch = [np.empty(m) for _ in range(3)]
     p_b, v_b, q_b = (np.ascontiguousarray(getattr(sc, k)) for k in ("p", "v", "q"))
     g = np.ascontiguousarray(sc.g, dtype=float)
     dt, half_dt2 = sc.dt, 0.5 * sc.dt * sc.dt
@@ -95,7 +96,7 @@ def reference_loop(sc, controller, on_infeasible, steps=None):
         mod._advance(x, v, w, gain, drift, dt, half_dt2, p_b, v_b, q_b, g, acc, per_agent,
                      x_old, v_old)
         gap, hits = mod._pair_gaps(monitored, x_old, v_old, acc, dt, sc.D_s,
-                                   state["best_pair"], per_agent)
+                                   state["best_pair"], per_agent, *scratch)
         series["min_pair_distance"][k] = gap
         state["best_pair"] = min(state["best_pair"], gap)
         if hits and state["first_collision"] is None:
@@ -104,7 +105,7 @@ def reference_loop(sc, controller, on_infeasible, steps=None):
         if sc.n_obstacles:
             gap, hits = mod._obstacle_gaps(x_old, v_old, acc, arrays["centres"],
                                            arrays["radii"], dt, sc.D_s,
-                                           state["best_obstacle"], per_agent)
+                                           state["best_obstacle"], per_agent, *scratch[:2])
             series["min_obstacle_clearance"][k] = gap
             state["best_obstacle"] = min(state["best_obstacle"], gap)
             state["obstacle_hits"] += hits

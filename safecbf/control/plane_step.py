@@ -356,10 +356,10 @@ def _advance(x, v, w, gain, drift, dt, half_dt2, p, vb, q, g, acc, per_agent, x_
 
 
 @njit(cache=CACHE)
-def _pair_gaps(pairs, x, v, a, dt, d_s, best, per_agent):
-    # smallest held distance of the pairs that could matter; (step minimum, collisions)
+def _pair_gaps(pairs, x, v, a, dt, d_s, best, per_agent, dp, dv, da):
+    # smallest held distance of the pairs that could matter; (step minimum, collisions);
+    # dp, dv, da: scratch of shape (m,)
     m = x.shape[1]
-    dp, dv, da = np.empty(m), np.empty(m), np.empty(m)
     step_min = math.inf
     hits = 0
     for r in range(pairs.shape[0]):
@@ -385,10 +385,10 @@ def _pair_gaps(pairs, x, v, a, dt, d_s, best, per_agent):
 
 
 @njit(cache=CACHE)
-def _obstacle_gaps(x, v, a, centres, radii, dt, d_s, best, per_agent):
-    # smallest held distance to an obstacle's surface; (step minimum, hits below D_s)
+def _obstacle_gaps(x, v, a, centres, radii, dt, d_s, best, per_agent, dp, da):
+    # smallest held distance to an obstacle's surface; (step minimum, hits below D_s);
+    # dp, da: scratch of shape (m,)
     n, m = x.shape
-    dp, da = np.empty(m), np.empty(m)
     step_min = math.inf
     hits = 0
     for i in range(n):
@@ -494,7 +494,7 @@ def run_chunk(k0, k1, every, keep, policy, has_rows, r_mon, x, v, lead_pos, used
         _advance(x, v, w, gain, drift, dt, half_dt2, p_b, v_b, q_b, g, acc, per_agent, x_old,
                  v_old)
         gap, hits = _pair_gaps(monitored[:n_mon], x_old, v_old, acc, dt, d_s, bests[0],
-                               per_agent)
+                               per_agent, dp, dv, wi)
         s_pair[k] = gap
         bests[0] = min(bests[0], gap)
         if hits and counts[3] < 0:
@@ -502,7 +502,7 @@ def run_chunk(k0, k1, every, keep, policy, has_rows, r_mon, x, v, lead_pos, used
         counts[0] += hits
         if centres.shape[0]:
             gap, hits = _obstacle_gaps(x_old, v_old, acc, centres, radii, dt, d_s, bests[1],
-                                       per_agent)
+                                       per_agent, dp, wi)
             s_obstacle[k] = gap
             bests[1] = min(bests[1], gap)
             counts[1] += hits
