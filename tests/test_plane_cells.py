@@ -92,18 +92,16 @@ def test_a_team_far_wider_than_its_radius_and_the_tree_helper_agree():
 
 
 def test_the_cost_grows_as_n_at_a_bounded_density():
+    """8 times the agents at the same density cost about 8 times as much, not 64 (the best of
+    five timings of each, alternated, so that a shared machine's load moves both alike)."""
     rng = np.random.default_rng(3)
-
-    def timed(n):
-        side = np.sqrt(n)  # one agent per unit area
-        x = rng.uniform(0, side, size=(n, 2))
-        cell_pairs(x, 1.0)
-        best = np.inf
-        for _ in range(3):
+    teams = {n: rng.uniform(0, np.sqrt(n), size=(n, 2)) for n in (20_000, 160_000)}
+    best = dict.fromkeys(teams, np.inf)
+    for x in teams.values():
+        cell_pairs(x, 1.0)  # compiled, pages touched
+    for _ in range(5):
+        for n, x in teams.items():
             t0 = time.perf_counter()
             cell_pairs(x, 1.0)
-            best = min(best, time.perf_counter() - t0)
-        return best
-
-    small, large = timed(20_000), timed(160_000)
-    assert large / small < 8 * 3  # O(N^2) would be 64x; O(N) is 8x (timing noise allowed)
+            best[n] = min(best[n], time.perf_counter() - t0)
+    assert best[160_000] / best[20_000] < 32  # O(N^2) would be 64x; O(N) is 8x
