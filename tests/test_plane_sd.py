@@ -98,8 +98,9 @@ def test_a_period_above_the_bound_is_refused_or_run_with_a_warning():
     bound = float(sc.sampling_bound().min())
     assert bound < 0.6
     with pytest.raises(ScenarioError, match=r"^dt = 0\.6 s is above qp2_sd's guaranteed "
-                                            r"sampling period for agent 1 \(index 0\): "
-                                            r"Delta t_max = 0\.55+6? s") as info:
+                                            r"sampling period for agent 1 \(index 0\) \(and "
+                                            r"15 more agents\): Delta t_max = 0\.55+6? s") \
+            as info:
         simulate_plane(sc, "qp2_sd", steps=2)
     assert "\n" not in str(info.value) and info.value.parameter == "dt"
     with pytest.warns(SamplingBoundWarning, match="running without the guarantee"):

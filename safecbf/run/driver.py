@@ -593,21 +593,43 @@ def check_sampling_period(scenario: Scenario, controller: str,
                             "True or False", parameter="beyond_sampling_bound")
     if controller != "qp2_sd":
         return None
-    bound = C.sampling_bound(scenario)
-    over = np.flatnonzero(scenario.dt > bound)
+    return refuse_beyond_sampling_bound(scenario.dt, C.sampling_bound(scenario),
+                                        beyond_sampling_bound,
+                                        "safecbf.model.constraints.sampling_bound")
+
+
+def refuse_beyond_sampling_bound(dt: float, bound, beyond: bool, source: str) -> str | None:
+    """Refuse ``dt`` above any agent's ``bound`` in one line, or (``beyond``) warn once.
+
+    Parameters
+    ----------
+    dt : float
+    bound : ndarray, shape (N,)
+        Each agent's guaranteed sampling period.
+    beyond : bool
+        Warn (:class:`~safecbf.errors.SamplingBoundWarning`) instead of refusing.
+    source : str
+        Where the bound comes from, for the message.
+
+    Returns
+    -------
+    str or None
+        The warning's sentence where the run goes beyond the bound, else None.
+    """
+    over = np.flatnonzero(dt > bound)
     if not over.size:
         return None
     i = int(over[0])
     more = f" (and {over.size - 1} more agents)" if over.size > 1 else ""
-    text = (f"dt = {scenario.dt:g} s is above qp2_sd's guaranteed sampling period for agent "
+    text = (f"dt = {dt:g} s is above qp2_sd's guaranteed sampling period for agent "
             f"{i + 1} (index {i}){more}: Delta t_max = {bound[i]:.6g} s (mathematics §9, "
-            "safecbf.model.constraints.sampling_bound)")
-    if not beyond_sampling_bound:
+            f"{source})")
+    if not beyond:
         raise ScenarioError(text + "; expected dt <= Delta t_max, or "
                             "beyond_sampling_bound=True to run without the guarantee",
                             parameter="dt", agent=i)
     text += "; running without the guarantee (beyond_sampling_bound=True)"
-    warnings.warn(text, SamplingBoundWarning, stacklevel=3)
+    warnings.warn(text, SamplingBoundWarning, stacklevel=4)
     return text
 
 

@@ -51,7 +51,6 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -64,11 +63,11 @@ from ..control.plane_step import (
     plane_arrays,
     plane_module,
 )
-from ..errors import InfeasibleStepError, SamplingBoundWarning, ScenarioError
+from ..errors import InfeasibleStepError, ScenarioError
 from ..model.distance import held_gap
 from ..model.plane import PlaneScenario
 from ..model.scenario import check_memory
-from .driver import FIRST_CHUNK_AGENT_STEPS, Chunks
+from .driver import FIRST_CHUNK_AGENT_STEPS, Chunks, refuse_beyond_sampling_bound
 
 __all__ = ["EXCESS_RTOL", "PER_AGENT_ROWS", "PlaneResult", "held_gap", "monitor_radius",
            "simulate_plane"]
@@ -252,21 +251,8 @@ def _check_sampled(sc: PlaneScenario, controller: str, beyond: bool) -> str | No
     if controller != "qp2_sd":
         return None
     sc.check_sampled_start()
-    bound = sc.sampling_bound()
-    over = np.flatnonzero(sc.dt > bound)
-    if not over.size:
-        return None
-    i = int(over[0])
-    text = (f"dt = {sc.dt:g} s is above qp2_sd's guaranteed sampling period for agent {i + 1} "
-            f"(index {i}): Delta t_max = {bound[i]:.6g} s (mathematics §9, "
-            "PlaneScenario.sampling_bound)")
-    if not beyond:
-        raise ScenarioError(text + "; expected dt <= Delta t_max, or "
-                            "beyond_sampling_bound=True to run without the guarantee",
-                            parameter="dt", agent=i)
-    text += "; running without the guarantee (beyond_sampling_bound=True)"
-    warnings.warn(text, SamplingBoundWarning, stacklevel=3)
-    return text
+    return refuse_beyond_sampling_bound(sc.dt, sc.sampling_bound(), beyond,
+                                        "PlaneScenario.sampling_bound")
 
 
 def simulate_plane(scenario: PlaneScenario, controller: str = "qp2",
