@@ -591,8 +591,9 @@ def ref_sampled_need(d, sigma, big_gamma, reach, dt, a_bar):
     """The least worst-case radial acceleration over a period (§11), by bisection on the
     end-of-period condition written out here (not the closed form the library uses)."""
     gamma_s = 0.999 * big_gamma
-    eps = a_bar**2 * dt**3 / (16 * reach)
-    bound = reach + a_bar * dt**2 / 8 + eps**2 / (2 * gamma_s)
+    chord = reach + a_bar * dt**2 / 8
+    eps = a_bar**2 * dt**3 / (16 * chord)
+    bound = chord + eps**2 / (2 * gamma_s)
     rate = sigma - eps
 
     def end_room(a):  # increasing in a: a later stop, farther apart
@@ -756,3 +757,35 @@ def test_qp2_sd_asks_both_rows_and_each_binds_somewhere():
     inside = D.DistanceInfo(**{**st, "dp": st["dp"] / np.linalg.norm(st["dp"]) * 0.5 * st["reach"]})
     with np.errstate(invalid="ignore"):
         assert not np.isfinite(D.sampled_distance_row(inside, dt, a_bar)[1])  # (D1) is not
+
+
+def _best_input_on_the_boundary(dt, obstacle):
+    """The least, over states on h^s = 0 closing in along an axis, of an agent's row at its
+    best input along n (q g on the axis), with the plane scenarios' bounds."""
+    qg, alpha, d_s = 1.5, 0.1, 0.2
+    gamma, other = qg - alpha, (0.0 if obstacle else qg - alpha)
+    a_bar = (1 if obstacle else 2) * math.sqrt(2) * (qg + alpha)  # every input and drift
+    worst = np.inf
+    for gap in np.linspace(0.0, 2.0, 401):
+        probe = D.DistanceInfo(np.array([1.0, 0.0]), np.zeros(2), gamma, other, alpha,
+                               np.zeros(2), d_s, 1.0, 1.0, 1.0)
+        d = D.sampled_distance_bound(probe, dt, a_bar) + gap
+        sigma = -math.sqrt(2 * 0.999 * (gamma + other) * gap)  # on the boundary h^s = 0
+        s = probe._replace(dp=np.array([d, 0.0]), dv=np.array([sigma, 0.0]))
+        assert abs(D.sampled_distance_barrier(s, dt, a_bar)) <= 1e-12 * (1 + d)
+        a, b = D.sampled_braking_distance_row(s, dt, a_bar)
+        worst = min(worst, float(np.abs(a).sum() * qg + b))
+    return worst
+
+
+def test_one_sampled_row_alone_can_ask_for_more_than_the_box_at_a_longer_period():
+    """What is not proved, measured: a single pair (or a point obstacle, r = 0) on the
+    boundary h^s = 0, closing in along an axis, with the plane scenarios' bounds (q g = 1.5,
+    alpha = 0.1, D_s = 0.2). The agent's best input along n meets its row at every such state
+    at 10 ms (the obstacle: 20 ms) and falls short at some at 20 ms (30 ms), so the box rows'
+    sampling bound does not cover the distance rows. With r + D_s = 0 the row is finite."""
+    assert _best_input_on_the_boundary(1e-2, False) > 0 > _best_input_on_the_boundary(2e-2, False)
+    assert _best_input_on_the_boundary(2e-2, True) > 0 > _best_input_on_the_boundary(3e-2, True)
+    s = D.DistanceInfo(np.array([0.3, 0.1]), np.array([-0.2, 0.0]), 1.4, 1.4, 0.1,
+                       np.zeros(2), 0.0, 1.0, 1.0, 1.0)
+    assert np.isfinite(D.sampled_braking_distance_row(s, 1e-2, 4.5)[1])

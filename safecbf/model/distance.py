@@ -355,13 +355,15 @@ def sampled_distance_bound(s: DistanceInfo, dt, a_bar):
 def sampled_distance_margin(s: DistanceInfo, dt, a_bar):
     r"""Return the margin for the turn of the pair's direction, :math:`\varepsilon` (§11).
 
-    :math:`\varepsilon = \bar a^2\Delta t^3/(16(r + D_s))`, a radial speed.
+    :math:`\varepsilon = \bar a^2\Delta t^3/(16\bar D)`, a radial speed, with
+    :math:`\bar D` of :func:`sampled_distance_bound` (positive whenever
+    :math:`\bar a\Delta t > 0`, even with :math:`r + D_s = 0`).
 
     With :math:`\tau` the offset across :math:`\hat n` (0 at the sample), :math:`d\dot d =
     s\dot s + \tau^\top\dot\tau` and over a period :math:`\tau^\top\dot\tau \ge -\bar a^2
-    \Delta t^3/16` for any acceleration of norm at most :math:`\bar a` (§11), so at the next
-    sample :math:`\dot d \ge \dot s - \varepsilon` where :math:`\dot s \le 0`, and
-    :math:`\dot d \ge -\varepsilon` otherwise.
+    \Delta t^3/16` for any acceleration of norm at most :math:`\bar a` (§11); the row keeps
+    :math:`d \ge s \ge \bar D` at the period's end, so there :math:`\dot d \ge \dot s -
+    \varepsilon` where :math:`\dot s \le 0`, and :math:`\dot d \ge -\varepsilon` otherwise.
 
     Parameters
     ----------
@@ -373,7 +375,7 @@ def sampled_distance_margin(s: DistanceInfo, dt, a_bar):
     -------
     float or ndarray, shape (K,)
     """
-    return a_bar * a_bar * dt * dt * dt / (16 * s.reach)
+    return a_bar * a_bar * dt * dt * dt / (16 * sampled_distance_bound(s, dt, a_bar))
 
 
 @jittable
