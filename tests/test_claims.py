@@ -194,9 +194,29 @@ PLANE_QP1 = dict(PLANE_QP2, controller="qp1", min_pair_distance=0.3955,
 
 
 def test_the_plane_claims_are_apart_from_the_papers():
-    assert set(claims.PLANE_CLAIMS) == {"P1", "P2"} and not set(claims.PLANE_CLAIMS) & set(CLAIMS)
+    assert list(claims.PLANE_CLAIMS) == ["P1", "P2", "P3"]
+    assert not set(claims.PLANE_CLAIMS) & set(CLAIMS)
     for c in claims.PLANE_CLAIMS.values():
-        assert c.notebook == "09_plane" and c.criterion and c.measures and c.statement
+        assert c.notebook == ("10_collisions" if c.key == "P3" else "09_plane")
+        assert c.criterion and c.measures and c.statement
+
+
+#: Notebook 10's swap of 16 with qp2_sd as it records it today (rounded).
+PLANE_SD = dict(PLANE_QP2, scenario="swap-16", controller="qp2_sd",
+                on_infeasible="least_violation", steps=2000, min_pair_distance=0.2197,
+                min_obstacle_clearance=float("inf"), infeasible_agent_steps=1544,
+                agents_ever_infeasible=16, final_formation_error_max=0.05, n_obstacles=0,
+                infeasible_without_orthant=None, pair_periods_checked=31_000,
+                pair_periods_kept=31_000, smallest_end_barrier=1.3e-5)
+
+
+def test_the_qp2_sd_record_is_judged_and_described():
+    assert judge("P3", PLANE_SD) == "reproduced"
+    text = claims.PLANE_CLAIMS["P3"].describe(PLANE_SD)
+    assert "31000 pair-periods started with both agents' steps feasible" in text
+    assert "31000 ended in it (smallest barrier at such an end 1.30e-05 m)" in text
+    assert "closest pair 0.2197 m" in text and "1544 of 32000 agent-steps infeasible" in text
+    assert "{" not in text and "inf m" not in text  # the swap has no obstacle: not shown
 
 
 def test_todays_plane_records_are_judged_and_described():

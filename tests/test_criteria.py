@@ -293,3 +293,39 @@ def test_p2_refuses_a_record_of_two_different_runs(change):
     v["qp1"].update(change)
     with pytest.raises(claims.ClaimError, match="P2 compares qp1 and qp2 on one run"):
         claims.judge("P2", v)
+
+
+def sd_run(**change):
+    """A qp2_sd record that meets P3's criterion, changed as asked."""
+    return plane(**{"controller": "qp2_sd", "min_obstacle_clearance": float("inf"),
+                     "n_obstacles": 0, "pair_periods_checked": 500, "pair_periods_kept": 500,
+                     "smallest_end_barrier": 1e-6, "infeasible_agent_steps": 40,
+                     "agents_ever_infeasible": 3, **change})
+
+
+@pytest.mark.parametrize(("kept", "verdict"), [(500, "reproduced"), (499, "not reproduced")])
+def test_p3_every_checked_pair_period_must_end_in_the_safe_set(kept, verdict):
+    assert claims.judge("P3", sd_run(pair_periods_kept=kept)) == verdict
+
+
+@pytest.mark.parametrize(("checked", "verdict"), [(1, "reproduced"), (0, "not reproduced")])
+def test_p3_needs_at_least_one_pair_period(checked, verdict):
+    assert claims.judge("P3", sd_run(pair_periods_checked=checked,
+                                     pair_periods_kept=checked)) == verdict
+
+
+def test_p3_a_collision_elsewhere_is_partly_and_wrong_records_are_rejected():
+    """A collision or excess after infeasible steps (nothing proved there) is partly; a run
+    cut short, a controller that never moves (no pair-period is ever checked: its agents
+    stay out of each other's sensing radius) and a record of QP2's run are not P3's."""
+    assert claims.judge("P3", sd_run(collisions=2, min_pair_distance=0.19)) == "partly"
+    assert claims.judge("P3", sd_run(excess={"velocity": 1e-3})) == "partly"
+    assert claims.judge("P3", sd_run(complete=False)) == "not reproduced"
+    frozen = sd_run(pair_periods_checked=0, pair_periods_kept=0, infeasible_agent_steps=0)
+    assert claims.judge("P3", frozen) == "not reproduced"
+    with pytest.raises(claims.ClaimError, match="P3 is qp2_sd's; the record's run is qp2's"):
+        claims.judge("P3", sd_run(controller="qp2"))
+    missing = sd_run()
+    del missing["pair_periods_kept"]
+    with pytest.raises(claims.ClaimError, match="P3: the measurement lacks 'pair_periods_kept'"):
+        claims.judge("P3", missing)

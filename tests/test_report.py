@@ -31,8 +31,9 @@ EXPECTED_VERDICTS = {
     "C1": "reproduced", "C2": "reproduced", "C3": "reproduced", "C4": "reproduced",
     "C5": "reproduced", "C6": "not reproduced", "C7": "reproduced", "C8": "reproduced",
     "C9": "reproduced",
-    # the plane's (notebook 09): P1 safe with 52 infeasible agent-steps under full braking
-    "P1": "partly", "P2": "reproduced",
+    # the plane's (notebook 09): P1 safe with 52 infeasible agent-steps under full braking;
+    # (notebook 10) P3 qp2_sd's pairs kept between feasible samples, no collision
+    "P1": "partly", "P2": "reproduced", "P3": "reproduced",
 }
 
 
@@ -687,27 +688,34 @@ def records_without_notebooks(records: Path, monkeypatch, p1=None) -> Path:
     claims.record("P1", qp2)
     claims.record("P2", {"qp1": _plane_run("qp1", infeasible_agent_steps=942,
                                            agents_ever_infeasible=14), "qp2": qp2})
+    claims.record("P3", _plane_run("qp2_sd", scenario="swap-16", n_agents=16, steps=2000,
+                                   n_obstacles=0, min_obstacle_clearance=float("inf"),
+                                   pair_periods_checked=31_000, pair_periods_kept=31_000,
+                                   smallest_end_barrier=1.3e-5))
     monkeypatch.delenv("SAFECBF_RECORD_DIR")
     return records
 
 
 def test_the_plane_has_its_own_ledger_after_the_papers(tmp_path, monkeypatch):
     records = records_without_notebooks(tmp_path / "records", monkeypatch)
-    html = render_index(records, pages={"09_plane": "09_plane.html"})
+    html = render_index(records, pages={"09_plane": "09_plane.html",
+                                        "10_collisions": "10_collisions.html"})
     paper = html[html.index('id="claims"'):html.index('id="plane"')]
     section = html[html.index('<h2 id="plane">'):html.index('id="safety"')]
     assert 'href="#plane"' in html
     assert re.findall(r'<tr id="(\w+)">', paper) == list(CLAIMS)
     assert re.findall(r'<tr id="(\w+)">', section) == list(PLANE_CLAIMS)
-    for key, verdict in (("P1", "partly"), ("P2", "reproduced")):
+    for key, verdict in (("P1", "partly"), ("P2", "reproduced"), ("P3", "reproduced")):
         rec = json.loads((records / f"claim-{key}.json").read_text())
         assert rec["verdict"] == verdict
         row = re.search(rf'<tr id="{key}">(.*?)</tr>', section, re.S).group(1)
         assert str(escape(rec["criterion"])) in row and str(escape(rec["measured"])) in row
         assert f'>{verdict}</td>' in row and str(escape(rec["statement"])) in row
-        assert f'href="09_plane.html#{CLAIMS_ALL[key].section}"' in row
-    assert "Of our 2 claims in the plane: 1 reproduced (P2); 1 partly (P1)." in section
-    assert 'Measured and drawn in <a href="09_plane.html">09_plane</a>.' in section
+        page = CLAIMS_ALL[key].notebook
+        assert f'href="{page}.html#{CLAIMS_ALL[key].section}"' in row
+    assert "Of our 3 claims in the plane: 2 reproduced (P2, P3); 1 partly (P1)." in section
+    assert ('Measured and drawn in <a href="09_plane.html">09_plane</a>, '
+            '<a href="10_collisions.html">10_collisions</a>.') in section
 
 
 def test_a_plane_claim_not_reproduced_is_shown(tmp_path, monkeypatch):
@@ -720,7 +728,7 @@ def test_a_plane_claim_not_reproduced_is_shown(tmp_path, monkeypatch):
     assert "1 not reproduced (P1)" in html
 
 
-@pytest.mark.parametrize("key", ["P1", "P2"])
+@pytest.mark.parametrize("key", ["P1", "P2", "P3"])
 def test_a_missing_plane_claim_stops_the_index(tmp_path, monkeypatch, key):
     records = records_without_notebooks(tmp_path / "records", monkeypatch)
     render_index(records)  # complete: renders

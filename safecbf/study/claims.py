@@ -1,4 +1,4 @@
-r"""The paper's claims C1–C9 and the plane's P1, P2 as data: measurement and criterion.
+r"""The paper's claims C1–C9 and the plane's P1–P3 as data: measurement and criterion.
 
 A notebook measures; it never decides. It hands its numbers to :func:`record`, which judges
 them by the claim's criterion, written here once as code (the claim's ``judge``) and once as
@@ -9,7 +9,7 @@ Each criterion compares the measurement with the baseline the claim is about (th
 unconstrained CLF-only run, the best any safe controller can do, the paper's own threshold),
 with the tolerance stated in the sentence.
 
-The plane's claims (:data:`PLANE_CLAIMS`, keys ``P1``, ``P2``) are ours, beyond the paper: a
+The plane's claims (:data:`PLANE_CLAIMS`, keys ``P1``, ``P2``, ``P3``) are ours, beyond the paper: a
 team in R^2 with distance rows (``reports/mathematics.md`` §10, §11). They are kept apart from
 the paper's (the report shows them in a section of their own) and judged the same way.
 
@@ -75,7 +75,7 @@ class Claim:
     Attributes
     ----------
     key : str
-        ``"C1"`` ... ``"C9"`` (the paper's), ``"P1"``, ``"P2"`` (the plane's).
+        ``"C1"`` ... ``"C9"`` (the paper's), ``"P1"`` ... ``"P3"`` (the plane's).
     statement : str
         What the paper says (for the plane's: what we claim).
     measures : str
@@ -532,12 +532,33 @@ def _describe_p2(v):
             f"{b['final_formation_error_max']:.2f} m")
 
 
+def _judge_p3(v):
+    if v["controller"] != "qp2_sd":
+        raise ClaimError(f"claim P3 is qp2_sd's; the record's run is {v['controller']}'s")
+    checked, kept = v["pair_periods_checked"], v["pair_periods_kept"]
+    if not v["complete"] or checked == 0 or kept < checked:
+        return NOT_REPRODUCED
+    return REPRODUCED if _plane_kept(v) else PARTLY
+
+
+def _describe_p3(v):
+    return (f"the swap of {v['n_agents']} with qp2_sd, {v['steps']} steps of {v['dt']:g} s"
+            + ("" if v["complete"] else " (the run did not finish)")
+            + f": {v['pair_periods_checked']} pair-periods started with both agents' steps "
+            f"feasible and in the sampled safe set, {v['pair_periods_kept']} ended in it "
+            f"(smallest barrier at such an end {v['smallest_end_barrier']:.2e} m); closest "
+            f"pair {v['min_pair_distance']:.4f} m between samples against D_s = {v['D_s']:g} m "
+            f"({v['collisions']} pair-periods below it); {_plane_excess(v)}; "
+            f"{v['infeasible_agent_steps']} of {v['steps'] * v['n_agents']} agent-steps "
+            "infeasible (the policy acts there; nothing is proved)")
+
+
 _PLANE_KEPT_SENTENCE = ("over the whole crossing no two agents come closer than D_s and no "
                         "agent comes closer than D_s to a disc's surface (both measured exactly "
                         "on the held motion between samples) and no per-axis position (at the "
                         "samples and between them), velocity or input bound is exceeded")
 
-#: The plane's claims, beyond the paper (notebook 09 measures them).
+#: The plane's claims, beyond the paper (notebooks 09 and 10 measure them).
 PLANE_CLAIMS = {c.key: c for c in [
     Claim("P1", "QP2 with braking-distance distance rows (D1) keeps a formation crossing an "
           "obstacle field free of collisions and inside every per-axis bound, measured exactly "
@@ -562,6 +583,22 @@ PLANE_CLAIMS = {c.key: c for c in [
           "QP1 has none (QP1's safety and tracking are shown, not judged; a record of two "
           "different runs is refused)",
           _judge_p2, _describe_p2, "09_plane", "qp1"),
+    Claim("P3", "With qp2_sd's distance rows (D1 and the held period's row, §11) a pair that "
+          "starts a sampling period in its sampled safe set, both agents' steps feasible, "
+          "ends it there and never comes closer than D_s in between: safety between samples "
+          "is proved, not only measured, wherever the steps are feasible",
+          "on notebook 10's swap of 16 with qp2_sd, every pair within the sensing radius "
+          "whose two agents' steps were feasible and whose sampled barrier h^s was >= 0 at a "
+          "period's start: h^s at the period's end, from the run's own states; the run's "
+          "collisions, bound excess and infeasible agent-steps beside",
+          "reproduced when the run finishes, at least one such pair-period is checked, every "
+          "one ends with h^s >= 0 (to 1e-12), and no distance falls below D_s and no "
+          "per-axis bound is exceeded anywhere in the run; partly when every such "
+          "pair-period ends in the set but the run collides or exceeds a bound elsewhere "
+          "(after infeasible steps, where the policy acts and nothing is proved); not "
+          "reproduced when one such pair-period ends outside the set, none is checked, or "
+          "the run does not finish",
+          _judge_p3, _describe_p3, "10_collisions", "qp2-sd"),
 ]}
 #: Every claim, the paper's then the plane's: what :func:`judge` and :func:`record` know.
 _ALL = {**CLAIMS, **PLANE_CLAIMS}
@@ -573,7 +610,7 @@ def judge(key: str, values: Mapping) -> str:
     Parameters
     ----------
     key : str
-        ``"C1"`` ... ``"C9"``, ``"P1"``, ``"P2"``.
+        ``"C1"`` ... ``"C9"``, ``"P1"`` ... ``"P3"``.
     values : mapping
         The measurement (the keys the claim's ``judge`` reads).
 
@@ -618,7 +655,7 @@ def record(key: str, values: Mapping) -> dict:
     Parameters
     ----------
     key : str
-        ``"C1"`` ... ``"C9"``, ``"P1"``, ``"P2"``.
+        ``"C1"`` ... ``"C9"``, ``"P1"`` ... ``"P3"``.
     values : mapping
         The measurement.
 
