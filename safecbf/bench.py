@@ -641,18 +641,7 @@ def plane_runs(dts=PLANE_DTS, line_steps: int = PLANE_LINE_STEPS) -> list[dict]:
             w0, c0 = time.perf_counter(), time.process_time()
             res = simulate_plane(sc, "qp2", record="summary")
             wall, cpu = time.perf_counter() - w0, time.process_time() - c0
-            s = res.summary()
-            agent_steps = s["steps"] * s["n_agents"]
-            rows.append({"run": f"{name} dt={dt:g}", "wall_s": wall, "cpu_s": cpu,
-                         "ns_per_agent_step": wall / agent_steps * 1e9,
-                         "cpu_ns_per_agent_step": cpu / agent_steps * 1e9,
-                         "agent_steps": agent_steps, "collisions": s["collisions"],
-                         "obstacle_hits": s["obstacle_hits"],
-                         "min_pair_distance": s["min_pair_distance"],
-                         "min_obstacle_clearance": s["min_obstacle_clearance"], "D_s": s["D_s"],
-                         "excess": max(s["bound_excess"].values()),
-                         "infeasible_agent_steps": s["infeasible_agent_steps"],
-                         "load": _load()})
+            rows.append(_plane_run_row(f"{name} dt={dt:g}", res, wall, cpu))
     fig3 = paper("fig3")
     team = PlaneScenario.from_line(fig3)
     simulate_plane(team, "qp2", steps=3)
@@ -1088,20 +1077,24 @@ def gap_runs(dts=PLANE_DTS, n: int = 16) -> list[dict]:
         w0, c0 = time.perf_counter(), time.process_time()
         res = simulate_plane(sc, "qp2", record_every=sc.n_steps)  # the first and last states
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
-        s = res.summary()
-        agent_steps = s["steps"] * s["n_agents"]
-        rows.append({"run": f"gap {n} dt={dt:g}", "wall_s": wall, "cpu_s": cpu,
-                     "ns_per_agent_step": wall / agent_steps * 1e9,
-                     "cpu_ns_per_agent_step": cpu / agent_steps * 1e9,
-                     "agent_steps": agent_steps, "collisions": s["collisions"],
-                     "obstacle_hits": s["obstacle_hits"],
-                     "min_pair_distance": s["min_pair_distance"],
-                     "min_obstacle_clearance": s["min_obstacle_clearance"], "D_s": s["D_s"],
-                     "excess": max(s["bound_excess"].values()),
-                     "infeasible_agent_steps": s["infeasible_agent_steps"],
-                     "through": int(np.count_nonzero(res.x[-1, :, 0] > 0.0)), "n_agents": n,
-                     "load": _load()})
+        rows.append(_plane_run_row(f"gap {n} dt={dt:g}", res, wall, cpu,
+                                   through=int(np.count_nonzero(res.x[-1, :, 0] > 0.0)),
+                                   n_agents=n))
     return rows
+
+
+def _plane_run_row(run: str, res, wall: float, cpu: float, **more) -> dict:
+    """One timed plane run as a row of the bench's plane table (its summary's numbers)."""
+    s = res.summary()
+    agent_steps = s["steps"] * s["n_agents"]
+    return {"run": run, "wall_s": wall, "cpu_s": cpu,
+            "ns_per_agent_step": wall / agent_steps * 1e9,
+            "cpu_ns_per_agent_step": cpu / agent_steps * 1e9, "agent_steps": agent_steps,
+            "collisions": s["collisions"], "obstacle_hits": s["obstacle_hits"],
+            "min_pair_distance": s["min_pair_distance"],
+            "min_obstacle_clearance": s["min_obstacle_clearance"], "D_s": s["D_s"],
+            "excess": max(s["bound_excess"].values()),
+            "infeasible_agent_steps": s["infeasible_agent_steps"], **more, "load": _load()}
 
 
 def _plane_row_text(r: dict) -> str:
