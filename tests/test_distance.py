@@ -789,3 +789,34 @@ def test_one_sampled_row_alone_can_ask_for_more_than_the_box_at_a_longer_period(
     s = D.DistanceInfo(np.array([0.3, 0.1]), np.array([-0.2, 0.0]), 1.4, 1.4, 0.1,
                        np.zeros(2), 0.0, 1.0, 1.0, 1.0)
     assert np.isfinite(D.sampled_braking_distance_row(s, 1e-2, 4.5)[1])
+
+
+def _turning_worst_case(dt):
+    """A pair on the boundary h^s = 0 closing head on, both on their rows' boundaries (the
+    radial relative acceleration exactly B), the rest of the acceleration bound spent across
+    the pair with the worst initial rate across it, -3/4 a_t dt (§11, step 2): returns the
+    barrier at the period's end and eps * dt."""
+    gamma, a_bar, reach, sigma = 1.4, 4.5, 0.2, -1.0
+    probe = D.DistanceInfo(np.array([1.0, 0.0]), np.zeros(2), gamma, gamma, 0.0, np.zeros(2),
+                           reach, 1.0, 1.0, 1.0)
+    d = D.sampled_distance_bound(probe, dt, a_bar) + sigma**2 / (2 * 0.999 * 2 * gamma)
+    s = probe._replace(dp=np.array([d, 0.0]), dv=np.array([sigma, 0.0]))
+    assert abs(D.sampled_distance_barrier(s, dt, a_bar)) < 1e-12
+    _, b = D.sampled_braking_distance_row(s, dt, a_bar)
+    need = -2.0 * b  # each agent takes half (no drift): b = -B / 2
+    across = math.sqrt(a_bar**2 - need**2)
+    dv, da = np.array([sigma, -0.75 * across * dt]), np.array([need, across])
+    end = probe._replace(dp=s.dp + dv * dt + 0.5 * da * dt * dt, dv=dv + da * dt)
+    return D.sampled_distance_barrier(end, dt, a_bar), D.sampled_distance_margin(s, dt, a_bar) * dt
+
+
+@pytest.mark.parametrize("dt", [0.05, 0.1])
+def test_the_turn_of_the_direction_needs_its_margin(dt, monkeypatch):
+    """The worst turn of §11's step 2, built: with the margin eps the pair ends the period in
+    the safe set, within a few eps * dt of its boundary (the margin is used, not slack);
+    without it (eps = 0) the same construction ends outside."""
+    h_end, slack = _turning_worst_case(dt)
+    assert 0.0 <= h_end < 6.0 * slack, (h_end, slack)
+    monkeypatch.setattr(D, "sampled_distance_margin", lambda s, dt, a_bar: 0.0)
+    h_end, _ = _turning_worst_case(dt)
+    assert h_end < 0.0, h_end
