@@ -1011,17 +1011,7 @@ def _print_plane(out, dts) -> None:
         "samples (targets: zero collisions and zero excess for swap 64 and field 32 at 1 ms "
         "and 10 ms; <= 1 us per agent-step; fig3-size in the plane within 3x of the line)")
     for r in plane_runs(dts):
-        head = (f"{r['run']:>24} | {r['ns_per_agent_step'] / 1e3:7.2f} us "
-                f"({r['cpu_ns_per_agent_step'] / 1e3:6.2f})")
-        if "collisions" in r:
-            clear = r["min_obstacle_clearance"]
-            head += (f" | {r['agent_steps']:>9,} agent-steps in {r['wall_s']:6.1f} s | "
-                     f"collisions {r['collisions']}, obstacle hits {r['obstacle_hits']} | "
-                     f"closest pair {r['min_pair_distance']:.4f}"
-                     + (f", surface {clear:.4f}" if math.isfinite(clear) else "")
-                     + f" (D_s {r['D_s']:g}) | excess {r['excess']:.1e} | infeasible "
-                     f"{r['infeasible_agent_steps']:,}")
-        out(head + f" | load {r['load']}")
+        out(_plane_row_text(r) + f" | load {r['load']}")
 
 
 def _print_plane_scaling(out) -> None:
@@ -1098,9 +1088,11 @@ def _plane_run_row(run: str, res, wall: float, cpu: float, **more) -> dict:
 
 
 def _plane_row_text(r: dict) -> str:
-    """One row of the plane's table (the format of :func:`_print_plane`)."""
+    """One row of the plane's table: the timing, and a run's safety where it has one."""
     head = (f"{r['run']:>24} | {r['ns_per_agent_step'] / 1e3:7.2f} us "
             f"({r['cpu_ns_per_agent_step'] / 1e3:6.2f})")
+    if "collisions" not in r:  # fig3's timing rows
+        return head
     clear = r["min_obstacle_clearance"]
     head += (f" | {r['agent_steps']:>9,} agent-steps in {r['wall_s']:6.1f} s | "
              f"collisions {r['collisions']}, obstacle hits {r['obstacle_hits']} | "
