@@ -427,3 +427,109 @@ def test_one_axis_against_clarabel_on_the_families_cvxpy_problem(fig3, controlle
         if ref == OPTIMAL:
             assert abs(sol.w[0] - float(prob.w.value)) <= W_TOL
     assert verdicts[OPTIMAL] >= 20
+
+
+# --------------------------------------------------------------------------- the box shortcut
+def box_as_rows(lower, upper):
+    """The box l <= w <= u as rows A w + b >= 0 (a finite side each)."""
+    A, b = [], []
+    for k in range(len(lower)):
+        e = np.zeros(len(lower))
+        e[k] = 1.0
+        if math.isfinite(lower[k]):
+            A.append(e)
+            b.append(-lower[k])
+        if math.isfinite(upper[k]):
+            A.append(-e)
+            b.append(upper[k])
+    return np.array(A, dtype=float).reshape(len(b), len(lower)), np.array(b, dtype=float)
+
+
+def box_by_bisection(clf_a, clf_b, lower, upper, c):
+    """The box QP's minimiser written independently: its multiplier by bisection on
+    mu = c max(0, a . clip(-mu a, l, u) + b), which has one root."""
+    def g(mu):
+        return max(0.0, float(clf_a @ np.clip(-mu * clf_a, lower, upper)) + clf_b)
+
+    lo, hi = 0.0, 1.0
+    while hi < c * g(hi):
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if mid < c * g(mid) else (lo, mid)
+    w = np.clip(-hi * clf_a, lower, upper)
+    return w, max(0.0, float(clf_a @ w) + clf_b)
+
+
+def random_boxes(seed=3, per=40):
+    rng = np.random.default_rng(seed)
+    out = []
+    for m in (1, 2, 3):
+        for _ in range(per):
+            clf_a = rng.normal(size=m) * rng.choice([0.3, 1.0, 3.0])
+            clf_a[rng.random(m) < 0.15] = 0.0  # an axis the CLF row does not see
+            clf_b = float(rng.normal() * 3.0)
+            centre = rng.normal(size=m) * rng.choice([0.1, 1.0, 3.0])  # 0 inside or not
+            half = rng.exponential(1.0, size=m)
+            half[rng.random(m) < 0.1] = 0.0  # a side pair that meets: w_k fixed
+            lower, upper = centre - half, centre + half
+            lower[rng.random(m) < 0.1] = -np.inf
+            upper[rng.random(m) < 0.1] = np.inf
+            out.append((clf_a, clf_b, lower, upper, float(rng.choice([0.1, 1.0, 10.0]))))
+    return out
+
+
+def test_box_minimiser_is_the_box_qps_minimiser():
+    # against the active set on the same box written as rows, and against the bisection on
+    # the multiplier written above; every piece of the multiplier's search is met: the free
+    # axes, axes at a side, 0 outside the box, a CLF row that holds at 0
+    pieces = set()
+    for clf_a, clf_b, lower, upper, c in random_boxes():
+        w = np.empty(len(clf_a))
+        delta = AS.box_minimiser(clf_a, clf_b, lower, upper, c, w)
+        A, b = box_as_rows(lower, upper)
+        sol = AS.solve(clf_a, clf_b, A, b, c)
+        assert sol.status == OPTIMAL
+        scale = 1.0 + np.abs(sol.w).max()
+        np.testing.assert_allclose(w, sol.w, rtol=0, atol=1e-13 * scale)
+        assert delta == pytest.approx(sol.delta, rel=1e-12, abs=1e-13 * scale)
+        w_ref, d_ref = box_by_bisection(clf_a, clf_b, lower, upper, c)
+        np.testing.assert_allclose(w, w_ref, rtol=0, atol=1e-12 * scale)
+        assert delta == pytest.approx(d_ref, rel=1e-11, abs=1e-12 * scale)
+        at_side = (w == lower) | (w == upper)
+        pieces.add((bool(delta > 0), bool(at_side.any()), bool(at_side.all())))
+    assert pieces >= {(False, False, False), (True, False, False), (True, True, False),
+                      (True, True, True), (False, True, True)}, pieces
+
+
+def test_box_minimiser_in_one_axis_is_the_closed_forms_clip():
+    rng = np.random.default_rng(8)
+    for _ in range(200):
+        a, bc, c = rng.normal() * 2, rng.normal() * 3, float(rng.choice([0.1, 1.0, 10.0]))
+        lo = rng.normal() * 2
+        up = lo + rng.exponential(1.0)
+        w = np.empty(1)
+        delta = AS.box_minimiser(np.array([a]), bc, np.array([lo]), np.array([up]), c, w)
+        w_cf, d_cf, ok, _, _, _ = solve_agent_qp(a, bc, np.array([1.0, -1.0]),
+                                                 np.array([-lo, up]), c)
+        assert ok
+        assert w[0] == pytest.approx(w_cf, rel=1e-14, abs=1e-15)
+        assert delta == pytest.approx(d_cf, rel=1e-13, abs=1e-15)
+
+
+def test_rows_hold_is_the_active_sets_tolerance():
+    A = np.array([[1.0, 0.0], [0.5, -2.0], [1.0, 1.0]])
+    w = np.array([0.7, 0.2])
+    terms = np.abs(A * w).sum(axis=1)
+    for k in range(3):
+        b = np.full(3, 10.0)
+        scale = terms[k]
+        b[k] = -(A[k] @ w) + 1e-3 * scale  # holds with room
+        assert AS.rows_hold(A, b, 0, 3, w)
+        b[k] = -(A[k] @ w) - 1e-16 * scale  # within the allowance (16 u of its terms)
+        assert AS.rows_hold(A, b, 0, 3, w)
+        b[k] = -(A[k] @ w) - 1e-3 * scale  # violated
+        assert not AS.rows_hold(A, b, 0, 3, w)
+        assert AS.rows_hold(A, b, k + 1, 3, w) and AS.rows_hold(A, b, 0, k, w)  # not asked
+        b[k] = math.nan
+        assert not AS.rows_hold(A, b, 0, 3, w)

@@ -90,8 +90,8 @@ from ..errors import ScenarioError
 from .problem import INFEASIBLE, OPTIMAL, SOLVER_FAILURE
 
 __all__ = ["ALLOWANCE", "CACHED", "DEPENDENCE", "MAX_AXES", "ActiveSetSolution",
-           "kkt_residuals", "row_allowance", "solve", "solve_agent", "solve_agent_into",
-           "solve_batch", "solve_batch_into", "workspace"]
+           "box_minimiser", "kkt_residuals", "row_allowance", "rows_hold", "solve",
+           "solve_agent", "solve_agent_into", "solve_batch", "solve_batch_into", "workspace"]
 
 #: Relative rounding allowance of a row's value (16 units in the last place, as
 #: :data:`safecbf.control.exact.ROUNDING_ALLOWANCE`): the loop's tolerance and the data's.
@@ -487,6 +487,132 @@ def solve_agent_into(clf_a, clf_b, A, b, c, w, lam, work, act):
     for i in range(m):
         w[i] = y[i]
     return y[m] * isc, lam_clf, _OPTIMAL, q
+
+
+@_jit
+def _clf_part(clf_a, clf_b, lower, upper, mu):
+    """``max(0, clf_a . clip(-mu clf_a, lower, upper) + clf_b)`` (:func:`box_minimiser`)."""
+    total = clf_b
+    for k in range(clf_a.shape[0]):
+        total += clf_a[k] * min(max(-mu * clf_a[k], lower[k]), upper[k])
+    return max(0.0, total)
+
+
+@_jit
+def box_minimiser(clf_a, clf_b, lower, upper, c, w):
+    r"""Solve the QP whose only rows are a box, exactly (the step's shortcut): ``w`` in place.
+
+    .. math::
+
+        \min_{w,\,\delta}\; \|w\|^2 + c\,\delta^2 \quad\text{s.t.}\quad
+        a^{\rm clf}\!\cdot w + b^{\rm clf} \le \delta, \qquad l \le w \le u
+
+    for a box that is not empty (:math:`l \le u`, each side finite or infinite). With
+    :math:`\delta = \max(0, a^{\rm clf}\cdot w + b^{\rm clf})` eliminated, the KKT
+    conditions are :math:`w = \operatorname{clip}(-\mu\,a^{\rm clf}, l, u)` axis by axis
+    with the CLF row's multiplier (halved) :math:`\mu = c\,g(\mu)`,
+    :math:`g(\mu) = \max(0, a^{\rm clf}\cdot\operatorname{clip}(-\mu a^{\rm clf}, l, u) +
+    b^{\rm clf})`. ``g`` does not increase with :math:`\mu` and is linear between the at
+    most :math:`2m` values where an axis meets a side of the box, so
+    :math:`\mu - c\,g(\mu)` increases strictly and has one root: where :math:`g(0) = 0` it is
+    :math:`\mu = 0` (:math:`w` the point of the box nearest the origin); otherwise it lies
+    on the piece between the breakpoints that bracket it (told apart by the sign of
+    :math:`\mu - c\,g(\mu)`; the piece of every axis free is tried first), and there, with
+    :math:`S` the free axes' :math:`\sum_k a_k^2` and :math:`G` the rest of the row
+    (:math:`b^{\rm clf}` plus the clamped axes' :math:`a_k w_k`), :math:`\mu = cG/(1 + cS)`.
+    For ``m = 1`` this is exact.py's clip of :math:`-c\,a b/(1 + c a^2)` into the interval.
+
+    Parameters
+    ----------
+    clf_a : ndarray, shape (m,)
+    clf_b : float
+    lower, upper : ndarray, shape (m,)
+        The box, ``lower <= upper``.
+    c : float
+        Slack weight, ``> 0``.
+    w : ndarray, shape (m,)
+        Output: the minimiser.
+
+    Returns
+    -------
+    delta : float
+        The minimiser's slack.
+    """
+    m = clf_a.shape[0]
+    g0 = clf_b
+    for k in range(m):
+        w[k] = min(max(0.0, lower[k]), upper[k])
+        g0 += clf_a[k] * w[k]
+    if not g0 > 0.0:
+        return 0.0
+    # every axis free: mu = c b / (1 + c |a|^2), the root where it keeps each axis inside
+    if clf_b > 0.0:
+        nn = 0.0
+        for k in range(m):
+            nn += clf_a[k] * clf_a[k]
+        mu = c * clf_b / (1.0 + c * nn)
+        inside = True
+        for k in range(m):
+            t = -mu * clf_a[k]
+            inside = inside and lower[k] <= t <= upper[k]
+        if inside:
+            total = clf_b
+            for k in range(m):
+                w[k] = -mu * clf_a[k]
+                total += clf_a[k] * w[k]
+            return max(0.0, total)
+    # the root lies between the largest breakpoint mu > 0 (where an axis meets a side) below
+    # it and the smallest above it, told apart by the sign of mu - c g(mu)
+    left, right = 0.0, math.inf
+    for k in range(m):
+        if clf_a[k] != 0.0:
+            for side in (lower[k], upper[k]):
+                t = -side / clf_a[k]
+                if t > left and t < right:  # not NaN, not infinite, not 0
+                    if t < c * _clf_part(clf_a, clf_b, lower, upper, t):
+                        left = t
+                    else:
+                        right = t
+    # the piece's pattern, at a point inside it: each axis free or at a side
+    mid = 2.0 * left + 1.0 if right == math.inf else 0.5 * (left + right)
+    big_g, big_s = clf_b, 0.0
+    for k in range(m):
+        t = -mid * clf_a[k]
+        if t < lower[k]:
+            big_g += clf_a[k] * lower[k]
+        elif t > upper[k]:
+            big_g += clf_a[k] * upper[k]
+        else:
+            big_s += clf_a[k] * clf_a[k]
+    mu = c * big_g / (1.0 + c * big_s)
+    mu = max(mu, 0.0)
+    total = clf_b
+    for k in range(m):
+        w[k] = min(max(-mu * clf_a[k], lower[k]), upper[k])
+        total += clf_a[k] * w[k]
+    return max(0.0, total)
+
+
+@_jit
+def rows_hold(A, b, start, stop, w):
+    r"""Whether rows ``start..stop-1`` of ``A w + b >= 0`` hold at ``w``, to the loop's tolerance.
+
+    A row counts as holding where :math:`A_k\cdot w + b_k \ge -\eta(|b_k| +
+    \sum_i |A_{ki}|\,|w_i|)`, the test by which :func:`solve_agent_into` leaves a row out of
+    its active set: where the box's minimiser (:func:`box_minimiser`) passes it on every
+    other row, it is the whole QP's minimiser (a point that minimises over fewer rows and
+    meets the rest minimises over all of them). False for a non-finite row.
+    """
+    m = A.shape[1]
+    for k in range(start, stop):
+        s, mag = b[k], abs(b[k])
+        for i in range(m):
+            t = A[k, i] * w[i]
+            s += t
+            mag += abs(t)
+        if not s >= -ALLOWANCE * mag:
+            return False
+    return True
 
 
 @_jit

@@ -105,7 +105,7 @@ import math
 import numpy as np
 
 from safecbf.control import codegen as _codegen
-from safecbf.control.active_set import solve_agent_into
+from safecbf.control.active_set import box_minimiser, rows_hold, solve_agent_into
 from safecbf.control.plane_step import _cell_pairs, _counting_lists
 from safecbf.control.exact import closed_form, solve_agent_qp
 from safecbf.control.policies import fallback_input, implied_slack
@@ -157,6 +157,19 @@ def _add_distance_row(s, dt, a_bar, shortfall, least_violation, w_max, A, b, r):
     return 1, inside
 
 
+@njit(cache=CACHE)
+def _box_rows(boxa, boxb, A, b):
+    # the axes' box rows as the QP's first rows (axis k's row r is row k * N_ROWS + r)
+    m = boxa.shape[0]
+    for k in range(m):
+        for r in range(N_ROWS):
+            row = k * N_ROWS + r
+            for kk in range(m):
+                A[row, kk] = 0.0
+            A[row, k] = boxa[k, r]
+            b[row] = boxb[k, r]
+
+
 @njit(cache=True, error_model="numpy")
 def _least_violation(A, b, n_box, m, wi, A2, lam2, work2, act2, clf2):
     # min |w|^2 + s^2 s.t. the box rows A w + b >= 0 (kept), the distance rows
@@ -184,7 +197,7 @@ def workspace(m, r_max):
             np.empty((m, N_ROWS)), np.empty(m), np.empty(m), np.empty(m), np.empty(m),
             np.zeros((14, 4)), np.zeros(4, dtype=np.int64), np.zeros((r_max, m + 1)),
             np.zeros(r_max), np.zeros(m + 2), np.zeros((2 * (m + 2) + 6, m + 2)),
-            np.zeros(m + 2, dtype=np.int64), np.zeros(m + 1))
+            np.zeros(m + 2, dtype=np.int64), np.zeros(m + 1), np.empty((2, m)))
 
 
 @njit(cache=CACHE, error_model="numpy")
@@ -195,18 +208,18 @@ def step(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indic
     max_deg = 0
     for i in range(n):
         max_deg = max(max_deg, indptr[i + 1] - indptr[i])
-    A, b, lam, boxa, boxb, clf_a, wi, dp, dv, work, act, A2, lam2, wide, work2, act2, clf2 = \
-        workspace(m, N_ROWS * m + max_deg + centres.shape[0])
+    A, b, lam, boxa, boxb, clf_a, wi, dp, dv, work, act, A2, lam2, wide, work2, act2, clf2, \
+        box = workspace(m, N_ROWS * m + max_deg + centres.shape[0])
     return step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr,
                      indices, centres, radii, w, delta, status, n_rows, violation, carried, A,
                      b, lam, boxa, boxb, clf_a, wi, dp, dv, work, act, A2, lam2, wide, work2,
-                     act2, clf2)
+                     act2, clf2, box)
 
 
 @njit(cache=CACHE, error_model="numpy")
 def step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, indices,
               centres, radii, w, delta, status, n_rows, violation, carried, A, b, lam, boxa,
-              boxb, clf_a, wi, dp, dv, work, act, A2, lam2, wide, work2, act2, clf2):
+              boxb, clf_a, wi, dp, dv, work, act, A2, lam2, wide, work2, act2, clf2, box):
     n, m = x.shape
     sk1, sk2, seps, slam = scalars[0], scalars[1], scalars[2], scalars[3]
     sr1, sr2, sr3, sr4 = scalars[4], scalars[5], scalars[6], scalars[7]
@@ -276,19 +289,28 @@ def step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, 
             status[i] = OPTIMAL if ok else INFEASIBLE
             infeasible += 0 if ok else 1
             continue
-        for k in range(m):
-            for r in range(N_ROWS):
-                row = k * N_ROWS + r
-                for kk in range(m):
-                    A[row, kk] = 0.0
-                A[row, k] = boxa[k, r]
-                b[row] = boxb[k, r]
         n_all = N_ROWS * m + n_dist
+        # the box alone first: each axis's interval, with exact.py's verdict (and its upper
+        # end where the interval is empty within the rows' rounding allowance), and the box's
+        # minimiser in closed form; where that meets every distance row it is the QP's
+        # minimiser (fewer rows, the same point), and only where one fails is the active
+        # set asked, with every row
+        box_ok = True
+        for k in range(m):
+            _, _, ok, lo, up, _ = solve_agent_qp(0.0, 0.0, boxa[k], boxb[k], sc)
+            box_ok = box_ok and ok
+            box[0, k], box[1, k] = min(lo, up), up
         if overlap:  # not a QP whose rows are defined: infeasible, the policy decides
             d0, st = 0.0, INFEASIBLE
+        elif not box_ok:  # the box rows alone are empty: so is the QP
+            d0, st = 0.0, INFEASIBLE
         else:
-            d0, _, st, _ = solve_agent_into(clf_a, clf_b, A[:n_all], b[:n_all], sc, wi,
-                                            lam[:n_all], work, act)
+            d0 = box_minimiser(clf_a, clf_b, box[0], box[1], sc, wi)
+            st = OPTIMAL
+            if not rows_hold(A, b, N_ROWS * m, n_all, wi):
+                _box_rows(boxa, boxb, A, b)
+                d0, _, st, _ = solve_agent_into(clf_a, clf_b, A[:n_all], b[:n_all], sc, wi,
+                                                lam[:n_all], work, act)
         status[i] = st
         if st == OPTIMAL:
             for k in range(m):
@@ -297,6 +319,7 @@ def step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, 
             continue
         infeasible += 1
         if policy == 3:  # least violation of the distance rows, the box rows kept
+            _box_rows(boxa, boxb, A, b)
             t, ok = _least_violation(A[:n_all], b[:n_all], N_ROWS * m, m, wide, A2, lam2,
                                      work2, act2, clf2)
             if ok:
@@ -441,7 +464,7 @@ def run_chunk(k0, k1, every, keep, policy, has_rows, r_mon, x, v, lead_pos, used
               w, delta, status, n_rows, violation, carried, x_old, v_old, acc, cells, table,
               keys, grid, start, order, slot, row, low, probe, dims, shifts, monitored, sensed,
               indptr, indices, A, b, lam, boxa, boxb, clf_a, wi, dp, dv, work, act, A2, lam2,
-              wide, work2, act2, clf2):
+              wide, work2, act2, clf2, box):
     # steps k0 .. k1 - 1; returns the step reached: k1, or the step at which the raise
     # policy stops (before its input is applied) or the pairs outgrow their buffers
     # (counts[4]: how many, before anything of the step is done). counts: collisions,
@@ -466,7 +489,7 @@ def run_chunk(k0, k1, every, keep, policy, has_rows, r_mon, x, v, lead_pos, used
         bad = step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr,
                         indices, centres, radii, w, delta, status, n_rows, violation, carried,
                         A, b, lam, boxa, boxb, clf_a, wi, dp, dv, work, act, A2, lam2, wide,
-                        work2, act2, clf2)
+                        work2, act2, clf2, box)
         # each agent's shortfall, taken on by its neighbours at the next step
         # (least_violation only: other policies leave violation at 0; inf is not carried)
         for i in range(n):
