@@ -131,3 +131,29 @@ def test_a_start_outside_the_sampled_safe_sets_is_refused_in_one_line(changes, t
         simulate_plane(sc, "qp2_sd", steps=1)
     assert "\n" not in str(info.value) and info.value.agent == 0
     simulate_plane(PlaneScenario(**_base(v=1.0, p=3.0, dt=0.1)), "qp2_sd", steps=1)  # inside
+
+
+@pytest.mark.parametrize("controller", ["qp2", "qp2_sd"])
+def test_the_start_checks_name_the_first_pair_outside_in_the_kd_trees_order(controller):
+    # three agents on a line, every pair within the sensing radius: 2 and 3 closing in fast,
+    # the other pairs apart or closing in slowly; the message carries the value of the
+    # pair's barrier written out here from pair_info, one pair at a time
+    x1 = [[0.0, 0.0], [1.0, 0.0], [1.3, 0.0]]
+    x2 = [[0.0, 0.0], [0.9, 0.0], [-0.9, 0.0]]
+    sc = PlaneScenario(**_base(adjacency=[[0, 1, 0], [1, 0, 1], [0, 1, 0]],
+                               leader_weights=[1, 0, 0], x1_0=x1, x2_0=x2, v=1.0, p=3.0,
+                               dt=0.1))
+    g, acc = sc.gamma_distance, sc.acceleration_bound
+    s = D.pair_info(1, 2, sc.x1_0[1], sc.x2_0[1], sc.x1_0[2], sc.x2_0[2], g[1], g[2],
+                    sc.alpha[1], sc.f_hat[1], sc.D_s)
+    if controller == "qp2":
+        h = float(D.braking_distance_barrier(s))
+        text = rf"x2_0: agents 2 and 3 start closing in too fast: got h_ij\(0\) = {h:g}"
+    else:
+        h = float(D.sampled_distance_barrier(s, sc.dt, acc[1] + acc[2]))
+        text = rf"x2_0: agents 2 and 3 start too close or closing in too fast for qp2_sd: " \
+               rf"got h\^s_ij\(0\) = {h:g}"
+    assert h < 0
+    with pytest.raises(ScenarioError, match=text.replace(".", r"\.")) as info:
+        simulate_plane(sc, controller, steps=1)
+    assert info.value.agent == 1 and "\n" not in str(info.value)

@@ -26,7 +26,7 @@ import scipy.sparse as sp
 
 from ..errors import ScenarioError
 from .constraints import braking_barriers
-from .distance import braking_distance_barrier, pair_info, usable_deceleration
+from .distance import DistanceInfo, braking_distance_barrier, usable_deceleration
 from .scenario import (
     MAX_STEPS,
     Scenario,
@@ -479,17 +479,32 @@ class PlaneScenario:
         """
         if self.sensing_radius == 0:
             return
+        (i, j), s = self._start_pairs()
+        h = braking_distance_barrier(s)
+        bad = np.flatnonzero(~(h >= 0))
+        if bad.size:
+            i, j, h = int(i[bad[0]]), int(j[bad[0]]), float(h[bad[0]])
+            raise ScenarioError(f"x2_0: agents {i + 1} and {j + 1} start closing in too "
+                                f"fast: got h_ij(0) = {h:g}, expected >= 0 (they cannot "
+                                "brake before D_s)", parameter="x2_0", agent=i)
+
+    def _start_pairs(self):
+        """Return the pairs within the sensing radius at t = 0, and what agent i knows of j.
+
+        The pairs ``(i, j)`` in the kd-tree's order, and their
+        :class:`~safecbf.model.distance.DistanceInfo` stacked, shape (K, m): a start check
+        evaluates its barrier on every pair at once. The start has no pair within D_s
+        (:meth:`_check_initial_state`).
+        """
         from scipy.spatial import cKDTree
 
         x1, x2, gam = self.x1_0, self.x2_0, self.gamma_distance
-        for i, j in cKDTree(x1).query_pairs(self.sensing_radius, output_type="ndarray"):
-            s = pair_info(i, j, x1[i], x2[i], x1[j], x2[j], gam[i], gam[j], self.alpha[i],
-                          self.f_hat[i], self.D_s)
-            h = float(braking_distance_barrier(s))
-            if not h >= 0:
-                raise ScenarioError(f"x2_0: agents {i + 1} and {j + 1} start closing in too "
-                                    f"fast: got h_ij(0) = {h:g}, expected >= 0 (they cannot "
-                                    "brake before D_s)", parameter="x2_0", agent=int(i))
+        pairs = cKDTree(x1).query_pairs(self.sensing_radius, output_type="ndarray")
+        i, j = pairs[:, 0], pairs[:, 1]
+        ones = np.ones(len(i))
+        s = DistanceInfo(x1[i] - x1[j], x2[i] - x2[j], gam[i], gam[j], self.alpha[i],
+                         self.f_hat[i], self.D_s * ones, ones, ones, ones)
+        return (i, j), s
 
     def sampling_bound(self) -> np.ndarray:
         r"""Return each agent's longest sampling period for ``qp2_sd``'s box rows, shape (N,).
@@ -536,18 +551,16 @@ class PlaneScenario:
                 "starts from", parameter="x1_0", agent=i)
         if self.sensing_radius == 0:
             return
-        from scipy.spatial import cKDTree
-
         x1, x2, gam, acc = self.x1_0, self.x2_0, self.gamma_distance, self.acceleration_bound
-        for i, j in cKDTree(x1).query_pairs(self.sensing_radius, output_type="ndarray"):
-            s = pair_info(i, j, x1[i], x2[i], x1[j], x2[j], gam[i], gam[j], self.alpha[i],
-                          self.f_hat[i], self.D_s)
-            h = float(D.sampled_distance_barrier(s, self.dt, acc[i] + acc[j]))
-            if not h >= 0:
-                raise ScenarioError(f"x2_0: agents {i + 1} and {j + 1} start too close or "
-                                    f"closing in too fast for qp2_sd: got h^s_ij(0) = {h:g}, "
-                                    f"expected >= 0 (mathematics §11)", parameter="x2_0",
-                                    agent=int(i))
+        (i, j), s = self._start_pairs()
+        h = D.sampled_distance_barrier(s, self.dt, acc[i] + acc[j])
+        bad = np.flatnonzero(~(h >= 0))
+        if bad.size:
+            i, j, h = int(i[bad[0]]), int(j[bad[0]]), float(h[bad[0]])
+            raise ScenarioError(f"x2_0: agents {i + 1} and {j + 1} start too close or "
+                                f"closing in too fast for qp2_sd: got h^s_ij(0) = {h:g}, "
+                                f"expected >= 0 (mathematics §11)", parameter="x2_0",
+                                agent=i)
         for i in range(n):
             for o in range(self.n_obstacles):
                 if np.linalg.norm(x1[i] - self.obstacles[o]) - self.radii[o] > \
