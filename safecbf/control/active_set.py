@@ -69,6 +69,11 @@ non-negative multipliers) is exact too, but its count grows as :math:`R^{m+1}`: 
 adds or drops one row). The tests keep a plain enumeration (numpy, small :math:`R`) as an
 independent reference.
 
+**The box first** (:func:`box_minimiser`, :func:`rows_hold`). A team's step first solves the
+QP over its axes' box rows alone, which has a closed form (the CLF row's multiplier is the
+one root of a monotone piecewise-linear equation), and calls :func:`solve_agent_into` only
+where that point fails one of the other rows by more than this loop's tolerance.
+
 **Compiled once per machine.** The functions are ``numba.njit(cache=True)``, and their
 compiled code reads nothing from another module (the status codes and tolerances are this
 file's literals), so Numba's cache, which it invalidates when this file changes (its

@@ -25,7 +25,15 @@ Beyond the paper (mathematics §10, §11). Agent :math:`i` of a
 
 With ``m = 1`` and no distance row the QP is the line's, and it is solved by the line's
 closed form (:func:`~safecbf.control.exact.solve_agent_qp`), so that the plane's run is the
-line's bit for bit; otherwise by the exact active set of :mod:`safecbf.control.active_set`.
+line's bit for bit. Otherwise the box comes first: each axis's rows leave an interval
+(exact.py's, with its verdict), the box's minimiser has a closed form
+(:func:`~safecbf.control.active_set.box_minimiser`), and where it meets every distance row
+(:func:`~safecbf.control.active_set.rows_hold`, the active set's own tolerance) it is the
+QP's minimiser: a point that minimises over fewer rows and meets the rest minimises over
+all of them. Only where a distance row fails there does the exact active set of
+:mod:`safecbf.control.active_set` solve the QP with every row: in a sparse team (the random
+team) at a few agent-steps in a hundred, in the antipodal swap, where every agent closes
+in on others, at most of them.
 
 **An infeasible step is never relaxed.** Where the rows leave no input (or a row is not
 finite: two agents inside each other's safety distance), the step's status says so
@@ -124,7 +132,7 @@ LV_SCALE = {lv_scale!r}
 STEP_TEMPLATE = """\
 
 
-@njit(cache=CACHE, error_model="numpy")
+@njit(cache=CACHE, error_model="numpy", inline="always")  # in the agent loop
 def _keep(a_row, b_row, w_max):
     # a row that holds for every input of the box |w_k| <= q_k g (the input rows (9), which
     # every controller keeps) is implied by them: leaving it out changes neither the QP's
@@ -137,7 +145,7 @@ def _keep(a_row, b_row, w_max):
     return not least > 1e-12 * scale
 
 
-@njit(cache=CACHE, error_model="numpy")
+@njit(cache=CACHE, error_model="numpy", inline="always")  # in the agent loop
 def _add_distance_row(s, dt, a_bar, shortfall, least_violation, w_max, A, b, r):
     # agent i's row of one neighbour or obstacle (the overlap row (D4) inside the safety
     # distance, under least violation), less the shortfall it takes on, written as row r
@@ -247,7 +255,7 @@ def step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, 
         overlap = False  # a pair inside its safety distance: its row is not defined
         violation[i] = 0.0
         if DISTANCE_ROWS and sense > 0.0:
-            f_hat_i = axis_data[3, i]
+            f_hat_i, w_max_i = axis_data[3, i], axis_data[2, i]  # views, once per agent
             for jj in range(indptr[i], indptr[i + 1]):
                 j = indices[jj]
                 for k in range(m):
@@ -258,7 +266,7 @@ def step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, 
                 # the neighbour's shortfall last step: taken on
                 kept, inside = _add_distance_row(s, sdt, agent_data[3, i] + agent_data[3, j],
                                                  carried[j] if carried[j] > 0.0 else 0.0,
-                                                 policy == 3, axis_data[2, i], A, b,
+                                                 policy == 3, w_max_i, A, b,
                                                  N_ROWS * m + n_dist)
                 n_dist += kept
                 overlap = overlap or inside
@@ -272,7 +280,7 @@ def step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, 
                     s = D.DistanceInfo(dp, dv, agent_data[2, i], 0.0, agent_data[0, i],
                                        f_hat_i, radii[o] + d_s, sr2, sr3, sr4)
                     kept, inside = _add_distance_row(s, sdt, agent_data[3, i], 0.0,
-                                                     policy == 3, axis_data[2, i], A, b,
+                                                     policy == 3, w_max_i, A, b,
                                                      N_ROWS * m + n_dist)
                     n_dist += kept
                     overlap = overlap or inside
@@ -560,7 +568,7 @@ def module_text(controller: str) -> str:
     if family in PERIOD_FAMILIES:
         pick = f"DISTANCE_ROW = D.{family}\n"
     else:  # a family of the information alone (none: a stand-in no step calls)
-        pick = (f"\n\n@njit(cache=CACHE, error_model=\"numpy\")\n"
+        pick = (f"\n\n@njit(cache=CACHE, error_model=\"numpy\", inline=\"always\")\n"
                 f"def DISTANCE_ROW(s, dt, a_bar):\n"
                 f"    return D.{family or 'braking_distance_row'}(s)\n")
     return header + pick + STEP_TEMPLATE + RUN_TEMPLATE
