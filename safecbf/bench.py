@@ -1027,7 +1027,9 @@ def _print_plane_scaling(out) -> None:
                  f"({r['cpu_ns'] / r['line_cpu_ns']:.1f}x)")
         if "m1_wall_ns" in r:
             cells += (f" | in R^1 through the plane {r['m1_wall_ns']:4.0f} "
-                      f"({r['m1_cpu_ns']:4.0f}), {r['m1_wall_ns'] / r['line_wall_ns']:.1f}x")
+                      f"({r['m1_cpu_ns']:4.0f}), {r['m1_wall_ns'] / r['line_wall_ns']:.1f}x "
+                      f"the line; R^2 / R^1 through the plane "
+                      f"{r['wall_ns'] / r['m1_wall_ns']:.1f}x")
         else:
             peak = f"{r['peak_mb']:6.0f} MB" if r.get("peak_mb") is not None else "n/a"
             cells += (f" | peak {peak} | rows {r['rows']:4.1f} per agent | infeasible "
