@@ -518,18 +518,20 @@ def test_box_minimiser_in_one_axis_is_the_closed_forms_clip():
 
 
 def test_rows_hold_is_the_active_sets_tolerance():
-    A = np.array([[1.0, 0.0], [0.5, -2.0], [1.0, 1.0]])
-    w = np.array([0.7, 0.2])
-    terms = np.abs(A * w).sum(axis=1)
-    for k in range(3):
-        b = np.full(3, 10.0)
-        scale = terms[k]
-        b[k] = -(A[k] @ w) + 1e-3 * scale  # holds with room
-        assert AS.rows_hold(A, b, 0, 3, w)
-        b[k] = -(A[k] @ w) - 1e-16 * scale  # within the allowance (16 u of its terms)
-        assert AS.rows_hold(A, b, 0, 3, w)
-        b[k] = -(A[k] @ w) - 1e-3 * scale  # violated
-        assert not AS.rows_hold(A, b, 0, 3, w)
-        assert AS.rows_hold(A, b, k + 1, 3, w) and AS.rows_hold(A, b, 0, k, w)  # not asked
-        b[k] = math.nan
-        assert not AS.rows_hold(A, b, 0, 3, w)
+    # a row holds down to -16 u (|b_k| + sum_i |A_ki w_i|), the tolerance written out here:
+    # 3/4 of it below the row's boundary holds (on the boundary |b_k| is as large as the
+    # terms when they share a sign, so a tolerance without |b_k| would refuse it), twice not
+    A = np.array([[1.0, 0.0], [0.5, -2.0], [1.0, 1.0], [0.0, 3.0]])
+    w = np.array([0.7, -0.2])
+    for k in range(4):
+        b = np.full(4, 10.0)
+        b[k] = -(A[k] @ w)  # on the boundary
+        tol = 16 * 2.0**-53 * (abs(b[k]) + np.abs(A[k] * w).sum())
+        assert AS.rows_hold(A, b, 0, 4, w)
+        for factor, holds in ((0.75, True), (2.0, False), (1e3, False)):
+            b[k] = -(A[k] @ w) - factor * tol
+            assert AS.rows_hold(A, b, 0, 4, w) is holds, (k, factor)
+        assert AS.rows_hold(A, b, k + 1, 4, w) and AS.rows_hold(A, b, 0, k, w)  # not asked
+        for bad in (math.nan, -math.inf, math.inf):  # a row that is not finite never holds
+            b[k] = bad
+            assert not AS.rows_hold(A, b, 0, 4, w), bad

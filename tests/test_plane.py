@@ -324,3 +324,29 @@ def test_the_plane_animation_draws_each_runs_own_verdicts(swap16_brake):
                                          r"expected a run in the plane recorded with "
                                          r"record='states'"):
         plots.animate_plane({"s": summary}, sc)
+
+
+@pytest.mark.parametrize("vx", [0.5, -0.5])
+def test_a_pair_exactly_at_the_safety_distance_is_infeasible_not_solved(vx):
+    # at |dp| = D_s the braking-distance row's constant is infinite (the barrier's square
+    # root is 0 under a division): the step has no defined QP, whichever way the agent moves,
+    # and says so; it must not take the box's minimiser for a solution (-inf >= -inf)
+    from safecbf.control.plane_step import plane_arrays
+
+    sc = PlaneScenario(**_base())
+    x = np.array([[0.0, 0.0], [sc.D_s, 0.0]])
+    v = np.array([[vx, 0.0], [0.0, 0.0]])
+    ar = plane_arrays(sc)
+    indptr, indices, _ = neighbours(x, sc.sensing_radius)
+    s = D.pair_info(0, 1, x[0], v[0], x[1], v[1], 1.0, 1.0, 0.0, [0.0, 0.0], sc.D_s,
+                    inside=True)
+    with np.errstate(divide="ignore"):
+        assert not math.isfinite(D.braking_distance_row(s)[1])
+    for policy in (0, 1):  # midpoint, brake
+        w, delta = np.zeros((2, 2)), np.zeros(2)
+        status, n_rows, violation = np.zeros(2, np.int8), np.zeros(2, np.int64), np.zeros(2)
+        bad = step_kernel("qp2")(policy, x, v, np.zeros((2, 2)), np.zeros((2, 2)),
+                                 ar["axis_data"], ar["agent_data"], ar["scalars"], indptr,
+                                 indices, ar["centres"], ar["radii"], w, delta, status, n_rows,
+                                 violation, np.zeros(2))
+        assert bad == 2 and status.tolist() == [1, 1], (policy, status)

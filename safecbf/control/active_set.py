@@ -119,18 +119,27 @@ if (OPTIMAL, INFEASIBLE, SOLVER_FAILURE) != (_OPTIMAL, _INFEASIBLE, _FAILURE):
 CACHED = True
 
 
-def _jit(fn):
+def _jit(fn, inline="never"):
     """``njit(cache=True)``, or in memory only when Numba finds no writable cache directory."""
     global CACHED
     try:
-        return njit(cache=True)(fn)
+        return njit(cache=True, inline=inline)(fn)
     except RuntimeError:  # "cannot cache function ...: no locator available"
         CACHED = False
-        return njit(cache=False)(fn)
+        return njit(cache=False, inline=inline)(fn)
+
+
+def _inlined(fn):
+    """Return :func:`_jit` of ``fn``, inlined where it is called.
+
+    For the loop's helpers, called per row and step, whose array arguments would otherwise
+    have their references counted (atomically) at every call.
+    """
+    return _jit(fn, inline="always")
 
 
 # --------------------------------------------------------------------------- compiled core
-@_jit
+@_inlined
 def _load_normal(k, clf_a, A, isc, out):
     """Write row ``k``'s normal in ``y = (w, sqrt(c) delta)`` into ``out`` (R: the CLF row)."""
     m = A.shape[1]
@@ -144,7 +153,7 @@ def _load_normal(k, clf_a, A, isc, out):
     out[m] = isc
 
 
-@_jit
+@_inlined
 def row_allowance(k, A, b):
     r"""Return row ``k``'s data allowance :math:`\tau_k` (exact.py's :func:`row_allowance`, in R^m).
 
@@ -175,7 +184,7 @@ def row_allowance(k, A, b):
     return ALLOWANCE * (abs(b[k]) * abs(1.0 - total) + spread)
 
 
-@_jit
+@_inlined
 def _offset(k, clf_b, A, b, relax):
     """Row ``k``'s constant (widened by its allowance where ``relax``); index R: the CLF row."""
     if k < b.shape[0]:
@@ -183,7 +192,7 @@ def _offset(k, clf_b, A, b, relax):
     return -clf_b
 
 
-@_jit
+@_inlined
 def _row_value(k, clf_a, clf_b, A, b, isc, y, relax):
     """Row ``k``'s value at ``y``, the loop's tolerance on it and its normal's squared length."""
     m = A.shape[1]
@@ -494,7 +503,7 @@ def solve_agent_into(clf_a, clf_b, A, b, c, w, lam, work, act):
     return y[m] * isc, lam_clf, _OPTIMAL, q
 
 
-@_jit
+@_inlined
 def _clf_part(clf_a, clf_b, lower, upper, mu):
     """``max(0, clf_a . clip(-mu clf_a, lower, upper) + clf_b)`` (:func:`box_minimiser`)."""
     total = clf_b
@@ -503,7 +512,7 @@ def _clf_part(clf_a, clf_b, lower, upper, mu):
     return max(0.0, total)
 
 
-@_jit
+@_inlined
 def box_minimiser(clf_a, clf_b, lower, upper, c, w):
     r"""Solve the QP whose only rows are a box, exactly (the step's shortcut): ``w`` in place.
 
@@ -598,7 +607,7 @@ def box_minimiser(clf_a, clf_b, lower, upper, c, w):
     return max(0.0, total)
 
 
-@_jit
+@_inlined
 def rows_hold(A, b, start, stop, w):
     r"""Whether rows ``start..stop-1`` of ``A w + b >= 0`` hold at ``w``, to the loop's tolerance.
 
@@ -615,7 +624,7 @@ def rows_hold(A, b, start, stop, w):
             t = A[k, i] * w[i]
             s += t
             mag += abs(t)
-        if not s >= -ALLOWANCE * mag:
+        if not (s >= -ALLOWANCE * mag and math.isfinite(s)):  # -inf >= -inf: not a hold
             return False
     return True
 

@@ -51,15 +51,27 @@ from typing import NamedTuple
 
 import numpy as np
 from numba import njit
-from numba.extending import overload
+from numba.extending import overload, register_jitable
 
 from ..errors import ScenarioError
 from .constraints import (
     SAMPLED_DECELERATION_FRACTION,
     braking_end_velocity,
-    jittable,
     positive_part,
 )
+
+
+def _inlined(fn):
+    """Mark ``fn`` as :data:`~safecbf.model.constraints.jittable` does, inlined where compiled.
+
+    The plane's agent loop calls a distance row once per neighbour; a call that is not
+    inlined counts the references of every array of its :class:`DistanceInfo` in and out
+    (atomic operations). A new decorator per function: ``register_jitable`` takes its
+    ``inline`` keyword out of the keywords it was given, so a shared one inlines only the
+    first function it marks. Python callers (numpy arrays, cvxpy) get ``fn`` itself.
+    """
+    return register_jitable(inline="always")(fn)
+
 
 __all__ = [
     "DistanceInfo",
@@ -170,7 +182,7 @@ def norm1(x):
     return np.sum(np.abs(x), axis=-1)
 
 
-@overload(norm1)
+@overload(norm1, inline="always")
 def _norm1_compiled(x):
     def impl(x):
         total = 0.0
@@ -195,13 +207,13 @@ def times(c, x):
     return np.asarray(c)[..., None] * x
 
 
-@overload(times)
+@overload(times, inline="always")
 def _times_compiled(c, x):
     return lambda c, x: c * x
 
 
 # --------------------------------------------------------------------------- barriers
-@jittable
+@_inlined
 def clearance(s: DistanceInfo):
     r"""Return the room before the safety distance, :math:`e = \|\Delta p\| - (r + D_s)`.
 
@@ -216,7 +228,7 @@ def clearance(s: DistanceInfo):
     return np.sqrt(inner(s.dp, s.dp)) - s.reach
 
 
-@jittable
+@_inlined
 def responsibility(s: DistanceInfo):
     r"""Return the agent's share of the pair's condition, :math:`\gamma_i/(\gamma_i + \gamma_j)`.
 
@@ -233,7 +245,7 @@ def responsibility(s: DistanceInfo):
     return s.gamma / (s.gamma + s.gamma_other)
 
 
-@jittable
+@_inlined
 def braking_distance_barrier(s: DistanceInfo):
     r"""Braking-distance barrier :math:`h_{ij}` (§10; Wang, Ames & Egerstedt 2017).
 
@@ -259,7 +271,7 @@ def braking_distance_barrier(s: DistanceInfo):
     return np.sqrt(2.0 * (s.gamma + s.gamma_other) * (d - s.reach)) + inner(s.dp, s.dv) / d
 
 
-@jittable
+@_inlined
 def braking_distance_hdot(s: DistanceInfo, da):
     r"""Time derivative of :func:`braking_distance_barrier` at relative acceleration ``da``.
 
@@ -290,7 +302,7 @@ def braking_distance_hdot(s: DistanceInfo, da):
             + inner(s.dp, da) / d)
 
 
-@jittable
+@_inlined
 def braking_distance_row(s: DistanceInfo):
     r"""Agent ``i``'s share of the robust braking-distance condition (§10): ``a @ w + b >= 0``.
 
@@ -326,7 +338,7 @@ def braking_distance_row(s: DistanceInfo):
     return n, inner(n, s.f_hat) - s.alpha * norm1(n) + responsibility(s) * bracket
 
 
-@jittable
+@_inlined
 def sampled_distance_bound(s: DistanceInfo, dt, a_bar):
     r"""Distance kept at the samples, :math:`\bar D = r + D_s + \bar a\,\Delta t^2/8` (§11).
 
@@ -351,7 +363,7 @@ def sampled_distance_bound(s: DistanceInfo, dt, a_bar):
     return s.reach + a_bar * dt * dt / 8
 
 
-@jittable
+@_inlined
 def sampled_distance_margin(s: DistanceInfo, dt, a_bar):
     r"""Return the margin for the turn of the pair's direction, :math:`\varepsilon` (§11).
 
@@ -378,7 +390,7 @@ def sampled_distance_margin(s: DistanceInfo, dt, a_bar):
     return a_bar * a_bar * dt * dt * dt / (16 * sampled_distance_bound(s, dt, a_bar))
 
 
-@jittable
+@_inlined
 def sampled_distance_barrier(s: DistanceInfo, dt, a_bar):
     r"""Return the sampled-data distance barrier at a sample (§11): ``>= 0`` in its safe set.
 
@@ -407,7 +419,7 @@ def sampled_distance_barrier(s: DistanceInfo, dt, a_bar):
     return d - sampled_distance_bound(s, dt, a_bar) - positive_part(-radial) ** 2 / (2 * gamma_s)
 
 
-@jittable
+@_inlined
 def sampled_braking_distance_row(s: DistanceInfo, dt, a_bar):
     r"""Agent ``i``'s share of the pair's condition over one held period (§11): ``a @ w + b >= 0``.
 
@@ -457,7 +469,7 @@ def sampled_braking_distance_row(s: DistanceInfo, dt, a_bar):
     return n, inner(n, s.f_hat) - s.alpha * norm1(n) - responsibility(s) * need
 
 
-@jittable
+@_inlined
 def sampled_distance_row(s: DistanceInfo, dt, a_bar):
     r"""Return the distance row of ``qp2_sd`` in the plane: (D1) and the period's at once (§11).
 
@@ -484,7 +496,7 @@ def sampled_distance_row(s: DistanceInfo, dt, a_bar):
     return a, np.minimum(b_decay, b_period)
 
 
-@jittable
+@_inlined
 def exponential_distance_barrier(s: DistanceInfo):
     r"""Exponential (high-order) distance barrier :math:`h^e_{ij} = \|\Delta p\|^2 - (r + D_s)^2`.
 
@@ -499,7 +511,7 @@ def exponential_distance_barrier(s: DistanceInfo):
     return inner(s.dp, s.dp) - s.reach * s.reach
 
 
-@jittable
+@_inlined
 def exponential_distance_psi1(s: DistanceInfo):
     r"""Return :math:`\psi_1 = \dot h^e_{ij} + \rho_2 h^e_{ij}` of the exponential barrier.
 
@@ -517,7 +529,7 @@ def exponential_distance_psi1(s: DistanceInfo):
     return 2.0 * inner(s.dp, s.dv) + s.rho2 * exponential_distance_barrier(s)
 
 
-@jittable
+@_inlined
 def exponential_distance_row(s: DistanceInfo):
     r"""Agent ``i``'s share of the robust exponential distance condition (§10): ``a @ w + b >= 0``.
 
@@ -545,7 +557,7 @@ def exponential_distance_row(s: DistanceInfo):
             + responsibility(s) * bracket)
 
 
-@jittable
+@_inlined
 def overlap_row(s: DistanceInfo):
     r"""Return the row the least-violation policy keeps for a pair inside its safety distance.
 
