@@ -43,6 +43,7 @@ import re
 import sys
 import types as pytypes
 import uuid
+import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import NamedTuple
@@ -195,8 +196,12 @@ def _collect(obj, seen: set, out: list) -> None:
 def _reach(value, name, names, seen, out) -> None:
     if isinstance(value, pytypes.ModuleType):
         for attr in sorted(names):
-            if hasattr(value, attr):
-                _reach(getattr(value, attr), f"{value.__name__}.{attr}", (), seen, out)
+            with warnings.catch_warnings():  # a probe: numpy warns on np.object, np.str
+                warnings.simplefilter("ignore", FutureWarning)
+                found = hasattr(value, attr)
+                item = getattr(value, attr) if found else None
+            if found:
+                _reach(item, f"{value.__name__}.{attr}", (), seen, out)
     elif isinstance(value, bool | int | float | complex | str | np.generic):
         out.append(f"{name} = {value!r}")
     elif isinstance(value, tuple):  # item by item: a repr would shorten arrays and print

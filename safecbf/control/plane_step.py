@@ -70,8 +70,9 @@ import types as pytypes
 from pathlib import Path
 
 import numpy as np
-from numba import njit
+from numba import carray, njit, types
 from numba.core.errors import NumbaError
+from numba.extending import intrinsic
 
 from ..errors import ScenarioError
 from ..model import constraints as C
@@ -114,7 +115,7 @@ import numpy as np
 
 from safecbf.control import codegen as _codegen
 from safecbf.control.active_set import box_minimiser, rows_hold, solve_agent_into
-from safecbf.control.plane_step import _cell_pairs, _counting_lists
+from safecbf.control.plane_step import _cell_pairs, _counting_lists, _unowned
 from safecbf.control.exact import closed_form, solve_agent_qp
 from safecbf.control.policies import fallback_input, implied_slack
 from safecbf.control.problem import INFEASIBLE, OPTIMAL
@@ -229,6 +230,11 @@ def step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, 
               centres, radii, w, delta, status, n_rows, violation, carried, A, b, lam, boxa,
               boxb, clf_a, wi, dp, dv, work, act, A2, lam2, wide, work2, act2, clf2, box):
     n, m = x.shape
+    # the scratch as views that count no references (_unowned): the caller owns it
+    dp, dv, A, b, wi, clf_a = (_unowned(dp), _unowned(dv), _unowned(A), _unowned(b),
+                               _unowned(wi), _unowned(clf_a))
+    boxa, boxb, box, axis_view = (_unowned(boxa), _unowned(boxb), _unowned(box),
+                                  _unowned(axis_data))
     sk1, sk2, seps, slam = scalars[0], scalars[1], scalars[2], scalars[3]
     sr1, sr2, sr3, sr4 = scalars[4], scalars[5], scalars[6], scalars[7]
     sc, sdt, d_s, sense = scalars[8], scalars[9], scalars[10], scalars[11]
@@ -255,7 +261,7 @@ def step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, 
         overlap = False  # a pair inside its safety distance: its row is not defined
         violation[i] = 0.0
         if DISTANCE_ROWS and sense > 0.0:
-            f_hat_i, w_max_i = axis_data[3, i], axis_data[2, i]  # views, once per agent
+            f_hat_i, w_max_i = axis_view[3, i], axis_view[2, i]  # once per agent
             for jj in range(indptr[i], indptr[i + 1]):
                 j = indices[jj]
                 for k in range(m):
@@ -627,7 +633,7 @@ def module_roots(controller: str) -> tuple:
             D.DistanceInfo, D.braking_distance_row, D.exponential_distance_row,
             D.sampled_braking_distance_row, D.sampled_distance_row,
             active_set.solve_agent_into, D.held_gap, C.held_motion, C.consensus_errors_csr,
-            _cell_pairs, _counting_lists)
+            _cell_pairs, _counting_lists, _unowned)
 
 
 def plane_module(controller: str) -> pytypes.ModuleType:
@@ -759,6 +765,31 @@ def adjacency_lists(pairs, n: int):
     indices = np.empty(2 * pairs.shape[0], dtype=np.int64)
     _counting_lists(pairs, indptr, indices)
     return indptr, indices
+
+
+@intrinsic
+def _data_pointer(typingctx, arr):
+    # the data pointer of a C-contiguous array (typing fails for any other layout)
+    if not (isinstance(arr, types.Array) and arr.layout == "C"):
+        return None
+
+    def codegen(context, builder, signature, args):
+        return context.make_array(signature.args[0])(context, builder, args[0]).data
+
+    return types.CPointer(arr.dtype)(arr), codegen
+
+
+@njit(cache=True, inline="always")
+def _unowned(a):
+    """Return a view of the C-contiguous ``a`` that does not own (or count) its memory.
+
+    Numba counts the references of every array a compiled function passes on, with an
+    atomic operation at each end, and the step passes its scratch arrays to the row
+    functions once per neighbour: over a third of a large team's run went to those counts.
+    The step's scratch is allocated by its caller and outlives the step, so the step uses
+    these views of it, whose counts are a test of a null pointer. Never returned or kept.
+    """
+    return carray(_data_pointer(a), a.shape)
 
 
 @njit(cache=True)
