@@ -526,9 +526,10 @@ def box_minimiser(clf_a, clf_b, lower, upper, c, w):
     conditions are :math:`w = \operatorname{clip}(-\mu\,a^{\rm clf}, l, u)` axis by axis
     with the CLF row's multiplier (halved) :math:`\mu = c\,g(\mu)`,
     :math:`g(\mu) = \max(0, a^{\rm clf}\cdot\operatorname{clip}(-\mu a^{\rm clf}, l, u) +
-    b^{\rm clf})`. ``g`` does not increase with :math:`\mu` and is linear between the at
-    most :math:`2m` values where an axis meets a side of the box, so
-    :math:`\mu - c\,g(\mu)` increases strictly and has one root: where :math:`g(0) = 0` it is
+    b^{\rm clf})`. ``g`` does not increase with :math:`\mu`, and where it is positive (where
+    the root lies, unless it is 0) it is linear between the at most :math:`2m` values where
+    an axis meets a side of the box, so :math:`\mu - c\,g(\mu)` increases strictly and has
+    one root: where :math:`g(0) = 0` it is
     :math:`\mu = 0` (:math:`w` the point of the box nearest the origin); otherwise it lies
     on the piece between the breakpoints that bracket it (told apart by the sign of
     :math:`\mu - c\,g(\mu)`; the piece of every axis free is tried first), and there, with
