@@ -513,6 +513,37 @@ def _clf_part(clf_a, clf_b, lower, upper, mu):
 
 
 @_inlined
+def _bracketed_root(clf_a, clf_b, lower, upper, c):
+    """Return the root mu > 0 of mu = c g(mu), on the piece that brackets it (box_minimiser)."""
+    m = clf_a.shape[0]
+    # the root lies between the largest breakpoint mu > 0 (where an axis meets a side) below
+    # it and the smallest above it, told apart by the sign of mu - c g(mu)
+    left, right = 0.0, math.inf
+    for k in range(m):
+        if clf_a[k] != 0.0:
+            for side in (lower[k], upper[k]):
+                t = -side / clf_a[k]
+                if t > left and t < right:  # not NaN, not infinite, not 0
+                    if t < c * _clf_part(clf_a, clf_b, lower, upper, t):
+                        left = t
+                    else:
+                        right = t
+    # the piece's pattern, at a point inside it: each axis free or at a side
+    mid = 2.0 * left + 1.0 if right == math.inf else 0.5 * (left + right)
+    big_g, big_s = clf_b, 0.0
+    for k in range(m):
+        t = -mid * clf_a[k]
+        if t < lower[k]:
+            big_g += clf_a[k] * lower[k]
+        elif t > upper[k]:
+            big_g += clf_a[k] * upper[k]
+        else:
+            big_s += clf_a[k] * clf_a[k]
+    mu = c * big_g / (1.0 + c * big_s)
+    return mu
+
+
+@_inlined
 def box_minimiser(clf_a, clf_b, lower, upper, c, w):
     r"""Solve the QP whose only rows are a box, exactly (the step's shortcut): ``w`` in place.
 
@@ -561,6 +592,7 @@ def box_minimiser(clf_a, clf_b, lower, upper, c, w):
     if not g0 > 0.0:
         return 0.0
     # every axis free: mu = c b / (1 + c |a|^2), the root where it keeps each axis inside
+    mu, inside = 0.0, False
     if clf_b > 0.0:
         nn = 0.0
         for k in range(m):
@@ -568,38 +600,9 @@ def box_minimiser(clf_a, clf_b, lower, upper, c, w):
         mu = c * clf_b / (1.0 + c * nn)
         inside = True
         for k in range(m):
-            t = -mu * clf_a[k]
-            inside = inside and lower[k] <= t <= upper[k]
-        if inside:
-            total = clf_b
-            for k in range(m):
-                w[k] = -mu * clf_a[k]
-                total += clf_a[k] * w[k]
-            return max(0.0, total)
-    # the root lies between the largest breakpoint mu > 0 (where an axis meets a side) below
-    # it and the smallest above it, told apart by the sign of mu - c g(mu)
-    left, right = 0.0, math.inf
-    for k in range(m):
-        if clf_a[k] != 0.0:
-            for side in (lower[k], upper[k]):
-                t = -side / clf_a[k]
-                if t > left and t < right:  # not NaN, not infinite, not 0
-                    if t < c * _clf_part(clf_a, clf_b, lower, upper, t):
-                        left = t
-                    else:
-                        right = t
-    # the piece's pattern, at a point inside it: each axis free or at a side
-    mid = 2.0 * left + 1.0 if right == math.inf else 0.5 * (left + right)
-    big_g, big_s = clf_b, 0.0
-    for k in range(m):
-        t = -mid * clf_a[k]
-        if t < lower[k]:
-            big_g += clf_a[k] * lower[k]
-        elif t > upper[k]:
-            big_g += clf_a[k] * upper[k]
-        else:
-            big_s += clf_a[k] * clf_a[k]
-    mu = c * big_g / (1.0 + c * big_s)
+            inside = inside and lower[k] <= -mu * clf_a[k] <= upper[k]
+    if not inside:
+        mu = _bracketed_root(clf_a, clf_b, lower, upper, c)
     mu = max(mu, 0.0)
     total = clf_b
     for k in range(m):
