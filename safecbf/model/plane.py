@@ -501,9 +501,8 @@ class PlaneScenario:
         x1, x2, gam = self.x1_0, self.x2_0, self.gamma_distance
         pairs = cKDTree(x1).query_pairs(self.sensing_radius, output_type="ndarray")
         i, j = pairs[:, 0], pairs[:, 1]
-        ones = np.ones(len(i))
         s = DistanceInfo(x1[i] - x1[j], x2[i] - x2[j], gam[i], gam[j], self.alpha[i],
-                         self.f_hat[i], self.D_s * ones, ones, ones, ones)
+                         self.f_hat[i], self.D_s, 1.0, 1.0, 1.0)  # scalars broadcast
         return (i, j), s
 
     def sampling_bound(self) -> np.ndarray:
