@@ -370,13 +370,14 @@ def test_one_axis_rounding_allowance_is_the_closed_forms(w_k, a_lo, a_up):
 
     The upper bound is moved below the lower one in 400 equal steps. exact.py turns
     infeasible where the gap passes the two bounds' allowances sigma; this solver at that
-    edge or later by at most its loop's tolerance, 16u(|b_k| + |a_k||w|) on the upper row at
-    the lower bound (2 * 16u |w_k| in w), never earlier (the module's text).
+    edge or later by at most its loop's tolerance, 16u(|b_k| + |a_k| |y|) on the upper row at
+    the lower bound, y = (w, sqrt(c) delta) (16u (|w_k| + |y|) in w), never earlier (the
+    module's text).
     """
     A = np.array([[a_lo], [a_up]])
     b_lo, b_up0 = -a_lo * w_k, -a_up * w_k
     sigma = exact_allowance(a_lo, b_lo, w_k) / a_lo + exact_allowance(a_up, b_up0, w_k) / -a_up
-    loop = 2 * AS.ALLOWANCE * abs(w_k)
+    loop = AS.ALLOWANCE * (abs(w_k) + math.hypot(w_k, max(0.0, 0.3 * w_k - 1.0)))
     step = max(sigma, loop) / 100
     exact, ours = [], []
     for j in range(400):
@@ -394,6 +395,35 @@ def test_one_axis_rounding_allowance_is_the_closed_forms(w_k, a_lo, a_up):
     assert ours == [True] * our_edge + [False] * (400 - our_edge)
     assert abs(edge - 100 * sigma / max(sigma, loop)) <= 4  # exact.py: at the allowance
     assert edge - 1 <= our_edge <= edge + 110 * loop / max(sigma, loop) + 3
+
+
+def test_a_box_of_one_point_is_feasible_whatever_the_clf_rows_size():
+    """The loop's tolerance sees the whole iterate: the CLF row's slack included.
+
+    Two bounds that meet at one point (each row's constant rounded from the same bound), a
+    CLF row whose offset is far larger than the bound: exact.py finds the interval feasible,
+    so must the active set. The iterate is solved from the CLF row too, so its w carries an
+    error of the order of u |y| (y = (w, sqrt(c) delta)); a tolerance of the box row's own
+    terms (u |b_k|) saw it as a violation, and the two parallel rows as a Farkas certificate
+    whose gap was positive (the reproducer: 1.7 w - 0.0017 >= 0, -0.6 w + 0.0006 >= 0).
+    """
+    rng = np.random.default_rng(26)
+    cases = [(1.7, -0.6, 1e-3, -0.5, 3.0, 1.0)]
+    for _ in range(300):
+        cases.append((10 ** rng.uniform(-2, 2), -(10 ** rng.uniform(-2, 2)),
+                      rng.choice([-1, 1]) * 10 ** rng.uniform(-5, 1), rng.normal(),
+                      rng.choice([-1, 1]) * 10 ** rng.uniform(-1, 3), 10 ** rng.uniform(-1, 2)))
+    for a_lo, a_up, w_k, ca, cb, c in cases:
+        A = np.array([[a_lo], [a_up]])
+        b = np.array([-a_lo * w_k, -a_up * w_k])
+        w, delta, ok, lo, up, _ = solve_agent_qp(ca, cb, A[:, 0], b, c)
+        assert ok, (a_lo, a_up, w_k)  # exact.py: the bounds within their allowances
+        sol = AS.solve([ca], cb, A, b, c)
+        assert sol.status == OPTIMAL, (a_lo, a_up, w_k, ca, cb, c, sol)
+        # w within the loop's tolerance of the point (in w: 16u (|w_k| + |y|)), delta its slack
+        loop = AS.ALLOWANCE * (abs(w_k) + math.hypot(w, math.sqrt(c) * delta))
+        assert abs(sol.w[0] - w) <= loop, (a_lo, a_up, w_k, ca, cb, c, sol.w[0] - w, loop)
+        assert sol.delta == pytest.approx(max(0.0, ca * sol.w[0] + cb), rel=1e-14, abs=1e-300)
 
 
 def test_row_allowance_is_exact_pys_for_one_axis():

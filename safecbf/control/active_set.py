@@ -39,9 +39,13 @@ the returned multipliers are that certificate
 (:math:`\lambda \ge 0,\ \sum_k \lambda_k A_k = 0,\ \sum_k \lambda_k b_k < 0`).
 
 **The verdict is exact.py's, with its rounding allowance.** The loop counts a row as
-violated only when :math:`\tilde n_k\cdot y + o_k < -\eta\,(|o_k| + \sum_i |\tilde n_{ki}|\,
-|y_i|)`, :math:`\eta = 16u` (:data:`ALLOWANCE`): rows tight at the iterate (duplicates, a
-third row through a vertex) then do not enter and leave it in turn. Where this finds the
+violated only when :math:`\tilde n_k\cdot y + o_k < -\eta\,(|o_k| + \|\tilde n_k\|\,
+\|y\|)`, :math:`\eta = 16u` (:data:`ALLOWANCE`): rows tight at the iterate (duplicates, a
+third row through a vertex) then do not enter and leave it in turn. The iterate is solved
+from every active row, the CLF row's :math:`\delta` included, so each of its components
+carries a rounding error of the order of :math:`u\|y\|`, not of its own size: a tolerance
+of a row's own terms alone would call a box row violated that the iterate meets up to that
+error (and then find the rows "empty", with a certificate that is not one). Where this finds the
 rows empty, it runs once more on the rows widened by their data allowance
 :math:`b_k \to b_k + \tau_k` (:func:`row_allowance`: the allowance of
 :func:`safecbf.control.exact.row_allowance`, in R^m): the QP is infeasible when those are
@@ -50,7 +54,7 @@ rows' rounding, as exact.py returns the interval's upper end there). For ``m = 1
 widened rows are empty exactly when exact.py's widened interval is,
 :math:`\max_{a_k>0}(w_k - \sigma_k) > \min_{a_k<0}(w_k + \sigma_k)`, so the verdicts agree
 but within the loop's tolerance of that edge: widened rows empty by less than
-:math:`\eta(|b_k| + \|A_k\|\,\|w\|)` on a row (some 1e-15 relative) are optimal here and
+:math:`\eta(|b_k| + \|A_k\|\,\|y\|)` on a row (some 1e-15 relative) are optimal here and
 infeasible for exact.py, never the other way round (the tests step across the edge). A row
 whose normal lies within :data:`DEPENDENCE` (relative) of the active normals' span counts
 as in the span. A row with :math:`A_k = 0` holds when :math:`b_k \ge 0` and is ignored; with
@@ -193,28 +197,25 @@ def _offset(k, clf_b, A, b, relax):
 
 
 @_inlined
-def _row_value(k, clf_a, clf_b, A, b, isc, y, relax):
-    """Row ``k``'s value at ``y``, the loop's tolerance on it and its normal's squared length."""
+def _row_value(k, clf_a, clf_b, A, b, isc, y, yy, relax):
+    r"""Row ``k``'s value at ``y``, the loop's tolerance on it and its normal's squared length.
+
+    ``yy`` is :math:`\|y\|^2`: the tolerance is :math:`\eta(|o_k| + \|n_k\|\,\|y\|)`.
+    """
     m = A.shape[1]
     off = _offset(k, clf_b, A, b, relax)
-    s, mag, nn = 0.0, 0.0, 0.0
+    s, nn = 0.0, 0.0
     if k < A.shape[0]:
         for i in range(m):
-            t = A[k, i] * y[i]
-            s += t
-            mag += abs(t)
+            s += A[k, i] * y[i]
             nn += A[k, i] * A[k, i]
     else:
         for i in range(m):
-            t = -clf_a[i] * y[i]
-            s += t
-            mag += abs(t)
+            s -= clf_a[i] * y[i]
             nn += clf_a[i] * clf_a[i]
-        t = isc * y[m]
-        s += t
-        mag += abs(t)
+        s += isc * y[m]
         nn += isc * isc
-    return s + off, ALLOWANCE * (abs(off) + mag), nn
+    return s + off, ALLOWANCE * (abs(off) + math.sqrt(nn * yy)), nn
 
 
 @_jit
@@ -316,13 +317,16 @@ def _dual(clf_a, clf_b, A, b, isc, relax, lam, work, act):
     while True:
         # the most violated row, by distance
         p, worst = -1, 0.0
+        yy = 0.0
+        for i in range(n):
+            yy += y[i] * y[i]
         for k in range(n_rows + 1):
             active = False
             for j in range(q):
                 active = active or act[j] == k
             if active:
                 continue
-            s, tol, nn = _row_value(k, clf_a, clf_b, A, b, isc, y, relax)
+            s, tol, nn = _row_value(k, clf_a, clf_b, A, b, isc, y, yy, relax)
             if nn > 0.0 and s < -tol:
                 score = s / math.sqrt(nn)
                 if score < worst:
@@ -616,10 +620,12 @@ def rows_hold(A, b, start, stop, w):
     r"""Whether rows ``start..stop-1`` of ``A w + b >= 0`` hold at ``w``, to the loop's tolerance.
 
     A row counts as holding where :math:`A_k\cdot w + b_k \ge -\eta(|b_k| +
-    \sum_i |A_{ki}|\,|w_i|)`, the test by which :func:`solve_agent_into` leaves a row out of
-    its active set: where the box's minimiser (:func:`box_minimiser`) passes it on every
-    other row, it is the whole QP's minimiser (a point that minimises over fewer rows and
-    meets the rest minimises over all of them). False for a non-finite row.
+    \sum_i |A_{ki}|\,|w_i|)`: at most the tolerance by which :func:`solve_agent_into` leaves
+    a row out of its active set (:math:`\sum_i |A_{ki}|\,|w_i| \le \|A_k\|\,\|w\|
+    \le \|A_k\|\,\|y\|`), so a row held here is held there too. Where the box's minimiser
+    (:func:`box_minimiser`) passes it on every other row, it is the whole QP's minimiser (a
+    point that minimises over fewer rows and meets the rest minimises over all of them); where
+    it fails one, the active set decides. False for a non-finite row.
     """
     m = A.shape[1]
     for k in range(start, stop):

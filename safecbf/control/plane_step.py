@@ -28,7 +28,7 @@ closed form (:func:`~safecbf.control.exact.solve_agent_qp`), so that the plane's
 line's bit for bit. Otherwise the box comes first: each axis's rows leave an interval
 (exact.py's, with its verdict), the box's minimiser has a closed form
 (:func:`~safecbf.control.active_set.box_minimiser`), and where it meets every distance row
-(:func:`~safecbf.control.active_set.rows_hold`, the active set's own tolerance) it is the
+(:func:`~safecbf.control.active_set.rows_hold`, at most the active set's tolerance) it is the
 QP's minimiser: a point that minimises over fewer rows and meets the rest minimises over
 all of them. Only where a distance row fails there does the exact active set of
 :mod:`safecbf.control.active_set` solve the QP with every row: in a sparse team (the random
