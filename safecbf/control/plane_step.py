@@ -486,6 +486,38 @@ def run_chunk(k0, k1, every, keep, policy, has_rows, r_mon, x, v, lead_pos, used
     # bests: smallest pair distance and obstacle clearance so far
     n = x.shape[0]
     d_s, sense = scalars[10], scalars[11]
+    # every array the steps' calls pass on, as a view that counts no references (_unowned;
+    # every array here is C-contiguous and owned by the caller, simulate_plane): a callee
+    # counts each of its array arguments in and out (two atomic operations), some 230 times
+    # a step, which took 8 % of a five-agent run
+    x, v, x_old, v_old, acc, w = (_unowned(x), _unowned(v), _unowned(x_old), _unowned(v_old),
+                                  _unowned(acc), _unowned(w))
+    delta, status, n_rows, violation, carried = (_unowned(delta), _unowned(status),
+                                                 _unowned(n_rows), _unowned(violation),
+                                                 _unowned(carried))
+    lead_pos, used_vel, offsets, per_agent = (_unowned(lead_pos), _unowned(used_vel),
+                                              _unowned(offsets), _unowned(per_agent))
+    lap_indptr, lap_indices, lap_data, a0 = (_unowned(lap_indptr), _unowned(lap_indices),
+                                             _unowned(lap_data), _unowned(a0))
+    xi, xi_dot, col_x, col_v, out_x, out_v = (_unowned(xi), _unowned(xi_dot), _unowned(col_x),
+                                              _unowned(col_v), _unowned(out_x), _unowned(out_v))
+    axis_data, agent_data, scalars, centres, radii = (_unowned(axis_data),
+                                                      _unowned(agent_data), _unowned(scalars),
+                                                      _unowned(centres), _unowned(radii))
+    gain, drift, p_b, v_b, q_b, g = (_unowned(gain), _unowned(drift), _unowned(p_b),
+                                     _unowned(v_b), _unowned(q_b), _unowned(g))
+    cells, table, keys, grid, start, order = (_unowned(cells), _unowned(table), _unowned(keys),
+                                              _unowned(grid), _unowned(start), _unowned(order))
+    slot, row, low, probe, dims, shifts = (_unowned(slot), _unowned(row), _unowned(low),
+                                           _unowned(probe), _unowned(dims), _unowned(shifts))
+    monitored, sensed, indptr, indices = (_unowned(monitored), _unowned(sensed),
+                                          _unowned(indptr), _unowned(indices))
+    A, b, lam, boxa, boxb, clf_a, wi, dp, dv = (_unowned(A), _unowned(b), _unowned(lam),
+                                                _unowned(boxa), _unowned(boxb), _unowned(clf_a),
+                                                _unowned(wi), _unowned(dp), _unowned(dv))
+    work, act, A2, lam2, wide, work2, act2, clf2, box = (
+        _unowned(work), _unowned(act), _unowned(A2), _unowned(lam2), _unowned(wide),
+        _unowned(work2), _unowned(act2), _unowned(clf2), _unowned(box))
     for k in range(k0, k1):
         # one cell list: the pairs checked between samples and those sensed
         n_mon = _cell_pairs(x, r_mon, cells, table, keys, grid, start, order, slot, row, low,
