@@ -55,8 +55,9 @@ The step is one compiled function over the agents, generated and cached per cont
 the line's compiled step is (:mod:`safecbf.control.codegen`; its name carries the hash of
 every source it compiles, the run's pieces included). The same generated module holds the
 plane run's loop (:data:`RUN_TEMPLATE`, :func:`plane_module`): ``run_chunk`` runs a chunk of
-steps, each the cell list of the pairs within the monitor radius, the sensed neighbours'
-lists, the formation errors, the step (``step_into``, its scratch allocated once per run by
+steps, each the pairs within the monitor radius (the cell list's, kept between steps as
+candidates within a skin while no agent has moved half of it: :func:`_kept_pairs`, the same
+pairs in the same order), the sensed neighbours' lists, the formation errors, the step (``step_into``, its scratch allocated once per run by
 ``workspace``), the held motion and the held gaps of the pairs and obstacles that could
 matter, with the run's records and accumulators written in place
 (:func:`~safecbf.run.plane.simulate_plane` calls it chunk by chunk).
@@ -115,7 +116,7 @@ import numpy as np
 
 from safecbf.control import codegen as _codegen
 from safecbf.control.active_set import box_minimiser, rows_hold, solve_agent_into
-from safecbf.control.plane_step import _cell_pairs, _counting_lists, _unowned
+from safecbf.control.plane_step import _counting_lists, _kept_pairs, _unowned
 from safecbf.control.exact import closed_form, solve_agent_qp
 from safecbf.control.policies import fallback_input, implied_slack
 from safecbf.control.problem import INFEASIBLE, OPTIMAL
@@ -477,8 +478,8 @@ def run_chunk(k0, k1, every, keep, policy, has_rows, r_mon, x, v, lead_pos, used
               s_infeasible, s_violation, counts, bests, xi, xi_dot, col_x, col_v, out_x, out_v,
               w, delta, status, n_rows, violation, carried, x_old, v_old, acc, cells, table,
               keys, grid, start, order, slot, row, low, probe, dims, shifts, monitored, sensed,
-              indptr, indices, A, b, lam, boxa, boxb, clf_a, wi, dp, dv, work, act, A2, lam2,
-              wide, work2, act2, clf2, box):
+              indptr, indices, candidates, x_ref, built, A, b, lam, boxa, boxb, clf_a, wi, dp,
+              dv, work, act, A2, lam2, wide, work2, act2, clf2, box):
     # steps k0 .. k1 - 1; returns the step reached: k1, or the step at which the raise
     # policy stops (before its input is applied) or the pairs outgrow their buffers
     # (counts[4]: how many, before anything of the step is done). counts: collisions,
@@ -512,6 +513,7 @@ def run_chunk(k0, k1, every, keep, policy, has_rows, r_mon, x, v, lead_pos, used
                                            _unowned(probe), _unowned(dims), _unowned(shifts))
     monitored, sensed, indptr, indices = (_unowned(monitored), _unowned(sensed),
                                           _unowned(indptr), _unowned(indices))
+    candidates, x_ref, built = _unowned(candidates), _unowned(x_ref), _unowned(built)
     A, b, lam, boxa, boxb, clf_a, wi, dp, dv = (_unowned(A), _unowned(b), _unowned(lam),
                                                 _unowned(boxa), _unowned(boxb), _unowned(clf_a),
                                                 _unowned(wi), _unowned(dp), _unowned(dv))
@@ -519,11 +521,12 @@ def run_chunk(k0, k1, every, keep, policy, has_rows, r_mon, x, v, lead_pos, used
         _unowned(work), _unowned(act), _unowned(A2), _unowned(lam2), _unowned(wide),
         _unowned(work2), _unowned(act2), _unowned(clf2), _unowned(box))
     for k in range(k0, k1):
-        # one cell list: the pairs checked between samples and those sensed
-        n_mon = _cell_pairs(x, r_mon, cells, table, keys, grid, start, order, slot, row, low,
-                            probe, dims, shifts, monitored)
-        if n_mon > monitored.shape[0]:  # no room: the run grows the buffers, redoes step k
-            counts[4] = n_mon
+        # one list of pairs (the cell list's, kept as candidates while the agents move less
+        # than their skin): the pairs checked between samples and those sensed
+        n_mon = _kept_pairs(x, r_mon, cells, table, keys, grid, start, order, slot, row, low,
+                            probe, dims, shifts, candidates, x_ref, built, monitored)
+        if n_mon < 0 or n_mon > monitored.shape[0]:  # no room: the run grows the buffers
+            counts[4] = -(n_mon + 1) if n_mon < 0 else n_mon  # and redoes step k
             return k
         for i in range(n + 1):
             indptr[i] = 0
@@ -665,7 +668,7 @@ def module_roots(controller: str) -> tuple:
             D.DistanceInfo, D.braking_distance_row, D.exponential_distance_row,
             D.sampled_braking_distance_row, D.sampled_distance_row,
             active_set.solve_agent_into, D.held_gap, C.held_motion, C.consensus_errors_csr,
-            _cell_pairs, _counting_lists, _unowned)
+            _cell_pairs, _kept_pairs, _counting_lists, _unowned)
 
 
 def plane_module(controller: str) -> pytypes.ModuleType:
@@ -1093,5 +1096,71 @@ def _cell_pairs(x, radius, cells, table, keys, grid, start, order, slot_of, row,
             if count < out.shape[0]:
                 out[count, 0] = i
                 out[count, 1] = row[a]
+            count += 1
+    return count
+
+
+#: The candidate pairs' skin over the radius (:func:`_kept_pairs`): the cell list runs at
+#: (1 + SKIN) times the radius, and again only once an agent has moved half the skin. Ours, a
+#: cost trade (more candidates against fewer cell lists): the pairs are exact for any skin > 0.
+SKIN = 0.25
+#: The part of half the skin an agent may move before the candidates are rebuilt (below 1, so
+#: that rounding in the distances cannot matter: some 1e-16 of them against 5e-10 of the skin).
+SKIN_USE = 1.0 - 1e-9
+
+
+@njit(cache=True)
+def _kept_pairs(x, radius, cells, table, keys, grid, start, order, slot_of, row, low, probe,
+                dims, shifts, candidates, x_ref, built, out):
+    r"""Write the pairs of ``x`` within ``radius`` into ``out``: the pairs of :func:`_cell_pairs`.
+
+    The same pairs in the same order (``i``, then ``j``, ascending), from a list of candidates
+    that outlives the step (a Verlet list): the cell list's pairs within :math:`(1 + s)r`
+    (:data:`SKIN` :math:`= s`), kept while no agent has moved :math:`s r/2` from where it was
+    when they were found (``x_ref``). Exact: two agents within :math:`r` now were within
+    :math:`r + 2\cdot s r/2` then, so the pair is a candidate, and each candidate is judged by
+    the cell list's own test on its distance now. ``built[0]`` is the candidates' number (-1:
+    none yet, or discarded: the caller sets it so when it replaces the buffers). Returns the
+    number of pairs (while they fit in ``out``), or ``-(count + 1)`` where the candidates do not
+    fit in ``candidates`` (nothing written; ``built[0]`` stays -1).
+    """
+    n, m = x.shape
+    if not radius > 0.0 or n < 2:
+        return 0
+    outer = radius * (1.0 + SKIN)
+    rebuild = built[0] < 0
+    if not rebuild:
+        limit = 0.5 * SKIN * radius * SKIN_USE
+        limit2 = limit * limit
+        for i in range(n):
+            moved = 0.0
+            for k in range(m):
+                d = x[i, k] - x_ref[i, k]
+                moved += d * d
+            if not moved <= limit2:  # NaN too: the cell list decides
+                rebuild = True
+                break
+    if rebuild:
+        built[0] = -1
+        found = _cell_pairs(x, outer, cells, table, keys, grid, start, order, slot_of, row,
+                            low, probe, dims, shifts, candidates)
+        if found > candidates.shape[0]:
+            return -(found + 1)
+        for i in range(n):
+            for k in range(m):
+                x_ref[i, k] = x[i, k]
+        built[0] = found
+    r2 = radius * radius
+    count = 0
+    for p in range(built[0]):
+        i, j = candidates[p, 0], candidates[p, 1]
+        d2 = 0.0
+        for k in range(m):
+            d = x[i, k] - x[j, k]
+            d2 += d * d
+        if d2 <= r2:
+            if count < out.shape[0]:
+                out[count, 0] = i
+                out[count, 1] = j
             count += 1
     return count

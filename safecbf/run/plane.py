@@ -33,8 +33,11 @@ this function allocates every record, accumulator and workspace once, then calls
 second each), so that Ctrl-C or any exception between chunks keeps the steps completed
 (``partial_result``), and the raise policy's stop is raised here with the agents and the
 time. Each step finds the pairs within the monitor radius by a compiled cell list
-(:func:`~safecbf.control.plane_step.cell_pairs`, :math:`O(N)` for a team of bounded density)
-and judges them in ascending :math:`(i, j)` order; the sensed pairs among them give the
+(:func:`~safecbf.control.plane_step.cell_pairs`, :math:`O(N)` for a team of bounded density),
+run at :math:`(1 + s)` times the radius (:data:`~safecbf.control.plane_step.SKIN` :math:`= s`)
+and its pairs kept as candidates until an agent has moved :math:`s/2` of the radius (a
+Verlet list: exactly the cell list's pairs, in its order, at every step), and judges them
+in ascending :math:`(i, j)` order; the sensed pairs among them give the
 neighbour lists. The per-agent ``min_pair_distance`` depends on that order where it is not
 exact (a pair is skipped once the period's smallest so far is below its bound); the run's
 numbers (collisions, the smallest distances, the series) do not.
@@ -365,9 +368,13 @@ def simulate_plane(scenario: PlaneScenario, controller: str = "qp2",
     step_ws = mod.workspace(m, mod.N_ROWS * m + max(n - 1, 0) + sc.n_obstacles)
     status = work[8]  # each agent's status of the last step (the raise policy names them)
 
-    def buffers(pairs: int):  # the monitored and sensed pairs, each agent's neighbours
+    def buffers(pairs: int):  # the monitored and sensed pairs, each agent's neighbours, the
+        # candidate pairs (as many: the others are among them), where the agents were when
+        # they were found, and their number (-1: none yet; new buffers start over)
         return [np.empty((pairs, 2), dtype=np.int64), np.empty((pairs, 2), dtype=np.int64),
-                np.zeros(n + 1, dtype=np.int64), np.empty(2 * pairs, dtype=np.int64)]
+                np.zeros(n + 1, dtype=np.int64), np.empty(2 * pairs, dtype=np.int64),
+                np.empty((pairs, 2), dtype=np.int64), np.empty((n, m)),
+                np.full(1, -1, dtype=np.int64)]
 
     lists = buffers(PAIRS_PER_AGENT * n + 16)
     ax = arrays["axis_data"]
