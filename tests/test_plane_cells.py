@@ -18,6 +18,7 @@ from scipy.spatial import cKDTree
 from safecbf.control.plane_step import (
     SKIN,
     _kept_pairs,
+    adjacency_lists,
     cell_pairs,
     cell_workspace,
     close_pairs,
@@ -185,3 +186,21 @@ def test_candidates_that_do_not_fit_are_counted_and_nothing_is_kept():
     kept.candidates[:] = 0
     count, got = kept(x, 1.0, grow=False)
     assert count == 15 and np.array_equal(got, cell_pairs(x, 1.0))
+
+
+@pytest.mark.parametrize("shuffled", [False, True])
+def test_each_agents_neighbours_ascending_from_the_pairs(shuffled):
+    # the neighbour lists the step reads, against a plain Python transcription: pairs as the
+    # cell list gives them (sorted by i, then j) or in any order
+    rng = np.random.default_rng(7)
+    n = 200
+    x = rng.uniform(0, 6, size=(n, 2))
+    pairs = cell_pairs(x, 0.7)
+    if shuffled:
+        pairs = pairs[rng.permutation(len(pairs))]
+    indptr, indices = adjacency_lists(pairs, n)
+    want = [sorted([j for i, j in pairs.tolist() if i == a] + [i for i, j in pairs.tolist()
+                   if j == a]) for a in range(n)]
+    assert indptr[0] == 0 and indptr[-1] == 2 * len(pairs)
+    assert [indices[indptr[a]:indptr[a + 1]].tolist() for a in range(n)] == want
+    assert adjacency_lists(np.zeros((0, 2), dtype=np.int64), 3)[0].tolist() == [0, 0, 0, 0]

@@ -259,7 +259,7 @@ def test_the_loop_is_in_the_generated_module_whose_name_hashes_what_it_calls(mon
     assert "def run_chunk(" in text and "def step_into(" in text
     roots = plane_step.module_roots("qp2")
     for fn in (D.held_gap, C.held_motion, C.consensus_errors_csr, plane_step._cell_pairs,
-               plane_step._counting_lists):
+               plane_step._kept_pairs, plane_step._counting_lists):
         assert fn in roots
     name = codegen.module_name("plane", "qp2", text, roots)
     assert plane_module("qp2").__name__ == name

@@ -835,16 +835,21 @@ def _counting_lists(pairs, indptr, indices):
         indptr[pairs[r, 1] + 1] += 1
     for i in range(n):
         indptr[i + 1] += indptr[i]
-    fill = indptr[:n].copy()
-    for r in range(pairs.shape[0]):  # every (i, j) with j > i, by j, then (j, i) ...
-        i, j = pairs[r, 0], pairs[r, 1]
-        indices[fill[i]] = j
-        fill[i] += 1
+    # indptr[i] walks list i as it fills (it ends at list i + 1's start: shifted back below,
+    # so nothing is allocated); with the pairs sorted by i, then j, each list takes its
+    # smaller neighbours first, ascending, then its larger ones, ascending
     for r in range(pairs.shape[0]):
         i, j = pairs[r, 0], pairs[r, 1]
-        indices[fill[j]] = i
-        fill[j] += 1
-    for i in range(n):  # ascending within each list (short lists: insertion sort)
+        indices[indptr[j]] = i
+        indptr[j] += 1
+    for r in range(pairs.shape[0]):
+        i, j = pairs[r, 0], pairs[r, 1]
+        indices[indptr[i]] = j
+        indptr[i] += 1
+    for i in range(n, 0, -1):
+        indptr[i] = indptr[i - 1]
+    indptr[0] = 0
+    for i in range(n):  # ascending within each list (a pass only, where the pairs are sorted)
         for a in range(indptr[i] + 1, indptr[i + 1]):
             v = indices[a]
             b = a - 1
