@@ -31,9 +31,10 @@ line's bit for bit. Otherwise the box comes first: each axis's rows leave an int
 (:func:`~safecbf.control.active_set.rows_hold`, at most the active set's tolerance) it is the
 QP's minimiser: a point that minimises over fewer rows and meets the rest minimises over
 all of them. Only where a distance row fails there does the exact active set of
-:mod:`safecbf.control.active_set` solve the QP with every row: in a sparse team (the random
-team) at a few agent-steps in a hundred, in the antipodal swap, where every agent closes
-in on others, at most of them.
+:mod:`safecbf.control.active_set` solve the QP with every row (each axis's box rows as the
+two rows of their interval, the same set, since each is in that axis's input alone): in a
+sparse team (the random team) at a few agent-steps in a hundred, in the antipodal swap,
+where every agent closes in on others, at most of them.
 
 **An infeasible step is never relaxed.** Where the rows leave no input (or a row is not
 finite: two agents inside each other's safety distance), the step's status says so
@@ -168,16 +169,19 @@ def _add_distance_row(s, dt, a_bar, shortfall, least_violation, w_max, A, b, r):
 
 
 @njit(cache=CACHE)
-def _box_rows(boxa, boxb, A, b):
-    # the axes' box rows as the QP's first rows (axis k's row r is row k * N_ROWS + r)
-    m = boxa.shape[0]
+def _interval_rows(box, A, b):
+    # the axes' box rows as the intervals they leave, the QP's first 2m rows: axis k's rows
+    # are each in w_k alone, so together they are lo_k <= w_k <= up_k (exact.py's interval,
+    # box[0, k] <= box[1, k]): rows 2k (w_k - lo_k >= 0) and 2k + 1 (up_k - w_k >= 0)
+    m = box.shape[1]
     for k in range(m):
-        for r in range(N_ROWS):
-            row = k * N_ROWS + r
-            for kk in range(m):
-                A[row, kk] = 0.0
-            A[row, k] = boxa[k, r]
-            b[row] = boxb[k, r]
+        for kk in range(m):
+            A[2 * k, kk] = 0.0
+            A[2 * k + 1, kk] = 0.0
+        A[2 * k, k] = 1.0
+        b[2 * k] = -box[0, k]
+        A[2 * k + 1, k] = -1.0
+        b[2 * k + 1] = box[1, k]
 
 
 @njit(cache=True, error_model="numpy")
@@ -274,7 +278,7 @@ def step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, 
                 kept, inside = _add_distance_row(s, sdt, agent_data[3, i] + agent_data[3, j],
                                                  carried[j] if carried[j] > 0.0 else 0.0,
                                                  policy == 3, w_max_i, A, b,
-                                                 N_ROWS * m + n_dist)
+                                                 2 * m + n_dist)
                 n_dist += kept
                 overlap = overlap or inside
             for o in range(n_obst):
@@ -288,7 +292,7 @@ def step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, 
                                        f_hat_i, radii[o] + d_s, sr2, sr3, sr4)
                     kept, inside = _add_distance_row(s, sdt, agent_data[3, i], 0.0,
                                                      policy == 3, w_max_i, A, b,
-                                                     N_ROWS * m + n_dist)
+                                                     2 * m + n_dist)
                     n_dist += kept
                     overlap = overlap or inside
         n_rows[i] = n_dist
@@ -304,7 +308,7 @@ def step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, 
             status[i] = OPTIMAL if ok else INFEASIBLE
             infeasible += 0 if ok else 1
             continue
-        n_all = N_ROWS * m + n_dist
+        n_all = 2 * m + n_dist
         # the box alone first: each axis's interval, with exact.py's verdict (and its upper
         # end where the interval is empty within the rows' rounding allowance), and the box's
         # minimiser in closed form; where that meets every distance row it is the QP's
@@ -322,8 +326,8 @@ def step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, 
         else:
             d0 = box_minimiser(clf_a, clf_b, box[0], box[1], sc, wi)
             st = OPTIMAL
-            if not rows_hold(A, b, N_ROWS * m, n_all, wi):
-                _box_rows(boxa, boxb, A, b)
+            if not rows_hold(A, b, 2 * m, n_all, wi):
+                _interval_rows(box, A, b)
                 d0, _, st, _ = solve_agent_into(clf_a, clf_b, A[:n_all], b[:n_all], sc, wi,
                                                 lam[:n_all], work, act)
         status[i] = st
@@ -334,9 +338,11 @@ def step_into(policy, x, v, xi, xi_dot, axis_data, agent_data, scalars, indptr, 
             continue
         infeasible += 1
         if policy == 3:  # least violation of the distance rows, the box rows kept
-            _box_rows(boxa, boxb, A, b)
-            t, ok = _least_violation(A[:n_all], b[:n_all], N_ROWS * m, m, wide, A2, lam2,
-                                     work2, act2, clf2)
+            t, ok = 0.0, False
+            if box_ok:  # (where the box rows alone are empty, so are their intervals)
+                _interval_rows(box, A, b)
+                t, ok = _least_violation(A[:n_all], b[:n_all], 2 * m, m, wide, A2, lam2,
+                                         work2, act2, clf2)
             if ok:
                 total = clf_b
                 for k in range(m):
