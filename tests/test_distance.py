@@ -663,6 +663,67 @@ def test_sampled_distance_functions_compile_to_the_same_numbers():
         assert b == b0 and h == D.sampled_distance_barrier(s, dt, a_bar)
 
 
+def test_each_row_along_dp_is_its_row_bit_for_bit_in_numpy_and_compiled():
+    # the plane's step reads each family as (c, b) and writes c * dp: the same bits as the
+    # row's normal and constant, here and compiled (where inner_along and norm1_along sum
+    # c * x without forming it), stacked too
+    rng = np.random.default_rng(11)
+
+    @njit
+    def along(s, dt, a_bar):
+        out = np.empty((5, s.dp.shape[0] + 1))
+        rows = (D.braking_distance_row_along(s), D.exponential_distance_row_along(s),
+                D.sampled_braking_distance_row_along(s, dt, a_bar),
+                D.sampled_distance_row_along(s, dt, a_bar), D.overlap_row_along(s))
+        for r in range(5):
+            c, b = rows[r]
+            for k in range(s.dp.shape[0]):
+                out[r, k] = c * s.dp[k]
+            out[r, -1] = b
+        return out
+
+    @njit
+    def arrays(s, dt, a_bar):
+        out = np.empty((5, s.dp.shape[0] + 1))
+        rows = (D.braking_distance_row(s), D.exponential_distance_row(s),
+                D.sampled_braking_distance_row(s, dt, a_bar),
+                D.sampled_distance_row(s, dt, a_bar), D.overlap_row(s))
+        for r in range(5):
+            a, b = rows[r]
+            out[r, :-1] = a
+            out[r, -1] = b
+        return out
+
+    families = [(D.braking_distance_row, D.braking_distance_row_along, False),
+                (D.exponential_distance_row, D.exponential_distance_row_along, False),
+                (D.sampled_braking_distance_row, D.sampled_braking_distance_row_along, True),
+                (D.sampled_distance_row, D.sampled_distance_row_along, True),
+                (D.overlap_row, D.overlap_row_along, False)]
+    infos = []
+    for m in (1, 2, 3):
+        for _ in range(4):
+            st, dt, a_bar = sampled_pair(rng, m)
+            s = D.DistanceInfo(**{k: (np.asarray(v, dtype=float) if k in ("dp", "dv", "f_hat")
+                                      else float(v)) for k, v in st.items()})
+            infos.append(s)
+            got = along(s, dt, a_bar)
+            np.testing.assert_array_equal(got, arrays(s, dt, a_bar))
+            for r, (row, row_along, period) in enumerate(families):
+                args = (s, dt, a_bar) if period else (s,)
+                a, b = row(*args)
+                c, b2 = row_along(*args)
+                np.testing.assert_array_equal(D.times(c, s.dp), a)
+                assert b2 == b
+                np.testing.assert_array_equal(got[r, :-1], a)  # compiled = numpy, bit for bit
+                assert got[r, -1] == b
+    stacked = D.DistanceInfo(*(np.stack(f) for f in zip(*infos[4:8], strict=True)))
+    for row, row_along, period in families:
+        args = (stacked, dt, a_bar) if period else (stacked,)
+        (a, b), (c, b2) = row(*args), row_along(*args)
+        np.testing.assert_array_equal(D.times(c, stacked.dp), a)
+        np.testing.assert_array_equal(b2, b)
+
+
 def held_distances(dp, dv, acc_pieces, dt, n=4001):
     """Distance at n instants of a period whose relative acceleration changes at dt/3 and
     2dt/3 (three held pieces), and the end state."""

@@ -136,15 +136,16 @@ STEP_TEMPLATE = """\
 
 
 @njit(cache=CACHE, error_model="numpy", inline="always")  # in the agent loop
-def _keep(a_row, b_row, w_max):
-    # a row that holds for every input of the box |w_k| <= q_k g (the input rows (9), which
-    # every controller keeps) is implied by them: leaving it out changes neither the QP's
-    # minimiser nor its verdict. Kept where not finite (the active set judges it), or where
-    # its least value over the box is below 1e-12 of its terms (rounding decides there).
+def _keep(c, dp, b_row, w_max):
+    # a row (c dp) . w + b_row >= 0 that holds for every input of the box |w_k| <= q_k g (the
+    # input rows (9), which every controller keeps) is implied by them: leaving it out
+    # changes neither the QP's minimiser nor its verdict. Kept where not finite (the active
+    # set judges it), or where its least value over the box is below 1e-12 of its terms
+    # (rounding decides there).
     least, scale = b_row, abs(b_row)
-    for k in range(a_row.shape[0]):
-        least -= abs(a_row[k]) * w_max[k]
-        scale += abs(a_row[k]) * w_max[k]
+    for k in range(dp.shape[0]):
+        least -= abs(c * dp[k]) * w_max[k]
+        scale += abs(c * dp[k]) * w_max[k]
     return not least > 1e-12 * scale
 
 
@@ -153,17 +154,18 @@ def _add_distance_row(s, dt, a_bar, shortfall, least_violation, w_max, A, b, r):
     # agent i's row of one neighbour or obstacle (the overlap row (D4) inside the safety
     # distance, under least violation), less the shortfall it takes on, written as row r
     # unless the box implies it; returns (kept, inside the safety distance). dt and a_bar
-    # (the pair's acceleration bound) are for the families that judge a held period.
-    a_row, b_row = DISTANCE_ROW(s, dt, a_bar)
+    # (the pair's acceleration bound) are for the families that judge a held period. The
+    # row comes along dp (its normal c * dp, written here: nothing is allocated).
+    c, b_row = DISTANCE_ROW(s, dt, a_bar)
     inside = False
     if not math.isfinite(b_row) and least_violation:
         inside = True
-        a_row, b_row = D.overlap_row(s)
+        c, b_row = D.overlap_row_along(s)
     b_row -= shortfall
-    if not _keep(a_row, b_row, w_max):
+    if not _keep(c, s.dp, b_row, w_max):
         return 0, inside
-    for k in range(a_row.shape[0]):
-        A[r, k] = a_row[k]
+    for k in range(s.dp.shape[0]):
+        A[r, k] = c * s.dp[k]
     b[r] = b_row
     return 1, inside
 
@@ -612,12 +614,12 @@ def module_text(controller: str) -> str:
     _, family = PLANE_CONTROLLERS[check_plane_controller(controller)]
     header = HEADER.format(sources=_sources_hash(), distance_rows=family is not None,
                            lv_scale=LV_SCALE)
-    if family in PERIOD_FAMILIES:
-        pick = f"DISTANCE_ROW = D.{family}\n"
+    if family in PERIOD_FAMILIES:  # the family's row along dp: (c, b), normal c * dp
+        pick = f"DISTANCE_ROW = D.{family}_along\n"
     else:  # a family of the information alone (none: a stand-in no step calls)
         pick = (f"\n\n@njit(cache=CACHE, error_model=\"numpy\", inline=\"always\")\n"
                 f"def DISTANCE_ROW(s, dt, a_bar):\n"
-                f"    return D.{family or 'braking_distance_row'}(s)\n")
+                f"    return D.{family or 'braking_distance_row'}_along(s)\n")
     return header + pick + STEP_TEMPLATE + RUN_TEMPLATE
 
 
@@ -671,8 +673,9 @@ def module_roots(controller: str) -> tuple:
     return (CONTROLLERS[box].rows, C.desired_velocity, C.clf_condition, C.LocalInfo,
             C.tuple_difference, exact.closed_form, exact.solve_agent_qp,
             exact.within_allowance, policies.fallback_input, policies.implied_slack,
-            D.DistanceInfo, D.braking_distance_row, D.exponential_distance_row,
-            D.sampled_braking_distance_row, D.sampled_distance_row,
+            D.DistanceInfo, D.braking_distance_row_along, D.exponential_distance_row_along,
+            D.sampled_braking_distance_row_along, D.sampled_distance_row_along,
+            D.overlap_row_along,
             active_set.solve_agent_into, D.held_gap, C.held_motion, C.consensus_errors_csr,
             _cell_pairs, _kept_pairs, _counting_lists, _unowned)
 

@@ -78,26 +78,33 @@ __all__ = [
     "braking_distance_barrier",
     "braking_distance_hdot",
     "braking_distance_row",
+    "braking_distance_row_along",
     "clearance",
     "common_orthant",
     "exponential_distance_barrier",
     "exponential_distance_psi1",
     "exponential_distance_row",
+    "exponential_distance_row_along",
     "held_gap",
     "held_min_distance",
     "held_obstacle_distance",
     "held_pair_distance",
     "idle_clearance",
     "inner",
+    "inner_along",
     "norm1",
+    "norm1_along",
     "obstacle_info",
     "overlap_row",
+    "overlap_row_along",
     "pair_info",
     "push_away_input",
     "responsibility",
     "sampled_braking_distance_row",
+    "sampled_braking_distance_row_along",
     "sampled_distance_barrier",
     "sampled_distance_row",
+    "sampled_distance_row_along",
     "sampled_distance_bound",
     "sampled_distance_margin",
     "times",
@@ -210,6 +217,60 @@ def times(c, x):
 @overload(times, inline="always")
 def _times_compiled(c, x):
     return lambda c, x: c * x
+
+
+def inner_along(c, x, y):
+    r"""Return :math:`(c\,x)^\top y`, ``inner(times(c, x), y)`` (one number per pair).
+
+    Compiled, the same sum (the same bits) without forming :math:`c\,x`: the rows along
+    :math:`\Delta p` (``*_row_along``) are read so in the plane's step, which allocates
+    nothing per neighbour.
+
+    Parameters
+    ----------
+    c : float or ndarray, shape (K,)
+    x, y : ndarray, shape (m,) or (K, m)
+
+    Returns
+    -------
+    float or ndarray, shape (K,)
+    """
+    return inner(times(c, x), y)
+
+
+@overload(inner_along)  # not inlined: as inner, its inlined loop trips Numba's IR check
+def _inner_along_compiled(c, x, y):
+    def impl(c, x, y):
+        total = 0.0
+        for k in range(x.shape[0]):
+            total += (c * x[k]) * y[k]
+        return total
+    return impl
+
+
+def norm1_along(c, x):
+    r"""Return :math:`\|c\,x\|_1`, ``norm1(times(c, x))``, as :func:`inner_along` does.
+
+    Parameters
+    ----------
+    c : float or ndarray, shape (K,)
+    x : ndarray, shape (m,) or (K, m)
+
+    Returns
+    -------
+    float or ndarray, shape (K,)
+    """
+    return norm1(times(c, x))
+
+
+@overload(norm1_along, inline="always")
+def _norm1_along_compiled(c, x):
+    def impl(c, x):
+        total = 0.0
+        for k in range(x.shape[0]):
+            total += abs(c * x[k])
+        return total
+    return impl
 
 
 # --------------------------------------------------------------------------- barriers
@@ -328,14 +389,31 @@ def braking_distance_row(s: DistanceInfo):
     a : ndarray, shape (m,) or (K, m)
     b : float or ndarray, shape (K,)
     """
+    c, b = braking_distance_row_along(s)
+    return times(c, s.dp), b
+
+
+@_inlined
+def braking_distance_row_along(s: DistanceInfo):
+    r"""Return :func:`braking_distance_row` as ``(c, b)``: its normal is ``c * s.dp``.
+
+    The formula itself (:func:`braking_distance_row` forms the normal); :math:`c = 1/d`.
+    Every normal of a distance row lies along :math:`\Delta p`, so the compiled step writes
+    ``c * dp`` into its rows and allocates nothing per neighbour.
+
+    Returns
+    -------
+    c, b : float or ndarray, shape (K,)
+    """
     d = np.sqrt(inner(s.dp, s.dp))
-    n = times(1.0 / d, s.dp)
+    c = 1.0 / d
     big_gamma = s.gamma + s.gamma_other
-    radial = inner(n, s.dv)
+    radial = inner_along(c, s.dp, s.dv)
     z = np.sqrt(2.0 * big_gamma * (d - s.reach))
     bracket = (big_gamma * radial / z + (inner(s.dv, s.dv) - radial * radial) / d
                + s.rho4 * (z + radial))
-    return n, inner(n, s.f_hat) - s.alpha * norm1(n) + responsibility(s) * bracket
+    return c, (inner_along(c, s.dp, s.f_hat) - s.alpha * norm1_along(c, s.dp)
+               + responsibility(s) * bracket)
 
 
 @_inlined
@@ -459,14 +537,29 @@ def sampled_braking_distance_row(s: DistanceInfo, dt, a_bar):
     a : ndarray, shape (m,) or (K, m)
     b : float or ndarray, shape (K,)
     """
+    c, b = sampled_braking_distance_row_along(s, dt, a_bar)
+    return times(c, s.dp), b
+
+
+@_inlined
+def sampled_braking_distance_row_along(s: DistanceInfo, dt, a_bar):
+    r"""Return :func:`sampled_braking_distance_row` as ``(c, b)``: its normal is ``c * s.dp``.
+
+    The formula itself, as :func:`braking_distance_row_along` is; :math:`c = 1/d`.
+
+    Returns
+    -------
+    c, b : float or ndarray, shape (K,)
+    """
     d = np.sqrt(inner(s.dp, s.dp))
-    n = times(1.0 / d, s.dp)
+    c = 1.0 / d
     gamma_s = SAMPLED_DECELERATION_FRACTION * (s.gamma + s.gamma_other)
     eps = sampled_distance_margin(s, dt, a_bar)
-    rate = inner(n, s.dv) - eps
+    rate = inner_along(c, s.dp, s.dv) - eps
     room = d - sampled_distance_bound(s, dt, a_bar) - eps * eps / (2 * gamma_s) + rate * dt / 2
     need = (-braking_end_velocity(room, dt, gamma_s) - rate) / dt
-    return n, inner(n, s.f_hat) - s.alpha * norm1(n) - responsibility(s) * need
+    return c, (inner_along(c, s.dp, s.f_hat) - s.alpha * norm1_along(c, s.dp)
+               - responsibility(s) * need)
 
 
 @_inlined
@@ -491,9 +584,21 @@ def sampled_distance_row(s: DistanceInfo, dt, a_bar):
     a : ndarray, shape (m,) or (K, m)
     b : float or ndarray, shape (K,)
     """
-    a, b_decay = braking_distance_row(s)
-    _, b_period = sampled_braking_distance_row(s, dt, a_bar)
-    return a, np.minimum(b_decay, b_period)
+    c, b = sampled_distance_row_along(s, dt, a_bar)
+    return times(c, s.dp), b
+
+
+@_inlined
+def sampled_distance_row_along(s: DistanceInfo, dt, a_bar):
+    r"""Return :func:`sampled_distance_row` as ``(c, b)``: its normal is ``c * s.dp``.
+
+    Returns
+    -------
+    c, b : float or ndarray, shape (K,)
+    """
+    c, b_decay = braking_distance_row_along(s)
+    _, b_period = sampled_braking_distance_row_along(s, dt, a_bar)
+    return c, np.minimum(b_decay, b_period)
 
 
 @_inlined
@@ -551,10 +656,22 @@ def exponential_distance_row(s: DistanceInfo):
     a : ndarray, shape (m,) or (K, m)
     b : float or ndarray, shape (K,)
     """
+    c, b = exponential_distance_row_along(s)
+    return times(c, s.dp), b
+
+
+@_inlined
+def exponential_distance_row_along(s: DistanceInfo):
+    r"""Return :func:`exponential_distance_row` as ``(c, b)``: its normal is ``c * s.dp``, c = 2.
+
+    Returns
+    -------
+    c, b : float or ndarray, shape (K,)
+    """
     bracket = (2.0 * inner(s.dv, s.dv) + 2.0 * (s.rho2 + s.rho3) * inner(s.dp, s.dv)
                + s.rho2 * s.rho3 * exponential_distance_barrier(s))
-    return (2.0 * s.dp, 2.0 * inner(s.dp, s.f_hat) - 2.0 * s.alpha * norm1(s.dp)
-            + responsibility(s) * bracket)
+    return 2.0, (2.0 * inner(s.dp, s.f_hat) - 2.0 * s.alpha * norm1(s.dp)
+                 + responsibility(s) * bracket)
 
 
 @_inlined
@@ -585,8 +702,20 @@ def overlap_row(s: DistanceInfo):
     a : ndarray, shape (m,) or (K, m)
     b : float or ndarray, shape (K,)
     """
-    n = times(1.0 / np.sqrt(inner(s.dp, s.dp)), s.dp)
-    return n, inner(n, s.f_hat) - s.alpha * norm1(n) - s.gamma
+    c, b = overlap_row_along(s)
+    return times(c, s.dp), b
+
+
+@_inlined
+def overlap_row_along(s: DistanceInfo):
+    r"""Return :func:`overlap_row` as ``(c, b)``: its normal is ``c * s.dp``, :math:`c = 1/d`.
+
+    Returns
+    -------
+    c, b : float or ndarray, shape (K,)
+    """
+    c = 1.0 / np.sqrt(inner(s.dp, s.dp))
+    return c, inner_along(c, s.dp, s.f_hat) - s.alpha * norm1_along(c, s.dp) - s.gamma
 
 
 # --------------------------------------------------------------------------- information
