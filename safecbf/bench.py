@@ -97,9 +97,10 @@ THREADS_REPEATS = 3
 #: and the steps of Fig. 3 run as a team in R^1 beside the line's run.
 PLANE_DTS, PLANE_LONG_DTS, PLANE_LINE_STEPS = (1e-2,), (1e-2, 1e-3), 5000
 
-#: :func:`plane_scaling`: the random team's sizes and steps (m = 2, dt = 10 ms), and the
+#: :func:`plane_scaling`: the random team's sizes and steps (m = 2, dt = 10 ms: its whole
+#: 10 s, where the agents cross paths; the first steps, from rest, cost less), and the
 #: rounds of alternated plane and line runs; fig3's size in R^2 (5 agents, its 50 000 steps).
-PLANE_SIZES = ((100, 1000), (1000, 500), (10_000, 150))
+PLANE_SIZES = ((100, 1000), (1000, 1000), (10_000, 1000))
 PLANE_ROUNDS, PLANE_FIG3_STEPS = 2, 50_000
 
 _PLANE_CHILD = r"""
