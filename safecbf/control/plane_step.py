@@ -58,10 +58,11 @@ every source it compiles, the run's pieces included). The same generated module 
 plane run's loop (:data:`RUN_TEMPLATE`, :func:`plane_module`): ``run_chunk`` runs a chunk of
 steps, each the pairs within the monitor radius (the cell list's, kept between steps as
 candidates within a skin while no agent has moved half of it: :func:`_kept_pairs`, the same
-pairs in the same order), the sensed neighbours' lists, the formation errors, the step (``step_into``, its scratch allocated once per run by
-``workspace``), the held motion and the held gaps of the pairs and obstacles that could
-matter, with the run's records and accumulators written in place
-(:func:`~safecbf.run.plane.simulate_plane` calls it chunk by chunk).
+pairs in the same order), the sensed neighbours' lists, the formation errors, the step
+(``step_into``, its scratch allocated once per run by ``workspace``), the held motion and
+the held gaps of the pairs and obstacles that could matter, with the run's records and
+accumulators written in place (:func:`~safecbf.run.plane.simulate_plane` calls it chunk by
+chunk).
 """
 
 from __future__ import annotations
