@@ -678,7 +678,7 @@ def module_roots(controller: str) -> tuple:
             D.sampled_braking_distance_row_along, D.sampled_distance_row_along,
             D.overlap_row_along,
             active_set.solve_agent_into, D.held_gap, C.held_motion, C.consensus_errors_csr,
-            _cell_pairs, _kept_pairs, _counting_lists, _unowned)
+            _cell_pairs, _kept_pairs, _within, _counting_lists, _unowned)
 
 
 def plane_module(controller: str) -> pytypes.ModuleType:
@@ -946,6 +946,20 @@ CELL_SIDE = 1.0 + 1e-9
 MAX_CELLS_PER_AXIS = 2.0**40
 
 
+@njit(cache=True, inline="always")
+def _within(x, i, j, r2):
+    r"""Whether rows ``i`` and ``j`` of ``x`` are within the radius: the pair lists' one test.
+
+    :math:`\sum_k (x_{ik} - x_{jk})^2 \le r^2`, the test of
+    :meth:`scipy.spatial.cKDTree.query_pairs`, summed in this order wherever a pair is judged.
+    """
+    d2 = 0.0
+    for k in range(x.shape[1]):
+        d = x[i, k] - x[j, k]
+        d2 += d * d
+    return d2 <= r2
+
+
 @njit(cache=True)
 def _cell_slot(key, table, keys, mask):
     """Return the slot of cell ``key`` in the open-addressing table (its own, or an empty one)."""
@@ -984,11 +998,7 @@ def _cell_pairs(x, radius, cells, table, keys, grid, start, order, slot_of, row,
         count = 0
         for i in range(n):
             for j in range(i + 1, n):
-                d2 = 0.0
-                for k in range(m):
-                    d = x[i, k] - x[j, k]
-                    d2 += d * d
-                if d2 <= r2:
+                if _within(x, i, j, r2):
                     if count < out.shape[0]:
                         out[count, 0] = i
                         out[count, 1] = j
@@ -1093,11 +1103,7 @@ def _cell_pairs(x, radius, cells, table, keys, grid, start, order, slot_of, row,
                 j = order[a]
                 if j <= i:
                     continue
-                d2 = 0.0
-                for k in range(m):
-                    d = x[i, k] - x[j, k]
-                    d2 += d * d
-                if d2 <= r2:
+                if _within(x, i, j, r2):
                     row[found] = j
                     found += 1
         for a in range(1, found):  # j ascending (few: insertion sort)
@@ -1169,11 +1175,7 @@ def _kept_pairs(x, radius, cells, table, keys, grid, start, order, slot_of, row,
     count = 0
     for p in range(built[0]):
         i, j = candidates[p, 0], candidates[p, 1]
-        d2 = 0.0
-        for k in range(m):
-            d = x[i, k] - x[j, k]
-            d2 += d * d
-        if d2 <= r2:
+        if _within(x, i, j, r2):  # the cell list's own test
             if count < out.shape[0]:
                 out[count, 0] = i
                 out[count, 1] = j
