@@ -165,11 +165,11 @@ def test_the_kept_pairs_at_exactly_the_radius_and_non_finite_positions():
     grid = np.stack(np.meshgrid(*[np.arange(6) * r] * 2, indexing="ij"), -1).reshape(-1, 2)
     kept = Kept(grid.shape[0], 2)
     assert np.array_equal(kept(grid, r)[1], cell_pairs(grid, r))
-    assert kept(grid, np.nextafter(r, 0))[0] == 0
+    assert Kept(grid.shape[0], 2)(grid, np.nextafter(r, 0))[0] == 0  # its own candidates
     x = grid.copy()
     x[3] = np.nan  # a position that is not finite: found again (the cell list decides)
     assert np.array_equal(kept(x, r)[1], cell_pairs(x, r))
-    assert kept(grid, 0.0)[0] == 0
+    assert Kept(grid.shape[0], 2)(grid, 0.0)[0] == 0
 
 
 def test_candidates_that_do_not_fit_are_counted_and_nothing_is_kept():

@@ -45,7 +45,13 @@ third row through a vertex) then do not enter and leave it in turn. The iterate 
 from every active row, the CLF row's :math:`\delta` included, so each of its components
 carries a rounding error of the order of :math:`u\|y\|`, not of its own size: a tolerance
 of a row's own terms alone would call a box row violated that the iterate meets up to that
-error (and then find the rows "empty", with a certificate that is not one). Where this finds the
+error (and then find the rows "empty", with a certificate that is not one). The tolerance is
+relative to the whole iterate: where the slack is large (:math:`\sqrt c\,\delta \gg \|w\|`)
+a row may be met only to :math:`16u\|A_k\|\sqrt c\,\delta`, far below any input's scale
+for the slacks the CLF rows give. The error can be larger still at a vertex of nearly
+dependent rows (the iterate's error grows with their condition): there a feasible QP may
+still be judged empty, with a certificate whose gap is not negative (:func:`kkt_residuals`
+tells), rarely, and only where the slack is far above the rows' scale. Where this finds the
 rows empty, it runs once more on the rows widened by their data allowance
 :math:`b_k \to b_k + \tau_k` (:func:`row_allowance`: the allowance of
 :func:`safecbf.control.exact.row_allowance`, in R^m): the QP is infeasible when those are
@@ -54,7 +60,8 @@ rows' rounding, as exact.py returns the interval's upper end there). For ``m = 1
 widened rows are empty exactly when exact.py's widened interval is,
 :math:`\max_{a_k>0}(w_k - \sigma_k) > \min_{a_k<0}(w_k + \sigma_k)`, so the verdicts agree
 but within the loop's tolerance of that edge: widened rows empty by less than
-:math:`\eta(|b_k| + \|A_k\|\,\|y\|)` on a row (some 1e-15 relative) are optimal here and
+:math:`\eta(|b_k| + \|A_k\|\,\|y\|)` on a row (16u relative to the whole iterate, the
+slack included) are optimal here and
 infeasible for exact.py, never the other way round (the tests step across the edge). A row
 whose normal lies within :data:`DEPENDENCE` (relative) of the active normals' span counts
 as in the span. A row with :math:`A_k = 0` holds when :math:`b_k \ge 0` and is ignored; with
@@ -76,7 +83,8 @@ independent reference.
 **The box first** (:func:`box_minimiser`, :func:`rows_hold`). A team's step first solves the
 QP over its axes' box rows alone, which has a closed form (the CLF row's multiplier is the
 one root of a monotone piecewise-linear equation), and calls :func:`solve_agent_into` only
-where that point fails one of the other rows by more than this loop's tolerance.
+where that point fails one of the other rows by more than :func:`rows_hold`'s tolerance (at
+most this loop's).
 
 **Compiled once per machine.** The functions are ``numba.njit(cache=True)``, and their
 compiled code reads nothing from another module (the status codes and tolerances are this
@@ -617,7 +625,7 @@ def box_minimiser(clf_a, clf_b, lower, upper, c, w):
 
 @_inlined
 def rows_hold(A, b, start, stop, w):
-    r"""Whether rows ``start..stop-1`` of ``A w + b >= 0`` hold at ``w``, to the loop's tolerance.
+    r"""Whether rows ``start..stop-1`` of ``A w + b >= 0`` hold at ``w``, to a row's own terms.
 
     A row counts as holding where :math:`A_k\cdot w + b_k \ge -\eta(|b_k| +
     \sum_i |A_{ki}|\,|w_i|)`: at most the tolerance by which :func:`solve_agent_into` leaves
@@ -858,8 +866,9 @@ def kkt_residuals(clf_a, clf_b, a, b, slack_weight, sol: ActiveSetSolution) -> d
 
     Where ``sol.status`` is optimal, each is a violation relative to the scale of its terms:
 
-    * ``primal``: :math:`\max_k \max(0, -(A_k w + b_k)) / (|b_k| + \|A_k\|\|w\|)` and the
-      CLF row's :math:`\max(0, a^{\rm clf}\cdot w + b^{\rm clf} - \delta)` likewise;
+    * ``primal``: :math:`\max_k \max(0, -(A_k w + b_k)) / (|b_k| + \|A_k\|\|y\|)`, with
+      :math:`y = (w, \sqrt c\,\delta)` as the loop's tolerance has it, and the CLF row's
+      :math:`\max(0, a^{\rm clf}\cdot w + b^{\rm clf} - \delta)` over its terms;
     * ``dual``: the most negative multiplier over the multipliers' scale;
     * ``stationarity``: :math:`\|2w + \lambda^{\rm clf}a^{\rm clf} - \sum_k\lambda_k A_k\|`
       and :math:`|2c\delta - \lambda^{\rm clf}|`, over the terms' magnitudes;
@@ -899,7 +908,8 @@ def kkt_residuals(clf_a, clf_b, a, b, slack_weight, sol: ActiveSetSolution) -> d
                 "clf_multiplier": abs(float(sol.lam_clf))}
     tiny = 1e-300
     rows = a @ w + b
-    row_scale = np.abs(b) + norms * np.linalg.norm(w) + tiny
+    row_scale = np.abs(b) + norms * math.hypot(float(np.linalg.norm(w)),
+                                               math.sqrt(c) * float(sol.delta)) + tiny
     clf_val = float(clf_a @ w) + float(clf_b) - float(sol.delta)
     clf_scale = abs(float(clf_b)) + np.linalg.norm(clf_a) * np.linalg.norm(w) + \
         abs(float(sol.delta)) + tiny

@@ -1140,8 +1140,10 @@ def _kept_pairs(x, radius, cells, table, keys, grid, start, order, slot_of, row,
     (:data:`SKIN` :math:`= s`), kept while no agent has moved :math:`s r/2` from where it was
     when they were found (``x_ref``). Exact: two agents within :math:`r` now were within
     :math:`r + 2\cdot s r/2` then, so the pair is a candidate, and each candidate is judged by
-    the cell list's own test on its distance now. ``built[0]`` is the candidates' number (-1:
-    none yet, or discarded: the caller sets it so when it replaces the buffers). Returns the
+    the cell list's own test on its distance now. ``radius`` is the same at every call on
+    these candidates (a larger one would miss pairs: the caller starts over, with
+    ``built[0] = -1``, for another). ``built[0]`` is the candidates' number (-1: none yet, or
+    discarded: the caller sets it so when it replaces the buffers). Returns the
     number of pairs (while they fit in ``out``), or ``-(count + 1)`` where the candidates do not
     fit in ``candidates`` (nothing written; ``built[0]`` stays -1).
     """
